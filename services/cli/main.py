@@ -1,0 +1,49 @@
+"""`grains`: the one command-line entry point.
+
+Each sub-command lives in its own module under services/cli/ and exposes
+`register(subparsers)`, which adds its parser and sets `func(args) -> int`.
+Modules import their heavy dependencies (sklearn, zenoh, matplotlib) inside the handler so that
+`grains --help` and quick commands stay fast.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+# One service process per core: BLAS threads would only fight each other on a 2-core rover computer.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+COMMAND_MODULES = [
+    "services.cli.cmd_trajectory",
+]
+
+
+class CliError(Exception):
+    """A user-facing error: printed as one line, exit code 2, never a traceback."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="grains", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except CliError as exc:
+        print(f"grains {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
