@@ -18,6 +18,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 COMMAND_MODULES = [
     "services.cli.cmd_trajectory",
+    "services.cli.cmd_up",
 ]
 
 
@@ -46,4 +47,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run through the package module so `CliError` is one class, not a __main__ copy.
+    from services.cli.main import main as _main
+    sys.exit(_main())

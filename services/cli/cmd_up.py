@@ -1,0 +1,60 @@
+"""`grains up`, `grains service`, `grains router`: run the process graph or one piece of it."""
+from __future__ import annotations
+
+import importlib
+import sys
+
+
+def register(sub) -> None:
+    p = sub.add_parser("up", help="start a profile's processes and supervise them")
+    p.add_argument("--profile", default="sim", choices=None)
+    p.add_argument("--connect", default=None, help="use this rover router (tcp/127.0.0.1:PORT) instead of starting one")
+    p.add_argument("--port", type=int, default=None, help="rover router port (ground router: PORT+1)")
+    p.add_argument("--registry", default=None, help="process registry (default deploy/processes.toml)")
+    p.add_argument("--log-dir", default=None, help="write each process's output to DIR/NAME.log")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=run_up)
+
+    s = sub.add_parser("service", help="run one service in the foreground (what the supervisor runs)")
+    s.add_argument("name")
+    s.add_argument("--registry", default=None)
+    s.add_argument("rest", nargs="...", help="options passed to the service (--connect, --clock, ...)")
+    s.set_defaults(func=run_service_cmd)
+
+    r = sub.add_parser("router", help="a zenoh router in this process (loopback only)")
+    r.add_argument("--port", type=int, default=7447)
+    r.add_argument("--name", default="rover")
+    r.add_argument("--dictionary-file", default=None, help="user:password lines; only those users get in")
+    r.add_argument("--config", default=None, help="a JSON5 router config (checked: loopback only)")
+    r.set_defaults(func=run_router)
+
+
+def run_up(args) -> int:
+    from services.cli.main import CliError
+    from services.supervisor.main import up
+    from shared.process_registry import load_registry
+
+    reg = load_registry(args.registry) if args.registry else load_registry()
+    if args.profile not in reg.profiles:
+        raise CliError(f"unknown profile {args.profile!r}; known: {', '.join(sorted(reg.profiles))}")
+    ground = args.port + 1 if args.port else None
+    return up(args.profile, registry_path=args.registry, rover_port=args.port, ground_port=ground,
+              connect=args.connect, log_dir=args.log_dir, quiet=args.quiet)
+
+
+def run_service_cmd(args) -> int:
+    from services.cli.main import CliError
+    from shared.process_registry import load_registry
+
+    reg = load_registry(args.registry) if args.registry else load_registry()
+    try:
+        spec = reg.process(args.name)
+    except KeyError as exc:
+        raise CliError(str(exc.args[0])) from None
+    module = importlib.import_module(spec.module)
+    return int(module.main(args.rest) or 0)
+
+
+def run_router(args) -> int:
+    from services.router.main import run_router as run
+    return run(args.port, name=args.name, dictionary_file=args.dictionary_file, config_file=args.config)

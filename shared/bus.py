@@ -1,0 +1,304 @@
+"""Typed publish / subscribe / query over Zenoh, driven by the topic registry (shared/topics.py).
+
+`ZenohBus` is the real thing; `FakeNetwork().bus(name)` gives in-memory buses with the same
+interface for unit tests (messages still go through JSON, so serialisation is exercised). Cores
+never see either: a service's main wires a core to a bus.
+
+Publishing stamps the envelope (schema, version, clock stamp, wall stamp, sequence, source) and
+applies the topic's QoS. Receiving validates the payload against the topic's model: a malformed
+or wrong-schema payload is rejected, counted (per topic) and logged (rate-limited), and the
+subscriber goes on. An exception in a callback is logged and counted, never kills the receiver.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Callable
+
+from pydantic import ValidationError
+
+from shared import topics as T
+from shared.clock import Clock, WallClock
+from shared.messages import Header, Message
+
+log = logging.getLogger("grains.bus")
+
+MessageCallback = Callable[[Message, str], None]    # (message, key)
+RawCallback = Callable[[str, bytes], None]           # (key, payload)
+
+
+@dataclass
+class BusStats:
+    published: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    received: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    rejected: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    callback_errors: int = 0
+
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+
+def _as_topic(t: T.Topic | str) -> T.Topic:
+    return T.topic(t) if isinstance(t, str) else t
+
+
+class Publisher:
+    """Typed publisher for one key. `put` stamps the header; thread-safe."""
+
+    def __init__(self, bus: "Bus", topic: T.Topic, key: str, sink: Callable[[bytes], None]):
+        self.bus, self.topic, self.key = bus, topic, key
+        self._sink = sink
+        self._seq = 0
+        self._lock = threading.Lock()
+
+    def put(self, msg: Message, *, valid: bool = True, stamp_ns: int | None = None) -> Message:
+        if not isinstance(msg, self.topic.type):
+            raise TypeError(f"{self.topic.name} carries {self.topic.type.__name__}, not {type(msg).__name__}")
+        with self._lock:
+            self._seq += 1
+            msg.header = Header(
+                schema_name=msg.SCHEMA, schema_version=msg.VERSION,
+                stamp_ns=self.bus.clock.now_ns() if stamp_ns is None else stamp_ns,
+                wall_ns=time.time_ns(), seq=self._seq, source=self.bus.source, valid=valid)
+            self._sink(msg.model_dump_json().encode())
+            self.bus.stats.published[self.topic.name] += 1
+        return msg
+
+    def put_raw(self, payload: bytes) -> None:
+        """Forward an already-encoded message unchanged (relays: space link, bag replay)."""
+        self._sink(payload)
+        self.bus.stats.published[self.topic.name] += 1
+
+    def close(self) -> None:
+        pass
+
+
+class Bus:
+    """Common logic of the real and fake buses."""
+
+    def __init__(self, source: str, clock: Clock | None = None):
+        self.source = source
+        self.clock: Clock = clock or WallClock()
+        self.stats = BusStats()
+        self._reject_logged: dict[str, float] = {}
+        self._closed = False
+
+    # --- subclass hooks ---------------------------------------------------------------------
+    def _declare_publisher(self, key: str, qos: T.QoS) -> tuple[Callable[[bytes], None], object]:
+        raise NotImplementedError
+
+    def _declare_subscriber(self, pattern: str, cb: RawCallback) -> object:
+        raise NotImplementedError
+
+    # --- typed API ----------------------------------------------------------------------------
+    def publisher(self, topic: T.Topic | str, **parts: str) -> Publisher:
+        t = _as_topic(topic)
+        key = t.key(**parts)
+        sink, _handle = self._declare_publisher(key, t.qos)
+        return Publisher(self, t, key, sink)
+
+    def subscribe(self, topic: T.Topic | str, callback: MessageCallback, **parts: str) -> object:
+        """Subscribe to a topic (all instances of a templated key unless `parts` pin them)."""
+        t = _as_topic(topic)
+        pattern = t.key(**parts) if parts else t.pattern
+        return self._declare_subscriber(pattern, lambda key, payload: self._deliver(t, key, payload, callback))
+
+    def subscribe_raw(self, pattern: str, callback: RawCallback) -> object:
+        """Undecoded payloads (logger, `grains topic echo`)."""
+        return self._declare_subscriber(pattern, callback)
+
+    def decode(self, topic: T.Topic, payload: bytes) -> Message | None:
+        try:
+            return topic.type.model_validate_json(payload)
+        except (ValidationError, ValueError) as exc:
+            self.stats.rejected[topic.name] += 1
+            now = time.monotonic()
+            if now - self._reject_logged.get(topic.name, 0.0) > 5.0:   # rate-limited
+                self._reject_logged[topic.name] = now
+                log.warning("%s: rejected malformed %s payload (%d so far): %s", self.source, topic.name,
+                            self.stats.rejected[topic.name], str(exc).splitlines()[0][:200])
+            return None
+
+    def _deliver(self, topic: T.Topic, key: str, payload: bytes, callback: MessageCallback) -> None:
+        msg = self.decode(topic, payload)
+        if msg is None:
+            return
+        self.stats.received[topic.name] += 1
+        try:
+            callback(msg, key)
+        except Exception:  # a bug in one callback must not kill the receive thread
+            self.stats.callback_errors += 1
+            log.exception("%s: callback for %s failed", self.source, topic.name)
+
+    # liveliness and queries: overridden by ZenohBus; the fake supports the subset tests need
+    def liveliness_token(self, key: str) -> object:
+        raise NotImplementedError
+
+    def liveliness_get(self, pattern: str, timeout_s: float = 1.0) -> list[str]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        self._closed = True
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# --- the real bus --------------------------------------------------------------------------------
+def _zenoh_qos(qos: T.QoS) -> dict:
+    import zenoh
+
+    priority = {
+        "real_time": zenoh.Priority.REAL_TIME, "interactive_high": zenoh.Priority.INTERACTIVE_HIGH,
+        "interactive_low": zenoh.Priority.INTERACTIVE_LOW, "data_high": zenoh.Priority.DATA_HIGH,
+        "data": zenoh.Priority.DATA, "data_low": zenoh.Priority.DATA_LOW,
+        "background": zenoh.Priority.BACKGROUND,
+    }[qos.priority]
+    congestion = zenoh.CongestionControl.BLOCK if qos.congestion == "block" else zenoh.CongestionControl.DROP
+    return {"priority": priority, "congestion_control": congestion, "express": qos.express}
+
+
+def open_session(cfg: dict, retry_s: float = 10.0):
+    """Open a zenoh session, retrying while the router is not up yet (a client's open fails at once)."""
+    import zenoh
+
+    from shared.zenoh_config import to_zenoh
+
+    deadline = time.monotonic() + retry_s
+    delay = 0.05
+    while True:
+        try:
+            return zenoh.open(to_zenoh(cfg))
+        except Exception as exc:  # zenoh raises ZError
+            if time.monotonic() >= deadline:
+                raise ConnectionError(f"cannot open zenoh session ({cfg.get('connect')}): {exc}") from exc
+            time.sleep(delay)   # pacing a retry, not synchronisation
+            delay = min(delay * 2, 0.5)
+
+
+class ZenohBus(Bus):
+    """Bus over a zenoh session. Keeps every declared entity so close() undeclares them all."""
+
+    def __init__(self, source: str, cfg: dict, clock: Clock | None = None, retry_s: float = 10.0):
+        super().__init__(source, clock)
+        self.session = open_session(cfg, retry_s)
+        self._entities: list = []
+        self._lock = threading.Lock()
+
+    def _keep(self, entity):
+        with self._lock:
+            self._entities.append(entity)
+        return entity
+
+    def _declare_publisher(self, key: str, qos: T.QoS):
+        pub = self._keep(self.session.declare_publisher(key, **_zenoh_qos(qos)))
+        return pub.put, pub
+
+    def _declare_subscriber(self, pattern: str, cb: RawCallback):
+        def on_sample(sample):
+            cb(str(sample.key_expr), sample.payload.to_bytes())
+        return self._keep(self.session.declare_subscriber(pattern, on_sample))
+
+    def queryable(self, key: str, handler: Callable[[bytes | None], bytes]) -> object:
+        def on_query(query):
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else None
+                query.reply(key, handler(payload))
+            except Exception:
+                log.exception("%s: queryable %s failed", self.source, key)
+        return self._keep(self.session.declare_queryable(key, on_query))
+
+    def query(self, key: str, payload: bytes | None = None, timeout_s: float = 2.0) -> list[tuple[str, bytes]]:
+        out = []
+        for reply in self.session.get(key, payload=payload, timeout=timeout_s):
+            if reply.ok is not None:
+                out.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
+        return out
+
+    def liveliness_token(self, key: str) -> object:
+        return self._keep(self.session.liveliness().declare_token(key))
+
+    def liveliness_subscribe(self, pattern: str, callback: Callable[[str, bool], None]) -> object:
+        import zenoh
+
+        def on_sample(sample):
+            callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+        return self._keep(self.session.liveliness().declare_subscriber(pattern, on_sample, history=True))
+
+    def liveliness_get(self, pattern: str, timeout_s: float = 1.0) -> list[str]:
+        return [str(r.ok.key_expr) for r in self.session.liveliness().get(pattern, timeout=timeout_s)
+                if r.ok is not None]
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        with self._lock:
+            entities, self._entities = self._entities, []
+        for e in reversed(entities):     # undeclare before closing, or close() can hang
+            try:
+                e.undeclare()
+            except Exception:
+                pass
+        self.session.close()
+
+
+# --- the in-memory bus for unit tests ------------------------------------------------------------
+class FakeNetwork:
+    """An in-memory 'router'. Delivery is synchronous, in the publisher's thread."""
+
+    def __init__(self):
+        self._subs: list[tuple[str, RawCallback, "FakeBus"]] = []
+        self._tokens: set[str] = set()
+        self._lock = threading.RLock()
+        self.log: list[tuple[str, bytes]] = []       # everything ever put, for assertions
+
+    def bus(self, source: str, clock: Clock | None = None) -> "FakeBus":
+        return FakeBus(self, source, clock)
+
+    def put(self, key: str, payload: bytes) -> None:
+        with self._lock:
+            self.log.append((key, payload))
+            subs = [s for s in self._subs if T.key_matches(s[0], key)]
+        for _pattern, cb, _owner in subs:
+            cb(key, payload)
+
+    def messages(self, topic: T.Topic | str) -> list[Message]:
+        t = _as_topic(topic)
+        return [t.type.model_validate_json(p) for k, p in self.log if t.matches(k)]
+
+
+class FakeBus(Bus):
+    def __init__(self, net: FakeNetwork, source: str, clock: Clock | None = None):
+        super().__init__(source, clock)
+        self.net = net
+
+    def _declare_publisher(self, key: str, qos: T.QoS):
+        return (lambda payload: self.net.put(key, payload)), None
+
+    def _declare_subscriber(self, pattern: str, cb: RawCallback):
+        entry = (pattern, cb, self)
+        with self.net._lock:
+            self.net._subs.append(entry)
+        return entry
+
+    def liveliness_token(self, key: str) -> object:
+        with self.net._lock:
+            self.net._tokens.add(key)
+        return key
+
+    def liveliness_get(self, pattern: str, timeout_s: float = 1.0) -> list[str]:
+        with self.net._lock:
+            return sorted(k for k in self.net._tokens if T.key_matches(pattern, k))
+
+    def close(self) -> None:
+        with self.net._lock:
+            self.net._subs = [s for s in self.net._subs if s[2] is not self]
+        super().close()

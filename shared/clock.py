@@ -1,0 +1,119 @@
+"""One clock interface for every service: wall time on the rover, the simulator's clock in the sim.
+
+Services take "now", rates, deadlines and watchdog timeouts from a `Clock`, never from `time`
+directly, so the whole graph runs faster than real time in the sim profile without any service
+noticing (like ROS `use_sim_time`). The simulator owns the sim clock and publishes `ClockTick`s on
+the `clock` topic; `SimClock.on_tick` is the subscriber callback that advances it.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from typing import Protocol
+
+
+class Clock(Protocol):
+    def now_ns(self) -> int: ...
+    def wall_ns(self) -> int: ...
+    def sleep_until(self, t_ns: int, stop: threading.Event | None = None) -> bool: ...
+    def sleep(self, dt_s: float, stop: threading.Event | None = None) -> bool: ...
+    @property
+    def is_sim(self) -> bool: ...
+
+
+class WallClock:
+    """Monotonic wall time. `sleep*` return False when `stop` was set while waiting."""
+    is_sim = False
+
+    def now_ns(self) -> int:
+        return time.monotonic_ns()
+
+    def wall_ns(self) -> int:
+        return time.time_ns()
+
+    def sleep_until(self, t_ns: int, stop: threading.Event | None = None) -> bool:
+        dt = (t_ns - self.now_ns()) / 1e9
+        if dt <= 0:
+            return not (stop and stop.is_set())
+        if stop is None:
+            time.sleep(dt)
+            return True
+        return not stop.wait(dt)
+
+    def sleep(self, dt_s: float, stop: threading.Event | None = None) -> bool:
+        return self.sleep_until(self.now_ns() + int(dt_s * 1e9), stop)
+
+
+class SimClock:
+    """Time as published by the simulator. Until the first tick, now_ns() is 0.
+
+    `max_wait_s` bounds any sleep in wall time, so a service whose sim has died still wakes up to
+    check its stop event; `stalled_for_s()` tells how long the clock has not moved (wall time).
+    """
+    is_sim = True
+
+    def __init__(self, max_wait_s: float = 0.2):
+        self._t_ns = 0
+        self._last_tick_wall = time.monotonic()
+        self._cond = threading.Condition()
+        self._max_wait_s = max_wait_s
+        self.speed = 1.0
+
+    def on_tick(self, tick) -> None:
+        self.advance_to(tick.sim_time_ns, getattr(tick, "speed", 1.0))
+
+    def advance_to(self, t_ns: int, speed: float = 1.0) -> None:
+        with self._cond:
+            if t_ns > self._t_ns:
+                self._t_ns = t_ns
+            self.speed = speed
+            self._last_tick_wall = time.monotonic()
+            self._cond.notify_all()
+
+    def now_ns(self) -> int:
+        return self._t_ns
+
+    def wall_ns(self) -> int:
+        return time.time_ns()
+
+    def stalled_for_s(self) -> float:
+        return time.monotonic() - self._last_tick_wall
+
+    def sleep_until(self, t_ns: int, stop: threading.Event | None = None) -> bool:
+        with self._cond:
+            while self._t_ns < t_ns:
+                if stop is not None and stop.is_set():
+                    return False
+                self._cond.wait(self._max_wait_s)
+        return not (stop and stop.is_set())
+
+    def sleep(self, dt_s: float, stop: threading.Event | None = None) -> bool:
+        return self.sleep_until(self.now_ns() + int(dt_s * 1e9), stop)
+
+
+class ManualClock(SimClock):
+    """A clock tests and in-process benchmarks advance by hand."""
+
+    def __init__(self, t_ns: int = 0):
+        super().__init__(max_wait_s=0.05)
+        self._t_ns = t_ns
+
+    def tick(self, dt_s: float) -> None:
+        self.advance_to(self._t_ns + int(dt_s * 1e9))
+
+
+class Rate:
+    """Fixed-rate loop helper on a Clock (no drift: deadlines advance by the period)."""
+
+    def __init__(self, clock: Clock, hz: float):
+        self.clock = clock
+        self.period_ns = int(1e9 / hz)
+        self._next = clock.now_ns() + self.period_ns
+
+    def sleep(self, stop: threading.Event | None = None) -> bool:
+        ok = self.clock.sleep_until(self._next, stop)
+        now = self.clock.now_ns()
+        self._next += self.period_ns
+        if self._next < now:  # fell behind (or the clock jumped): do not try to catch up in a burst
+            self._next = now + self.period_ns
+        return ok

@@ -1,0 +1,160 @@
+"""How every service process lives and dies: one start-up and one shutdown path.
+
+    class FtReader(Service):
+        name = "ft_reader"
+        def setup(self): ...            # declare publishers / subscribers on self.bus
+        def run(self): ...              # optional loop; return when self.stop is set
+    if __name__ == "__main__": sys.exit(run_service(FtReader))
+
+run_service: parse the common options (--connect, --clock, --profile, --credentials) and the
+service's own; SIGINT/SIGTERM set the stop event; open the bus (client of the segment router);
+follow the sim clock if asked; declare the liveliness token `<segment>/alive/<name>`; publish the
+heartbeat on the service's clock (and at least once a wall second, so a paused sim does not look
+like a dead service); run; then close the service, undeclare everything, close the session, exit 0.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import threading
+import time
+
+from shared import topics as T
+from shared.bus import Bus, ZenohBus
+from shared.clock import Clock, SimClock, WallClock
+from shared.messages import Heartbeat
+from shared.zenoh_config import Credentials, client_config, endpoint, DEFAULT_ROVER_PORT
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+log = logging.getLogger("grains")
+
+
+class Service:
+    """Base of every service. Subclasses set `name` and override setup/run/close."""
+    name: str = "service"
+    segment: T.Segment = "rover"
+    heartbeat_hz: float = 2.0
+
+    def __init__(self, bus: Bus, stop: threading.Event, args: argparse.Namespace | None = None):
+        self.bus = bus
+        self.clock: Clock = bus.clock
+        self.stop = stop
+        self.args = args or argparse.Namespace()
+        self.started_mono = time.monotonic()
+        self.ready = True           # shown in the heartbeat; e.g. detector armed
+        self.detail = ""
+        self.counters: dict[str, float] = {}
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        """Service-specific command-line options."""
+
+    def setup(self) -> None:
+        """Declare publishers and subscribers."""
+
+    def run(self) -> None:
+        """Main loop; the default waits for the stop event (callback-driven services)."""
+        self.stop.wait()
+
+    def close(self) -> None:
+        """Release what setup acquired (the bus itself is closed by run_service)."""
+
+    def heartbeat(self) -> Heartbeat:
+        return Heartbeat(service=self.name, pid=os.getpid(), uptime_s=time.monotonic() - self.started_mono,
+                         ready=self.ready, detail=self.detail, rejected=self.bus.stats.rejected_total,
+                         published=dict(self.bus.stats.published), counters=dict(self.counters))
+
+
+def common_parser(service_cls: type[Service]) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=f"grains service {service_cls.name}")
+    p.add_argument("--connect", default=endpoint(DEFAULT_ROVER_PORT), help="router endpoint (loopback)")
+    p.add_argument("--clock", choices=["wall", "sim"], default="wall")
+    p.add_argument("--profile", default="onboard")
+    p.add_argument("--credentials", default=None, help="file with 'user:password' for the router")
+    p.add_argument("--log-level", default=os.environ.get("GRAINS_LOG", "INFO"))
+    service_cls.add_arguments(p)
+    return p
+
+
+def read_credentials(path: str | None) -> Credentials | None:
+    if not path:
+        return None
+    text = open(path, encoding="utf-8").read().strip()
+    user, _, password = text.partition(":")
+    return Credentials(user, password)
+
+
+def _heartbeat_loop(svc: Service, stop: threading.Event) -> None:
+    topic = T.topic("ground_heartbeat" if svc.segment == "ground" else "heartbeat")
+    pub = svc.bus.publisher(topic, service=svc.name)
+    period_ns = int(1e9 / svc.heartbeat_hz)
+    next_due = svc.clock.now_ns()
+    last_wall = 0.0
+    while not stop.is_set():
+        now_ns = svc.clock.now_ns()
+        if now_ns >= next_due or time.monotonic() - last_wall >= 1.0:
+            try:
+                pub.put(svc.heartbeat())
+            except Exception:
+                log.exception("%s: heartbeat failed", svc.name)
+            next_due = now_ns + period_ns
+            last_wall = time.monotonic()
+        # Wake on the service clock, but at least every 0.2 s of wall time.
+        svc.clock.sleep_until(next_due, stop) if svc.clock.is_sim else stop.wait(min(0.2, period_ns / 1e9))
+
+
+def watch_parent(stop: threading.Event, period_s: float = 0.5) -> None:
+    """Set `stop` if the supervisor that started us (GRAINS_PARENT_PID) goes away: no orphans."""
+    parent = os.environ.get("GRAINS_PARENT_PID")
+    if not parent:
+        return
+    parent_pid = int(parent)
+
+    def loop():
+        while not stop.wait(period_s):
+            if os.getppid() != parent_pid:
+                log.warning("supervisor %d is gone: stopping", parent_pid)
+                stop.set()
+    threading.Thread(target=loop, name="parent-watch", daemon=True).start()
+
+
+def run_service(service_cls: type[Service], argv: list[str] | None = None) -> int:
+    args = common_parser(service_cls).parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(),
+                        format=f"%(asctime)s {service_cls.name} %(levelname)s %(message)s")
+    stop = threading.Event()
+
+    def on_signal(signum, _frame):
+        log.info("%s: signal %d, stopping", service_cls.name, signum)
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    watch_parent(stop)
+
+    clock: Clock = SimClock() if args.clock == "sim" else WallClock()
+    cfg = client_config(args.connect, credentials=read_credentials(args.credentials))
+    bus = ZenohBus(service_cls.name, cfg, clock=clock)
+    try:
+        if isinstance(clock, SimClock):
+            bus.subscribe("clock", lambda tick, _key: clock.on_tick(tick))
+        svc = service_cls(bus, stop, args)
+        svc.setup()
+        bus.liveliness_token(T.liveliness_key(svc.name, svc.segment))
+        hb = threading.Thread(target=_heartbeat_loop, args=(svc, stop), name="heartbeat", daemon=True)
+        hb.start()
+        try:
+            svc.run()
+        finally:
+            stop.set()
+            hb.join(timeout=2.0)
+            svc.close()
+    except Exception:
+        log.exception("%s: fatal error", service_cls.name)
+        bus.close()
+        return 1
+    bus.close()
+    log.info("%s: stopped cleanly", service_cls.name)
+    return 0

@@ -1,0 +1,317 @@
+"""Every message of the GRAINS system, as pydantic v2 models sharing one envelope.
+
+The wire format is JSON (pydantic `model_dump_json`): ~2 us to encode a small message, far below
+one Zenoh hop, readable by Foxglove and by humans with `grains topic echo`. Each model declares a
+schema name and version; the header carries them, so a receiver rejects a payload of the wrong
+type or of an incompatible version instead of misreading it (see shared/bus.py).
+
+Units: SI (m, s, N, N m), timestamps in integer nanoseconds. `stamp_ns` is the sender's clock:
+monotonic wall time on the rover, the simulator's clock in the sim profile (shared/clock.py);
+`wall_ns` is always the sender's UNIX wall time, for humans and the ground.
+"""
+from __future__ import annotations
+
+from enum import Enum
+from typing import ClassVar, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class Header(BaseModel):
+    """The envelope of every message."""
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: str = ""          # e.g. "grains.WrenchSample"
+    schema_version: int = 0
+    stamp_ns: int = 0              # sender's clock (sim clock in the sim profile)
+    wall_ns: int = 0               # sender's UNIX time
+    seq: int = 0                   # per (publisher, key), starts at 1
+    source: str = ""               # service name of the sender
+    valid: bool = True             # False: the sender knows this value is not trustworthy
+
+
+class Message(BaseModel):
+    """Base of every payload. Subclasses set SCHEMA and VERSION."""
+    model_config = ConfigDict(extra="forbid")
+
+    SCHEMA: ClassVar[str] = "grains.Message"
+    VERSION: ClassVar[int] = 1
+
+    header: Header = Field(default_factory=Header)
+
+    @model_validator(mode="after")
+    def _schema_matches(self):
+        h = self.header
+        # An unstamped header (built locally, not yet published) is accepted; a stamped one must match.
+        if h.schema_name and (h.schema_name != self.SCHEMA or h.schema_version != self.VERSION):
+            raise ValueError(
+                f"schema mismatch: payload says {h.schema_name}/{h.schema_version}, "
+                f"expected {self.SCHEMA}/{self.VERSION}")
+        return self
+
+
+Vec2 = tuple[float, float]
+
+
+# --- time -------------------------------------------------------------------------------------
+class ClockTick(Message):
+    """The simulator's clock (sim profile only), like ROS /clock."""
+    SCHEMA: ClassVar[str] = "grains.ClockTick"
+    sim_time_ns: int
+    speed: float = 1.0              # requested real-time factor; 0 = as fast as consumers allow
+
+
+class FlowAck(Message):
+    """A consumer's progress on a stream, so a faster-than-real-time sim can apply back-pressure."""
+    SCHEMA: ClassVar[str] = "grains.FlowAck"
+    consumer: str
+    stream: str                     # registry topic name, e.g. "wrench"
+    last_seq: int
+
+
+# --- sensing ------------------------------------------------------------------------------------
+class WrenchSample(Message):
+    """One 6-axis F/T sample in the probe frame (x-y horizontal), tared at rake start."""
+    SCHEMA: ClassVar[str] = "grains.WrenchSample"
+    fx: float
+    fy: float
+    fz: float
+    tx: float
+    ty: float
+    tz: float
+    f_xy: float                     # |(fx, fy)|: the drag force the detector watches
+    sample_ns: int                  # when the sensor took it (sensor clock mapped to the bus clock)
+    sensor_seq: int                 # the sensor's own counter (gaps = lost frames)
+    tared: bool = False
+    rake_id: int | None = None
+
+
+class RakeState(str, Enum):
+    IDLE = "idle"
+    PENETRATING = "penetrating"
+    RAKING = "raking"
+    STOPPED = "stopped"             # halted by a stop or a fail-safe
+    RETRACTING = "retracting"
+    FAULT = "fault"
+
+
+class ProbeState(Message):
+    """Tool pose and motion, at the arm controller rate."""
+    SCHEMA: ClassVar[str] = "grains.ProbeState"
+    x: float
+    y: float
+    z: float                        # tool tip height relative to the bed surface (negative = buried)
+    vx: float = 0.0
+    vy: float = 0.0
+    state: RakeState = RakeState.IDLE
+    rake_id: int | None = None
+    progress: float = 0.0           # 0..1 along the commanded path
+    path_s_m: float = 0.0           # arc length travelled in this rake
+
+
+# --- commands -------------------------------------------------------------------------------------
+class RakeCommand(Message):
+    SCHEMA: ClassVar[str] = "grains.RakeCommand"
+    rake_id: int
+    start: Vec2
+    goal: Vec2
+    kind: Literal["spiral", "linear"] = "spiral"
+    cr: float = 0.02
+    av: float = 0.01
+    mv: float = 0.2
+    depth: float = 0.04             # m below the surface
+    requester: str = ""
+
+
+class RakeOutcome(str, Enum):
+    REACHED_GOAL = "reached_goal"
+    STOPPED_BY_DETECTOR = "stopped_by_detector"
+    STOPPED_BY_OPERATOR = "stopped_by_operator"
+    STALE_FORCE = "stale_force"                 # fail-safe: no fresh force samples
+    DETECTOR_DEADMAN = "detector_deadman"       # fail-safe: detector heartbeat missing
+    DETECTOR_NOT_ARMED = "detector_not_armed"   # refused: no calibration loaded
+    PENETRATION_FAILED = "penetration_failed"
+    REFUSED = "refused"                         # invalid command
+    FORCE_LIMIT = "force_limit"                 # hard safety cap exceeded
+    BUSY = "busy"
+
+
+class RakeResult(Message):
+    SCHEMA: ClassVar[str] = "grains.RakeResult"
+    rake_id: int
+    outcome: RakeOutcome
+    reason: str = ""
+    start: Vec2 | None = None
+    stop_xy: Vec2 | None = None
+    path_s_m: float = 0.0
+    duration_s: float = 0.0
+    halt_latency_ns: int | None = None  # stop received -> arm halted
+
+
+class StopCommand(Message):
+    """The low-latency stop key: the arm halts within one control tick."""
+    SCHEMA: ClassVar[str] = "grains.StopCommand"
+    reason: str
+    rake_id: int | None = None
+    trigger_seq: int | None = None      # the wrench sample that triggered it
+    z: float | None = None
+
+
+# --- detection ------------------------------------------------------------------------------------
+class JammingAlarm(Message):
+    SCHEMA: ClassVar[str] = "grains.JammingAlarm"
+    rake_id: int | None
+    x: float
+    y: float
+    z: float
+    threshold: float
+    f_xy: float
+    mu: float
+    sigma: float
+    trigger_seq: int
+    sample_ns: int
+
+
+class CalibrationRow(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    mv: float
+    period_prior: float
+    rmse: float
+    max_z: float
+    n_segments: int = 0
+
+
+class CalibrationInfo(Message):
+    """The calibration the detector has loaded (published on load and on request)."""
+    SCHEMA: ClassVar[str] = "grains.CalibrationInfo"
+    material: str
+    mv_star: float
+    t_star: float
+    threshold: float
+    cr: float
+    av: float
+    fs: float
+    train_window: int
+    horizon: int
+    rows: list[CalibrationRow] = []
+
+
+class DetectorStatus(Message):
+    """Per-refit status of the online detector (latest value)."""
+    SCHEMA: ClassVar[str] = "grains.DetectorStatus"
+    armed: bool
+    reason: str = ""
+    rake_id: int | None = None
+    trained: bool = False
+    last_z: float | None = None
+    period_samples: float | None = None
+    refits: int = 0
+    refit_ms: float | None = None
+    processed_seq: int = 0
+
+
+# --- exploration ------------------------------------------------------------------------------------
+class ExplorationObservation(Message):
+    SCHEMA: ClassVar[str] = "grains.ExplorationObservation"
+    x: float
+    y: float
+    value: float                    # 0 = no jamming, 7 = jamming (paper text S8)
+    slide: int
+
+
+class MapSummary(Message):
+    """The presence map: mean and variance on a regular grid (row-major, y rows), and outlines."""
+    SCHEMA: ClassVar[str] = "grains.MapSummary"
+    x0: float
+    y0: float
+    dx: float
+    nx: int
+    ny: int
+    mean: list[float]
+    var: list[float]
+    slides_done: int
+    slides_budget: int
+    observations: int
+    outlines: list[list[Vec2]] = []
+    collisions: int = 0
+
+
+# --- health ---------------------------------------------------------------------------------------
+class Heartbeat(Message):
+    SCHEMA: ClassVar[str] = "grains.Heartbeat"
+    service: str
+    pid: int
+    uptime_s: float
+    ready: bool = True              # e.g. detector armed, sensor streaming
+    detail: str = ""
+    rejected: int = 0               # malformed payloads dropped by this service's bus
+    published: dict[str, int] = {}  # topic name -> messages published since start
+    counters: dict[str, float] = {}
+
+
+class ProcessStatus(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str
+    state: str                      # starting | running | backoff | failed | stopped
+    pid: int | None = None
+    restarts: int = 0
+    last_exit: int | None = None
+    last_heartbeat_age_s: float | None = None
+    reason: str = ""
+
+
+class SupervisorStatus(Message):
+    """What `grains status` asks the supervisor for."""
+    SCHEMA: ClassVar[str] = "grains.SupervisorStatus"
+    profile: str
+    processes: list[ProcessStatus]
+
+
+# --- downlink ----------------------------------------------------------------------------------------
+class SummaryItem(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    kind: str                       # "alarm", "fault", "rake_result", "map", "health", "force_stats", ...
+    priority: int                   # 0 = most urgent
+    rover_ns: int                   # rover stamp of what it speaks for
+    body: dict
+
+
+class DownlinkSummary(Message):
+    SCHEMA: ClassVar[str] = "grains.DownlinkSummary"
+    summary_seq: int
+    window_start_ns: int
+    window_end_ns: int
+    items: list[SummaryItem]
+    dropped_items: int = 0          # digested but over the byte budget
+
+
+class LinkAck(Message):
+    """Ground -> rover acknowledgement over the same delayed link."""
+    SCHEMA: ClassVar[str] = "grains.LinkAck"
+    summary_seq: int
+
+
+# --- sim ground truth (sim/... keys: never read by onboard code) -----------------------------------
+class TruthSample(Message):
+    SCHEMA: ClassVar[str] = "grains.TruthSample"
+    x: float
+    y: float
+    gap_m: float
+    contact: bool
+    nearest_object: str | None = None
+    rake_id: int | None = None
+
+
+class SceneTruth(Message):
+    SCHEMA: ClassVar[str] = "grains.SceneTruth"
+    scene: str
+    material: str
+    planet: str
+    objects: list[dict]
+
+
+ALL_MESSAGES: tuple[type[Message], ...] = (
+    ClockTick, FlowAck, WrenchSample, ProbeState, RakeCommand, RakeResult, StopCommand,
+    JammingAlarm, CalibrationInfo, DetectorStatus, ExplorationObservation, MapSummary, Heartbeat,
+    DownlinkSummary, LinkAck, TruthSample, SceneTruth, SupervisorStatus,
+)

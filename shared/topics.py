@@ -1,0 +1,174 @@
+"""The one registry of Zenoh keys: every key, its message type, rate, QoS and bookkeeping.
+
+Publishers, subscribers, the logger, the summariser, health checks and tests all read this table;
+no key string is written anywhere else. Keys are rooted per segment:
+  rover/...   onboard network (what the rover's services speak)
+  ground/...  ground segment network (behind the space link)
+  sim/...     simulator ground truth: onboard services must never subscribe to these
+A key may hold `{placeholder}` parts (e.g. the service of a heartbeat); `Topic.key(**parts)` fills
+them and `Topic.pattern` is the wildcard expression that subscribes to all of them.
+
+QoS by purpose (see ../shared/notes/architecture.md):
+  never lost, latency matters (stop, commands, results, alarms): BLOCK, real-time/interactive, express
+  never lost, volume (force samples, probe state, summaries): BLOCK, data priority
+  latest value is enough (status, map previews): DROP
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Literal
+
+from shared import messages as m
+
+Segment = Literal["rover", "ground", "sim"]
+Priority = Literal["real_time", "interactive_high", "interactive_low", "data_high", "data", "data_low", "background"]
+Congestion = Literal["block", "drop"]
+
+
+@dataclass(frozen=True)
+class QoS:
+    priority: Priority = "data"
+    congestion: Congestion = "block"
+    express: bool = False
+
+
+CRITICAL = QoS("real_time", "block", True)
+COMMAND = QoS("interactive_high", "block", True)
+STREAM = QoS("data", "block", False)
+LATEST = QoS("data_low", "drop", False)
+HEALTH = QoS("interactive_low", "block", False)
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str                       # symbolic name used in code and CLIs
+    key_template: str
+    type: type[m.Message]
+    qos: QoS
+    rate_hz: float | None           # expected rate (None = event driven)
+    logged: bool                    # the MCAP logger records it
+    summarised: bool                # the summariser digests it for the downlink
+    description: str
+
+    @property
+    def segment(self) -> Segment:
+        return self.key_template.split("/", 1)[0]  # type: ignore[return-value]
+
+    @property
+    def placeholders(self) -> tuple[str, ...]:
+        return tuple(re.findall(r"{(\w+)}", self.key_template))
+
+    @property
+    def pattern(self) -> str:
+        """Key expression matching every instance of this topic."""
+        return re.sub(r"{\w+}", "*", self.key_template)
+
+    def key(self, **parts: str) -> str:
+        missing = set(self.placeholders) - parts.keys()
+        if missing:
+            raise KeyError(f"topic {self.name} needs {sorted(missing)}")
+        return self.key_template.format(**parts)
+
+    def matches(self, key: str) -> bool:
+        return key_matches(self.pattern, key)
+
+
+def key_matches(pattern: str, key: str) -> bool:
+    """Zenoh key-expression matching for the subset we use: `*` one chunk, `**` any chunks."""
+    p_chunks, k_chunks = pattern.split("/"), key.split("/")
+
+    def rec(i: int, j: int) -> bool:
+        if i == len(p_chunks):
+            return j == len(k_chunks)
+        if p_chunks[i] == "**":
+            return any(rec(i + 1, jj) for jj in range(j, len(k_chunks) + 1))
+        if j == len(k_chunks):
+            return False
+        return (p_chunks[i] == "*" or p_chunks[i] == k_chunks[j]) and rec(i + 1, j + 1)
+
+    return rec(0, 0)
+
+
+_TOPICS: list[Topic] = [
+    # time and flow control (sim profile)
+    Topic("clock", "rover/clock", m.ClockTick, STREAM, 100.0, True, False,
+          "simulator clock; every service follows it in the sim profile"),
+    Topic("flow_ack", "rover/flow/{consumer}", m.FlowAck, STREAM, 20.0, False, False,
+          "consumer progress on a stream, for back-pressure when faster than real time"),
+    # sensing and the arm
+    Topic("wrench", "rover/ft/wrench", m.WrenchSample, STREAM, 62.5, True, True,
+          "tared 6-axis F/T samples from ft_reader"),
+    Topic("probe_state", "rover/arm/state", m.ProbeState, STREAM, 500.0, True, False,
+          "tool pose and raking state at the controller rate"),
+    Topic("rake_cmd", "rover/arm/cmd/rake", m.RakeCommand, COMMAND, None, True, True,
+          "rake commands to the arm driver"),
+    Topic("stop", "rover/arm/cmd/stop", m.StopCommand, CRITICAL, None, True, True,
+          "stop key: the arm halts within one control tick"),
+    Topic("rake_result", "rover/arm/result", m.RakeResult, COMMAND, None, True, True,
+          "outcome of every rake command"),
+    # detection
+    Topic("alarm", "rover/detector/alarm", m.JammingAlarm, COMMAND, None, True, True,
+          "granular jamming alarm (after the stop key)"),
+    Topic("detector_status", "rover/detector/status", m.DetectorStatus, LATEST, 2.0, True, False,
+          "detector armed/trained state per refit"),
+    Topic("calibration", "rover/detector/calibration", m.CalibrationInfo, COMMAND, None, True, True,
+          "the calibration the detector loaded"),
+    # exploration
+    Topic("observation", "rover/explorer/observation", m.ExplorationObservation, STREAM, None, True, False,
+          "presence observations (0 / 7) fed to the map"),
+    Topic("map", "rover/explorer/map", m.MapSummary, COMMAND, None, True, True,
+          "presence map mean/variance and outlines after each slide"),
+    # health
+    Topic("heartbeat", "rover/health/{service}", m.Heartbeat, HEALTH, 2.0, True, True,
+          "per-service heartbeat; watchdogs and `grains status` read it"),
+    Topic("supervisor_status", "rover/supervisor/status", m.SupervisorStatus, LATEST, 1.0, True, True,
+          "process table of the supervisor (also answered as a query)"),
+    # downlink and ground
+    Topic("downlink", "rover/downlink/summary", m.DownlinkSummary, STREAM, None, True, False,
+          "summaries queued for the space link"),
+    Topic("link_ack_rover", "rover/downlink/ack", m.LinkAck, STREAM, None, False, False,
+          "ground acknowledgements delivered back to the rover side of the link"),
+    Topic("ground_summary", "ground/downlink/summary", m.DownlinkSummary, STREAM, None, False, False,
+          "summaries as they arrive on the ground"),
+    Topic("ground_ack", "ground/downlink/ack", m.LinkAck, STREAM, None, False, False,
+          "ground station acknowledgements, carried back by the link"),
+    Topic("ground_heartbeat", "ground/health/{service}", m.Heartbeat, HEALTH, 2.0, False, False,
+          "ground segment heartbeats"),
+    # simulator ground truth
+    Topic("truth", "sim/truth/probe", m.TruthSample, STREAM, 62.5, True, False,
+          "gap to the nearest object and contact flag (ground truth)"),
+    Topic("scene", "sim/truth/scene", m.SceneTruth, COMMAND, None, True, False,
+          "buried objects of the running scene (ground truth)"),
+]
+
+TOPICS: dict[str, Topic] = {t.name: t for t in _TOPICS}
+LIVELINESS_PREFIX = "rover/alive"   # liveliness tokens: rover/alive/<service>
+GROUND_LIVELINESS_PREFIX = "ground/alive"
+
+
+def topic(name: str) -> Topic:
+    try:
+        return TOPICS[name]
+    except KeyError:
+        raise KeyError(f"unknown topic {name!r}; known: {sorted(TOPICS)}") from None
+
+
+def topic_for_key(key: str) -> Topic | None:
+    for t in _TOPICS:
+        if t.matches(key):
+            return t
+    return None
+
+
+def liveliness_key(service: str, segment: Segment = "rover") -> str:
+    prefix = GROUND_LIVELINESS_PREFIX if segment == "ground" else LIVELINESS_PREFIX
+    return f"{prefix}/{service}"
+
+
+def logged_topics(segment: Segment | None = None) -> list[Topic]:
+    return [t for t in _TOPICS if t.logged and (segment is None or t.segment in (segment, "sim"))]
+
+
+def summarised_topics() -> list[Topic]:
+    return [t for t in _TOPICS if t.summarised]
