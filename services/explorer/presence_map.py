@@ -1,0 +1,197 @@
+"""Presence map of buried objects: a GP over 2-D positions, driven by bayes_opt 3.x (paper text S7).
+
+Pure library (numpy, scikit-learn, bayes_opt). Observations are 0 (raked there, no jamming) and
+7 (jamming alarm: an object is within sensing range of that point). After each update the GP is
+fitted once (inside `BayesianOptimization.suggest`, which also yields the expected-improvement
+suggestion) and the mean / variance are predicted once on a fixed grid with `fit_gp=False`; every
+later query (safety checks, plots, serialisation) reads those cached grids.
+
+Choices (why):
+- Kernel: C * RBF + White with FIXED hyperparameters (optimizer=None). The paper uses the SE
+  kernel; fixing l ~ 3 cm (the sensing range) keeps suggest() cheap and deterministic and avoids
+  the collapse to a tiny length scale that noisy 0/7 targets cause (see docs: libraries.md).
+  C = 3.5**2 gives a prior std of half the presence value; the white noise absorbs 0 and 7 lying
+  1 cm apart (which is what a raking stop produces).
+- normalize_y=False: the prior mean is 0 = "no object", so unexplored space reads as absent in
+  the mean and as uncertain in the variance, like the paper's Fig. 5.
+- Thinning: zeros are kept one per 1 cm cell (the paper reports one per cm of raking); if more
+  than `max_zero_obs` remain the cell is coarsened (1.5, 2, 3 cm) so fit and suggest stay bounded.
+  Presence points (7) are never thinned. The optimiser is rebuilt from the thinned set at every
+  update (bayes_opt cannot forget points), seeded with `seed + update_index` for determinism.
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from bayes_opt import BayesianOptimization, acquisition
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
+PRESENCE = 7.0   # observation value where jamming was detected (paper, text S7/S8)
+ABSENCE = 0.0    # observation value every 1 cm of raking without jamming
+
+ZERO_CELLS_M = (0.01, 0.015, 0.02, 0.03)
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """Cell-centred grid: x = x0 + i*dx (i < nx), y = y0 + j*dx (j < ny). Arrays are [ny, nx]."""
+    x0: float
+    y0: float
+    dx: float
+    nx: int
+    ny: int
+
+    @classmethod
+    def over(cls, bounds: tuple[tuple[float, float], tuple[float, float]], dx: float = 0.005) -> "GridSpec":
+        (xmin, xmax), (ymin, ymax) = bounds
+        nx = int(np.floor((xmax - xmin) / dx + 1e-9)) + 1
+        ny = int(np.floor((ymax - ymin) / dx + 1e-9)) + 1
+        return cls(float(xmin), float(ymin), float(dx), nx, ny)
+
+    @property
+    def xs(self) -> np.ndarray:
+        return self.x0 + self.dx * np.arange(self.nx)
+
+    @property
+    def ys(self) -> np.ndarray:
+        return self.y0 + self.dx * np.arange(self.ny)
+
+    def points(self) -> np.ndarray:
+        """All cell centres, shape (ny*nx, 2), row-major like the [ny, nx] arrays."""
+        gx, gy = np.meshgrid(self.xs, self.ys)
+        return np.column_stack([gx.ravel(), gy.ravel()])
+
+    def index_of(self, xy) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest cell (j, i) of each point, clipped to the grid."""
+        p = np.atleast_2d(np.asarray(xy, dtype=float))
+        i = np.clip(np.rint((p[:, 0] - self.x0) / self.dx).astype(int), 0, self.nx - 1)
+        j = np.clip(np.rint((p[:, 1] - self.y0) / self.dx).astype(int), 0, self.ny - 1)
+        return j, i
+
+    def to_dict(self) -> dict:
+        return {"x0": self.x0, "y0": self.y0, "dx": self.dx, "nx": self.nx, "ny": self.ny}
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    length_scale_m: float = 0.03
+    signal_var: float = 3.5 ** 2
+    noise_var: float = 0.5
+    xi: float = 0.1                 # EI exploration margin, in target units (0..7)
+    grid_dx_m: float = 0.005
+    max_zero_obs: int = 400
+
+
+class PresenceMap:
+    """0/7 observations -> GP posterior on a grid, plus the EI suggestion of bayes_opt."""
+
+    def __init__(self, bounds: tuple[tuple[float, float], tuple[float, float]],
+                 config: MapConfig = MapConfig(), seed: int = 0):
+        (xmin, xmax), (ymin, ymax) = bounds
+        if not (xmax > xmin and ymax > ymin):
+            raise ValueError(f"empty search area {bounds}")
+        self.bounds = ((float(xmin), float(xmax)), (float(ymin), float(ymax)))
+        self.config = config
+        self.seed = seed
+        self.grid = GridSpec.over(self.bounds, config.grid_dx_m)
+        self._grid_points = self.grid.points()
+        self._zeros: dict[tuple[int, int], tuple[float, float]] = {}   # 1 cm cell -> first point
+        self._presence: list[tuple[float, float]] = []
+        self.updates = 0
+        self.mean = np.zeros((self.grid.ny, self.grid.nx))
+        self.var = np.full((self.grid.ny, self.grid.nx), config.signal_var + config.noise_var)
+        self.suggestion: tuple[float, float] | None = None
+        self.zero_cell_m = ZERO_CELLS_M[0]
+
+    # -- observations -------------------------------------------------------------------------
+    def add_absence(self, points) -> None:
+        """Zeros at raked positions (one per 1 cm cell is kept; later ones in a cell are dropped)."""
+        for x, y in np.atleast_2d(np.asarray(points, dtype=float)).reshape(-1, 2):
+            key = (int(np.floor(x / ZERO_CELLS_M[0])), int(np.floor(y / ZERO_CELLS_M[0])))
+            self._zeros.setdefault(key, (float(x), float(y)))
+
+    def add_presence(self, xy) -> None:
+        self._presence.append((float(xy[0]), float(xy[1])))
+
+    @property
+    def presence_points(self) -> list[tuple[float, float]]:
+        return list(self._presence)
+
+    def observations(self) -> tuple[np.ndarray, np.ndarray]:
+        """The thinned set the GP is fitted on: (points (n, 2), targets (n,))."""
+        zeros = np.array(list(self._zeros.values()), dtype=float).reshape(-1, 2)
+        self.zero_cell_m = ZERO_CELLS_M[0]
+        for cell in ZERO_CELLS_M[1:]:
+            if len(zeros) <= self.config.max_zero_obs:
+                break
+            _, keep = np.unique(np.floor(zeros / cell).astype(int), axis=0, return_index=True)
+            zeros = zeros[np.sort(keep)]
+            self.zero_cell_m = cell
+        if len(zeros) > self.config.max_zero_obs:   # still too many: even subsample
+            zeros = zeros[np.linspace(0, len(zeros) - 1, self.config.max_zero_obs).astype(int)]
+        ones = np.array(self._presence, dtype=float).reshape(-1, 2)
+        pts = np.vstack([zeros, ones])
+        y = np.concatenate([np.full(len(zeros), ABSENCE), np.full(len(ones), PRESENCE)])
+        return pts, y
+
+    # -- model --------------------------------------------------------------------------------
+    def _optimizer(self) -> BayesianOptimization:
+        c = self.config
+        (xmin, xmax), (ymin, ymax) = self.bounds
+        bo = BayesianOptimization(
+            f=None, pbounds={"x": (xmin, xmax), "y": (ymin, ymax)},
+            acquisition_function=acquisition.ExpectedImprovement(xi=c.xi),
+            allow_duplicate_points=True, random_state=self.seed + self.updates, verbose=0)
+        kernel = (ConstantKernel(c.signal_var, constant_value_bounds="fixed")
+                  * RBF(c.length_scale_m, length_scale_bounds="fixed")
+                  + WhiteKernel(c.noise_var, noise_level_bounds="fixed"))
+        bo.set_gp_params(kernel=kernel, alpha=1e-8, normalize_y=False, optimizer=None)
+        return bo
+
+    def update(self) -> None:
+        """Fit once (via suggest), then predict mean/variance on the grid without refitting."""
+        self.updates += 1
+        pts, y = self.observations()
+        bo = self._optimizer()
+        if len(y) == 0:
+            s = bo.suggest()   # empty space: bayes_opt returns a random point
+            self.suggestion = (float(s["x"]), float(s["y"]))
+            return
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")   # duplicate-point notices (allowed on purpose)
+            for (px, py), t in zip(pts, y):
+                bo.register(params={"x": px, "y": py}, target=float(t))
+            s = bo.suggest()
+        self.suggestion = (float(s["x"]), float(s["y"]))
+        grid_params = [{"x": px, "y": py} for px, py in self._grid_points]
+        mean, std = bo.predict(grid_params, return_std=True, fit_gp=False)
+        shape = (self.grid.ny, self.grid.nx)
+        self.mean = np.asarray(mean).reshape(shape)
+        self.var = (np.asarray(std) ** 2).reshape(shape)
+
+    # -- queries on the cached grids ----------------------------------------------------------
+    def mean_at(self, xy) -> np.ndarray:
+        j, i = self.grid.index_of(xy)
+        return self.mean[j, i]
+
+    def var_at(self, xy) -> np.ndarray:
+        j, i = self.grid.index_of(xy)
+        return self.var[j, i]
+
+    def max_mean_within(self, xy, radius: float) -> float:
+        """Largest posterior mean over grid cells within `radius` of xy (the cell of xy included)."""
+        x, y = float(xy[0]), float(xy[1])
+        d2 = (self._grid_points[:, 0] - x) ** 2 + (self._grid_points[:, 1] - y) ** 2
+        near = d2 <= radius * radius
+        own = float(self.mean_at((x, y))[0])
+        return max(own, float(self.mean.ravel()[near].max())) if near.any() else own
+
+    @property
+    def prior_var(self) -> float:
+        return self.config.signal_var + self.config.noise_var
+
+    def in_bounds(self, xy, margin: float = 0.0) -> bool:
+        (xmin, xmax), (ymin, ymax) = self.bounds
+        return bool(xmin - margin <= xy[0] <= xmax + margin and ymin - margin <= xy[1] <= ymax + margin)

@@ -1,0 +1,138 @@
+"""Safety rule of the explorer: never penetrate, or rake through, where an object is likely.
+
+Pure library (numpy, scipy.ndimage). All checks read the presence map's cached grids.
+
+Rule (onboard autonomy must never hit what it looks for):
+- "Likely object": posterior mean > LIKELY_FRACTION * 7 (= 2.1; deliberately below the 3.5 outline
+  threshold, so safety is more conservative than the estimate), or a cell enclosed by such cells.
+- Penetration at p is allowed only if (a) p is in the search area, (b) no likely-object cell lies
+  within `sensing_radius` of p, and (c) p is not in the unexplored "shadow" of a proximity point:
+  an alarm at x_p while raking along u says an object is within sensing range AHEAD of x_p, but
+  not how far it extends, so the capsule x_p -> x_p + shadow_length*u (radius sensing_radius) is
+  denied while the GP variance there is still above `explored_var_fraction` of the prior (a place
+  that has been raked is known free even if it is behind an alarm).
+- A rake (always run with the detector armed) may explore TOWARD a likely region but not through
+  it: its goal is clipped to the last axis point whose swept area (the spiral's circle of radius
+  CR beside the axis, or the line itself) is still below the likely threshold. A rake starting in
+  a likely region (right after an alarm) is allowed only if it leaves it within sensing_radius of
+  travel. Rakes shorter than `min_rake_m` after clipping are denied.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from .presence_map import PRESENCE, PresenceMap
+
+LIKELY_FRACTION = 0.3
+
+
+@dataclass(frozen=True)
+class Verdict:
+    ok: bool
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class Shadow:
+    """Region ahead of a proximity point x_p along the unit rake direction u."""
+    xp: tuple[float, float]
+    u: tuple[float, float]
+
+
+@dataclass
+class SafetyPolicy:
+    sensing_radius: float = 0.03
+    likely_fraction: float = LIKELY_FRACTION
+    shadow_length: float = 0.12
+    explored_var_fraction: float = 0.5
+    min_rake_m: float = 0.02
+    axis_step_m: float = 0.005
+    shadows: list[Shadow] = field(default_factory=list)
+
+    # -- per-update precomputation --------------------------------------------------------------
+    def refresh(self, pmap: PresenceMap) -> None:
+        """Derive the likely mask and its dilations once per map update."""
+        self._map = pmap
+        likely = ndimage.binary_fill_holes(pmap.mean > self.likely_fraction * PRESENCE)
+        self._likely = likely
+        self._near_likely = ndimage.binary_dilation(likely, structure=_disc(self.sensing_radius, pmap.grid.dx))
+
+    @property
+    def likely_mask(self) -> np.ndarray:
+        return self._likely
+
+    def add_shadow(self, xp, u) -> None:
+        u = np.asarray(u, dtype=float)
+        n = float(np.hypot(*u))
+        if n > 0:
+            self.shadows.append(Shadow((float(xp[0]), float(xp[1])), (float(u[0] / n), float(u[1] / n))))
+
+    def in_shadow(self, xy) -> bool:
+        p = np.asarray(xy, dtype=float)
+        for s in self.shadows:
+            d = p - np.asarray(s.xp)
+            t = float(np.clip(d @ np.asarray(s.u), 0.0, self.shadow_length))
+            if np.hypot(*(d - t * np.asarray(s.u))) <= self.sensing_radius:
+                return True
+        return False
+
+    # -- checks -------------------------------------------------------------------------------
+    def check_penetration(self, xy) -> Verdict:
+        pmap = self._map
+        if not pmap.in_bounds(xy):
+            return Verdict(False, "outside the search area")
+        j, i = pmap.grid.index_of(xy)
+        if self._near_likely[j[0], i[0]]:
+            return Verdict(False, "object likely within sensing radius")
+        if self.in_shadow(xy) and float(pmap.var_at(xy)[0]) > self.explored_var_fraction * pmap.prior_var:
+            return Verdict(False, "unexplored shadow of a proximity point")
+        return Verdict(True)
+
+    def swept_likely(self, start, goal, kind: str, cr: float) -> tuple[np.ndarray, np.ndarray]:
+        """Axis points start->goal and whether each one's swept area touches a likely cell."""
+        s, g = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
+        length = float(np.hypot(*(g - s)))
+        n_pts = max(2, int(np.ceil(length / self.axis_step_m)) + 1)
+        axis = s + np.linspace(0.0, 1.0, n_pts)[:, None] * (g - s)
+        grid = self._map.grid
+        if kind == "spiral" and length > 0:
+            u = (g - s) / length
+            left = np.array([-u[1], u[0]])
+            # The trochoid sweeps a circle of radius CR centred CR to the left of the axis.
+            centre = axis + left * cr
+            probes = [axis] + [centre + cr * (np.cos(a) * u + np.sin(a) * left)
+                               for a in np.linspace(0.0, 2 * np.pi, 8, endpoint=False)]
+        else:
+            probes = [axis]
+        hit = np.zeros(n_pts, dtype=bool)
+        for p in probes:
+            j, i = grid.index_of(p)
+            hit |= self._likely[j, i]
+        return axis, hit
+
+    def clip_rake(self, start, goal, kind: str = "spiral", cr: float = 0.02) -> tuple[float, float] | None:
+        """The goal clipped to the safe part of start->goal, or None if the rake is denied."""
+        axis, hit = self.swept_likely(start, goal, kind, cr)
+        k = 0
+        if hit[0]:
+            free = np.flatnonzero(~hit)
+            if len(free) == 0 or free[0] * self.axis_step_m > self.sensing_radius:
+                return None
+            k = int(free[0])
+        entering = np.flatnonzero(hit[k:])
+        last = len(axis) - 1 if len(entering) == 0 else k + int(entering[0]) - 1
+        if last < 0:
+            return None
+        end = axis[last]
+        if float(np.hypot(*(end - axis[0]))) < self.min_rake_m:
+            return None
+        return (float(end[0]), float(end[1]))
+
+
+def _disc(radius: float, dx: float) -> np.ndarray:
+    r = int(np.ceil(radius / dx))
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    return (xx * xx + yy * yy) * dx * dx <= radius * radius + 1e-12

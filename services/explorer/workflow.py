@@ -1,0 +1,425 @@
+"""BPES workflow (paper fig. S4 / text S8) as a pure state machine, plus a raster baseline.
+
+Pure library: a planner never moves anything. `next_action()` returns what to do (a `Rake` or
+`Done`); the caller executes it (the arm service, or `run_exploration` against an in-process
+`RakeWorld`) and hands the result back with `report(RakeOutcome)`.
+
+Explorer rules (text S8, with the choices this implementation makes explicit):
+1. x_init is assumed object-free: the first rake penetrates there and heads for a random goal in
+   the search area (at least `min_first_goal_m` away).
+2. Rake reaches its goal without jamming: a 0 at every ~1 cm raked sample; the probe stays in the
+   GM; next start = current position, next goal = the EI suggestion of bayes_opt.
+3. Jamming alarm on a forward rake: the arm stops; a 7 at the stop x_p (samples within 5 mm of the
+   stop are not recorded as 0). Start and goal are swapped: the penetration candidate x_e is the
+   previous goal, pushed along x_p->goal to at least shadow_length + sensing_radius beyond x_p
+   (the safety shadow; clipped to the search area) and the new goal is the previous start. The
+   probe leaves the GM, moves overhead, penetrates at x_e and rakes back towards x_p's side.
+4. Penetration at x_e fails (or x_e fails the safety check): x_e moves `step_m` towards the goal;
+   once x_e is within `xp_range_m` of x_p the swap is abandoned and the explorer restarts (rule 6).
+5. Alarm on the swapped (return) rake: the object is bracketed on that line; a 7 is recorded and
+   the explorer restarts (rule 6) instead of ping-ponging on the same line.
+6. Restart: leave the GM and penetrate at x_init (restart="init", the paper's choice) or at the
+   safe, already raked point nearest to the probe (restart="nearest", default: a raked point is
+   physically known free, and staying local saves travel), then rake towards an EI goal.
+Every goal and penetration point passes `SafetyPolicy` (services/explorer/safety.py): a goal is
+clipped so the swept band stops at the edge of a likely-object region (the detector is armed, so
+exploring towards it is allowed, traversing it is not); an unsafe penetration is never commanded.
+A slide is one penetrated rake, start to stop/goal; `max_slides` bounds them, and `max_actions`
+(penetration attempts included) bounds the loop.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import numpy as np
+from scipy.stats import norm
+
+from .outline import OUTLINE_FRACTION, object_mask, outlines
+from .presence_map import PRESENCE, MapConfig, PresenceMap
+from .safety import SafetyPolicy
+
+XY = tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Rake:
+    """Rake from start towards goal with the detector armed; penetrate first if penetrate_at."""
+    start: XY
+    goal: XY
+    kind: Literal["spiral", "linear"] = "spiral"
+    penetrate_at: XY | None = None
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class Done:
+    reason: str
+
+
+Action = Rake | Done
+
+
+@dataclass(frozen=True)
+class RakeOutcome:
+    """What the world reports for one Rake action.
+
+    penetrated: False if the penetration at penetrate_at failed (nothing was raked then).
+    alarm: jamming detected (the arm stopped at stop_xy). path_xy_samples: positions every ~1 cm
+    of raking, start to stop. collided: the probe touched an object (must never happen).
+    """
+    penetrated: bool
+    alarm: bool
+    stop_xy: XY
+    path_xy_samples: list[XY] = field(default_factory=list)
+    collided: bool = False
+
+
+class RakeWorld(Protocol):
+    """Anything that can execute explorer actions: the oracle, the granular simulator, the arm."""
+
+    def rake(self, start: XY, goal: XY, kind: str) -> RakeOutcome: ...
+
+    def penetrate(self, xy: XY) -> bool: ...
+
+
+@dataclass(frozen=True)
+class ExplorerConfig:
+    bounds: tuple[tuple[float, float], tuple[float, float]]
+    x_init: XY
+    max_slides: int = 20
+    kind: Literal["spiral", "linear"] = "spiral"
+    cr: float = 0.02                 # spiral radius used for the swept-band check
+    step_m: float = 0.02             # x_e step towards the goal after a failed penetration
+    xp_range_m: float = 0.04         # x_e this close to x_p: abandon the swap
+    min_first_goal_m: float = 0.10
+    restart: Literal["nearest", "init"] = "nearest"
+    n_goal_candidates: int = 96
+    max_actions_per_slide: int = 4
+    seed: int = 0
+    map: MapConfig = MapConfig()
+
+
+def _dist(a, b) -> float:
+    return math.hypot(a[0] - b[0], a[1] - b[1])
+
+
+def _xy(p) -> XY:
+    return (float(p[0]), float(p[1]))
+
+
+class _Planner:
+    """Shared bookkeeping: map, safety, budgets, observations, serialisation."""
+
+    def __init__(self, config: ExplorerConfig, safety: SafetyPolicy | None = None):
+        self.config = config
+        self.map = PresenceMap(config.bounds, config.map, seed=config.seed)
+        self.safety = safety if safety is not None else SafetyPolicy()
+        self.rng = np.random.default_rng(config.seed)
+        self.slides_done = 0
+        self.actions_done = 0
+        self.collisions = 0
+        self.failed_penetrations: list[XY] = []
+        self.paths: list[list[XY]] = []
+        self._refresh()
+        self._pending: Action | None = None
+
+    @property
+    def max_actions(self) -> int:
+        return self.config.max_slides * self.config.max_actions_per_slide
+
+    def _refresh(self) -> None:
+        self.map.update()
+        self.safety.refresh(self.map)
+
+    def next_action(self) -> Action:
+        if self.slides_done >= self.config.max_slides:
+            return Done("slide budget used")
+        if self.actions_done >= self.max_actions:
+            return Done("action budget used")
+        if self._pending is None:
+            self._pending = self._plan_first()
+        return self._pending
+
+    def _record(self, action: Rake, outcome: RakeOutcome) -> None:
+        """Observations of a penetrated rake: 0 every ~1 cm raked, 7 at an alarm stop."""
+        self.slides_done += 1
+        self.collisions += int(outcome.collided)
+        samples = [s for s in outcome.path_xy_samples
+                   if not outcome.alarm or _dist(s, outcome.stop_xy) > 0.005]
+        self.paths.append([_xy(p) for p in outcome.path_xy_samples] + [_xy(outcome.stop_xy)])
+        self.map.add_absence(samples if samples else np.zeros((0, 2)))
+        if outcome.alarm:
+            self.map.add_presence(outcome.stop_xy)
+            self.safety.add_shadow(outcome.stop_xy, np.subtract(action.goal, action.start))
+        self._refresh()
+
+    def report(self, outcome: RakeOutcome) -> None:
+        action = self._pending
+        if not isinstance(action, Rake):
+            raise RuntimeError("report() without a pending Rake from next_action()")
+        self.actions_done += 1
+        if action.penetrate_at is not None and not outcome.penetrated:
+            self.failed_penetrations.append(_xy(action.penetrate_at))
+            self._pending = self._after_failed_penetration(action)
+            return
+        self._record(action, outcome)
+        self._pending = self._after_rake(action, outcome)
+
+    # -- estimate and serialisation -----------------------------------------------------------
+    def outlines(self) -> list[np.ndarray]:
+        return outlines(self.map.mean, self.map.grid)
+
+    def object_mask(self) -> np.ndarray:
+        return object_mask(self.map.mean)
+
+    def map_update(self, encoding: Literal["list", "f16"] = "list") -> dict:
+        """Plain-dict map message (the service wraps it in a pydantic model)."""
+        pts, y = self.map.observations()
+        if encoding == "list":
+            mean, var = np.round(self.map.mean, 3).tolist(), np.round(self.map.var, 3).tolist()
+        elif encoding == "f16":   # little-endian float16, row-major [ny, nx], as hex: ~4 chars/cell
+            mean = self.map.mean.astype("<f2").tobytes().hex()
+            var = self.map.var.astype("<f2").tobytes().hex()
+        else:
+            raise ValueError(f"unknown encoding {encoding!r}")
+        return {
+            "grid": self.map.grid.to_dict(),
+            "encoding": encoding,
+            "mean": mean,
+            "var": var,
+            "slides_done": self.slides_done,
+            "max_slides": self.config.max_slides,
+            "outlines": [np.round(p, 4).tolist() for p in self.outlines()],
+            "outline_threshold": OUTLINE_FRACTION * PRESENCE,
+            "observations": int(len(y)),
+            "presence_points": [list(p) for p in self.map.presence_points],
+            "collisions": self.collisions,
+        }
+
+    # -- hooks --------------------------------------------------------------------------------
+    def _plan_first(self) -> Action:
+        raise NotImplementedError
+
+    def _after_rake(self, action: Rake, outcome: RakeOutcome) -> Action:
+        raise NotImplementedError
+
+    def _after_failed_penetration(self, action: Rake) -> Action:
+        raise NotImplementedError
+
+
+def decode_grid(message: dict, key: str) -> np.ndarray:
+    """The [ny, nx] array `key` ("mean"/"var") of a map_update() dict."""
+    g = message["grid"]
+    if message["encoding"] == "list":
+        return np.asarray(message[key], dtype=float)
+    return np.frombuffer(bytes.fromhex(message[key]), dtype="<f2").astype(float).reshape(g["ny"], g["nx"])
+
+
+class Explorer(_Planner):
+    """The BOA-guided pre-touch exploration strategy (BPES)."""
+
+    def __init__(self, config: ExplorerConfig, safety: SafetyPolicy | None = None):
+        super().__init__(config, safety)
+        self.phase: Literal["explore", "return"] = "explore"
+        self.position: XY | None = None      # probe in the GM here, or None (out of the GM)
+        self.x_p: XY | None = None
+        self.x_e: XY | None = None
+        self.swap_goal: XY | None = None
+        self.penetrations: list[XY] = []
+
+    # -- goals --------------------------------------------------------------------------------
+    def ei_grid(self) -> np.ndarray:
+        """Eq. S10 on the cached grids (same formula bayes_opt maximises), for fallback goals."""
+        pts, y = self.map.observations()
+        y_max = float(y.max()) if len(y) else 0.0
+        std = np.sqrt(np.maximum(self.map.var, 1e-12))
+        a = self.map.mean - y_max - self.config.map.xi
+        z = a / std
+        return a * norm.cdf(z) + std * norm.pdf(z)
+
+    def _goal_from(self, start: XY) -> XY | None:
+        """BO suggestion clipped by the safety rule; else the best admissible candidate by EI."""
+        c = self.config
+        if self.map.suggestion is not None and _dist(start, self.map.suggestion) >= self.safety.min_rake_m:
+            clipped = self.safety.clip_rake(start, self.map.suggestion, c.kind, c.cr)
+            if clipped is not None:
+                return clipped
+        ei = self.ei_grid()
+        pts = self.map.grid.points()
+        best, best_score = None, -np.inf
+        for k in self.rng.choice(len(pts), size=min(c.n_goal_candidates, len(pts)), replace=False):
+            clipped = self.safety.clip_rake(start, pts[k], c.kind, c.cr)
+            if clipped is None:
+                continue
+            j, i = self.map.grid.index_of(clipped)
+            score = float(ei[j[0], i[0]])
+            if score > best_score:
+                best, best_score = clipped, score
+        return best
+
+    def _plan_first(self) -> Action:
+        c = self.config
+        (xmin, xmax), (ymin, ymax) = c.bounds
+        goal = None
+        for _ in range(100):
+            g = _xy(self.rng.uniform([xmin, ymin], [xmax, ymax]))
+            if _dist(g, c.x_init) >= c.min_first_goal_m:
+                goal = g
+                break
+        goal = goal if goal is not None else _xy(((xmin + xmax) / 2, (ymin + ymax) / 2))
+        clipped = self.safety.clip_rake(c.x_init, goal, c.kind, c.cr) or goal
+        return Rake(_xy(c.x_init), clipped, c.kind, penetrate_at=_xy(c.x_init), reason="first goal at random")
+
+    # -- transitions --------------------------------------------------------------------------
+    def _after_rake(self, action: Rake, outcome: RakeOutcome) -> Action:
+        if action.penetrate_at is not None:
+            self.penetrations.append(_xy(action.penetrate_at))
+        if not outcome.alarm:
+            self.phase = "explore"
+            self.position = _xy(outcome.stop_xy)
+            goal = self._goal_from(self.position)
+            if goal is not None:
+                return Rake(self.position, goal, self.config.kind, reason="EI suggestion")
+            return self._restart("no admissible goal from the current position")
+        self.position = None   # after an alarm the probe leaves the GM
+        if self.phase == "return":
+            self.phase = "explore"
+            return self._restart("alarm on the return rake: object bracketed")
+        self.x_p = _xy(outcome.stop_xy)
+        self.swap_goal = _xy(action.start)
+        self.x_e = self._pushed_candidate(self.x_p, action.goal)
+        self.phase = "return"
+        return self._next_swap_attempt(first=True)
+
+    def _after_failed_penetration(self, action: Rake) -> Action:
+        if self.phase == "return":
+            self.x_e = self._step_towards_goal(self.x_e)
+            return self._next_swap_attempt(first=False)
+        return self._restart("penetration failed at the restart point")
+
+    def _pushed_candidate(self, x_p: XY, goal: XY) -> XY:
+        """The previous goal, moved along x_p->goal out of the alarm's shadow, inside the area."""
+        u = np.subtract(goal, x_p)
+        n = float(np.hypot(*u))
+        if n == 0:
+            return _xy(goal)
+        u = u / n
+        reach = max(n, self.safety.shadow_length + self.safety.sensing_radius)
+        (xmin, xmax), (ymin, ymax) = self.config.bounds
+        t_max = np.inf
+        for p, d, lo, hi in ((x_p[0], u[0], xmin, xmax), (x_p[1], u[1], ymin, ymax)):
+            if d > 0:
+                t_max = min(t_max, (hi - p) / d)
+            elif d < 0:
+                t_max = min(t_max, (lo - p) / d)
+        return _xy(np.asarray(x_p) + u * min(reach, t_max))
+
+    def _step_towards_goal(self, x_e: XY) -> XY:
+        d = np.subtract(self.swap_goal, x_e)
+        n = float(np.hypot(*d))
+        return _xy(self.swap_goal) if n <= self.config.step_m else _xy(np.asarray(x_e) + d / n * self.config.step_m)
+
+    def _next_swap_attempt(self, first: bool) -> Action:
+        """Penetrate at x_e (stepping it towards the goal past unsafe points) or give up."""
+        c = self.config
+        for _ in range(1000):   # bounded: each step moves step_m towards swap_goal
+            if _dist(self.x_e, self.x_p) <= c.xp_range_m or _dist(self.x_e, self.swap_goal) < self.safety.min_rake_m:
+                self.phase = "explore"
+                return self._restart("x_e reached the range of x_p")
+            if self.safety.check_penetration(self.x_e).ok and not self._failed_near(self.x_e):
+                goal = self.safety.clip_rake(self.x_e, self.swap_goal, c.kind, c.cr)
+                if goal is not None:
+                    why = "swap after alarm" if first else "penetration retry one step towards the goal"
+                    return Rake(self.x_e, goal, c.kind, penetrate_at=self.x_e, reason=why)
+            self.x_e = self._step_towards_goal(self.x_e)
+        self.phase = "explore"
+        return self._restart("no penetration candidate on the swap line")
+
+    def _failed_near(self, xy: XY, radius: float = 0.01) -> bool:
+        return any(_dist(xy, f) < radius for f in self.failed_penetrations)
+
+    def restart_candidates(self) -> list[XY]:
+        """Penetration points for a restart, best first (x_init first when restart == "init")."""
+        c = self.config
+        visited = [c.x_init] + self.penetrations + [p for path in self.paths for p in path]
+        if c.restart == "init":
+            order = [c.x_init] + self.penetrations[:1]
+        else:
+            here = self.paths[-1][-1] if self.paths else c.x_init
+            order = sorted(visited, key=lambda p: _dist(p, here))
+        return [_xy(p) for p in order]
+
+    def _restart(self, why: str) -> Action:
+        self.position = None
+        tried = 0
+        for p in self.restart_candidates():
+            if tried >= 40:
+                break
+            if self._failed_near(p) or not self.safety.check_penetration(p).ok:
+                continue
+            tried += 1
+            goal = self._goal_from(p)
+            if goal is not None:
+                return Rake(p, goal, self.config.kind, penetrate_at=p, reason=f"restart: {why}")
+        return Done(f"no safe restart ({why})")
+
+
+class RasterPlanner(_Planner):
+    """Lawnmower baseline: `max_slides` parallel +x rakes covering the area, same interface.
+
+    Line k runs at y_k = ymin + k*(H - 2CR)/(n - 1) (the spiral sweeps 2*CR to its left, so the
+    lines tile the area); each line penetrates at its start. Same map, same safety rule: an unsafe
+    start is moved along +x in 1 cm steps, a goal is clipped, a line with nothing left is skipped.
+    An alarm ends the line (a 7 at the stop) and the next line starts.
+    """
+
+    def __init__(self, config: ExplorerConfig, safety: SafetyPolicy | None = None):
+        super().__init__(config, safety)
+        (xmin, xmax), (ymin, ymax) = config.bounds
+        n = config.max_slides
+        band = 2 * config.cr if config.kind == "spiral" else 0.0
+        span = max(ymax - ymin - band, 0.0)
+        self.lines = [(xmin, ymin + (span * k / (n - 1) if n > 1 else span / 2)) for k in range(n)]
+        self._line = 0
+
+    def _plan_line(self) -> Action:
+        c = self.config
+        xmax = c.bounds[0][1]
+        while self._line < len(self.lines):
+            x, y = self.lines[self._line]
+            self._line += 1
+            while xmax - x >= self.safety.min_rake_m:
+                p = (x, y)
+                if self.safety.check_penetration(p).ok and not any(_dist(p, f) < 0.01 for f in self.failed_penetrations):
+                    goal = self.safety.clip_rake(p, (xmax, y), c.kind, c.cr)
+                    if goal is not None:
+                        return Rake(p, goal, c.kind, penetrate_at=p, reason=f"raster line {self._line}")
+                x += 0.01
+        return Done("raster lines exhausted")
+
+    def _plan_first(self) -> Action:
+        return self._plan_line()
+
+    def _after_rake(self, action: Rake, outcome: RakeOutcome) -> Action:
+        return self._plan_line()
+
+    def _after_failed_penetration(self, action: Rake) -> Action:
+        return self._plan_line()
+
+
+def run_exploration(planner: _Planner, world: RakeWorld, max_steps: int = 1000) -> dict:
+    """Drive a planner against an in-process world until Done; returns a small summary."""
+    reason = "step cap"
+    for _ in range(max_steps):
+        action = planner.next_action()
+        if isinstance(action, Done):
+            reason = action.reason
+            break
+        if action.penetrate_at is not None and not world.penetrate(action.penetrate_at):
+            planner.report(RakeOutcome(penetrated=False, alarm=False, stop_xy=action.penetrate_at))
+            continue
+        planner.report(world.rake(action.start, action.goal, action.kind))
+    return {"slides": planner.slides_done, "actions": planner.actions_done, "done": reason,
+            "alarms": len(planner.map.presence_points), "failed_penetrations": len(planner.failed_penetrations)}
