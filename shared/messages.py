@@ -283,12 +283,14 @@ class DownlinkSummary(Message):
     window_end_ns: int
     items: list[SummaryItem]
     dropped_items: int = 0          # digested but over the byte budget
+    link_epoch: str = ""            # set by the space link: its queue's identity (seq space)
 
 
 class LinkAck(Message):
     """Ground -> rover acknowledgement over the same delayed link."""
     SCHEMA: ClassVar[str] = "grains.LinkAck"
     summary_seq: int
+    link_epoch: str = ""            # which link queue's sequence space summary_seq belongs to
 
 
 # --- sim ground truth (sim/... keys: never read by onboard code) -----------------------------------

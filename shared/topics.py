@@ -127,6 +127,8 @@ _TOPICS: list[Topic] = [
     # downlink and ground
     Topic("downlink", "rover/downlink/summary", m.DownlinkSummary, STREAM, None, True, False,
           "summaries queued for the space link"),
+    Topic("downlink_intake_ack", "rover/downlink/intake_ack", m.LinkAck, STREAM, None, False, False,
+          "space link -> summariser: this summary_seq is in the persistent queue (stop re-offering it)"),
     Topic("link_ack_rover", "rover/downlink/ack", m.LinkAck, STREAM, None, False, False,
           "ground acknowledgements delivered back to the rover side of the link"),
     Topic("ground_summary", "ground/downlink/summary", m.DownlinkSummary, STREAM, None, False, False,
