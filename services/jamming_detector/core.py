@@ -1,0 +1,382 @@
+"""GRAINS online detector core: z-score of each |F_xy| sample against a sliding-window periodic GP.
+
+Pure library (numpy/scipy; sklearn only for the reference engine). The detector service wraps it.
+
+Per sample x at time t (paper text S6):  z = (x - mu(t)) / sigma(t), with mu, sigma the predictive
+mean and std of the GP trained on the last `train_window` valid samples (paper: 2000) and evaluated
+over the next `horizon` samples (paper: 1000) at fit time. Choices where the paper is silent:
+
+* One-sided by default: alarm when z > threshold. Granular jamming *raises* the drag force; a force
+  drop (a void, loosened material) is not an approaching object. `two_sided=True` uses |z| instead.
+* Spikes: an alarm needs `min_consecutive` (default 2) scored samples in a row above threshold, so
+  a single-sample glitch of a real F/T sensor does not stop the arm, while a jamming ramp (hundreds
+  of samples) is caught one sample (16 ms) later. The calibration computes its threshold with the
+  same rule (max of the running minimum of z over that many samples), so on object-free calibration
+  data the detector stays silent; min_consecutive=1 is exactly the paper's rule. Training windows
+  are despiked (Hampel filter, width 7, 6 robust sigmas) so a glitch does not inflate the fitted noise.
+* Start transient (static friction, paper: the first ~500 of 2000 samples): the first `start_skip`
+  valid samples of a rake (default train_window // 4) are neither trained on nor scored. Nothing is
+  scored before the first window is trained, so the transient can never alarm.
+* Time, not index: the model uses t_s (seconds); the period prior is given in seconds; predictions
+  are tabulated on a grid spaced by the window's median sample interval and linearly interpolated
+  at the real sample time (exact on uniform sampling), so jitter and dropped samples are harmless.
+* NaN/inf samples and non-increasing timestamps are skipped and counted; they neither train nor
+  score nor break a run of consecutive exceedances.
+* Refit cadence: a new window is fitted every `refit_every` valid samples (default 250, see
+  `grains bench gp`); each prediction is valid for `horizon` samples after its window ends, so
+  refit_every <= horizon. A failed optimisation keeps the previous hyperparameters.
+
+Hot path vs refit. `observe(x, t)` is O(1): interpolate the installed prediction, z-score, append
+to a ring buffer. Refits are split so a service can run them in a background thread:
+    if det.needs_refit(): w = det.take_window();  (thread) p = det.refit(w);  det.install(p)
+`update(x, t)` does observe + a synchronous refit, for offline use, benches and tests.
+Threading contract: observe/update/needs_refit/take_window/install from one thread; refit from at
+most one other thread at a time (it touches only the engine and the window it is given).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from services.jamming_detector.engines import GPEngine, Hyper, HyperBounds, initial_hyper, make_engine
+
+DEFAULT_TRAIN_WINDOW = 2000
+DEFAULT_HORIZON = 1000
+DEFAULT_REFIT_EVERY = 250
+DEFAULT_MIN_CONSECUTIVE = 2
+
+
+def default_refit_every(horizon: int) -> int:
+    return max(1, min(DEFAULT_REFIT_EVERY, horizon))
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    threshold: float
+    period_prior_s: float                 # eq. S2 prior of the current rake, in seconds
+    fs: float = 62.5                      # nominal rate: sample times when none are given
+    train_window: int = DEFAULT_TRAIN_WINDOW
+    horizon: int = DEFAULT_HORIZON
+    refit_every: int = DEFAULT_REFIT_EVERY
+    start_skip: int | None = None         # None -> train_window // 4
+    min_consecutive: int = DEFAULT_MIN_CONSECUTIVE
+    two_sided: bool = False
+    period_tolerance: float = 0.3         # fitted period within +-30 % of the prior
+    optimize: bool = True                 # False: use init_hyper as is (tests, engine comparisons)
+    init_hyper: Hyper | None = None       # cold-start hyper (None: estimated from the first window)
+    despike_k: float | None = 6.0         # Hampel threshold for training windows, None: off
+    engine: str = "fast"
+
+    def __post_init__(self):
+        if self.train_window < 10:
+            raise ValueError(f"train_window must be >= 10 samples, got {self.train_window}")
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1 sample, got {self.horizon}")
+        if not 1 <= self.refit_every <= self.horizon:
+            raise ValueError(f"refit_every must be in 1..horizon ({self.horizon}), got {self.refit_every}")
+        if self.min_consecutive < 1:
+            raise ValueError("min_consecutive must be >= 1")
+        if not (self.period_prior_s > 0 and self.fs > 0):
+            raise ValueError("period prior and fs must be positive")
+        if self.start_skip is not None and self.start_skip < 0:
+            raise ValueError("start_skip must be >= 0")
+        if not self.optimize and self.init_hyper is None:
+            raise ValueError("optimize=False needs init_hyper")
+
+    @property
+    def skip(self) -> int:
+        return self.train_window // 4 if self.start_skip is None else self.start_skip
+
+    @property
+    def min_samples(self) -> int:
+        """Valid samples a trace needs for at least one scored sample."""
+        return self.skip + self.train_window + 1
+
+    @classmethod
+    def for_rake(cls, threshold: float, cr: float, av: float, mv: float, fs: float = 62.5, **kw) -> "DetectorConfig":
+        from shared.trajectory import period_prior_samples
+
+        return cls(threshold=threshold, period_prior_s=period_prior_samples(cr, av, mv, fs) / fs, fs=fs, **kw)
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    index: int          # sample number in the rake (every sample counts, NaN included)
+    t_s: float
+    x: float
+    z: float            # NaN when not scored
+    mu: float
+    sigma: float
+    alarm: bool
+    threshold: float
+    trained: bool       # a prediction covered this sample and it was scored
+
+
+@dataclass(frozen=True)
+class TrainingWindow:
+    t: np.ndarray
+    y: np.ndarray
+    end_seq: int               # number of training samples appended when the window was taken
+    init_hyper: Hyper | None   # warm start (previous fit), None on the first window
+
+
+@dataclass(frozen=True)
+class Prediction:
+    t_last_train: float
+    dt: float
+    mu: np.ndarray             # at t_last_train + dt * (1..horizon + slack)
+    sigma: np.ndarray
+    hyper: Hyper
+    end_seq: int
+    fit_s: float
+    predict_s: float
+    optimized: bool            # False: optimisation failed or was off, hyper kept
+    lml: float = float("nan")
+
+    def at(self, t: float) -> tuple[float, float] | None:
+        """(mu, sigma) at time t, or None when t is beyond the horizon."""
+        u = (t - self.t_last_train) / self.dt - 1.0
+        n = len(self.mu)
+        if u > n - 0.5:
+            return None
+        if u <= 0.0:
+            return float(self.mu[0]), float(self.sigma[0])
+        i = int(u)
+        if i >= n - 1:
+            return float(self.mu[-1]), float(self.sigma[-1])
+        f = u - i
+        return (float(self.mu[i] + f * (self.mu[i + 1] - self.mu[i])),
+                float(self.sigma[i] + f * (self.sigma[i + 1] - self.sigma[i])))
+
+
+def despike(y: np.ndarray, k: float = 6.0, width: int = 7) -> np.ndarray:
+    """Hampel filter: samples further than k robust sigmas from their running median are replaced
+    by it. Peaks of the periodic pattern span far more than `width` samples and are kept."""
+    from scipy.ndimage import median_filter
+
+    med = median_filter(y, size=width, mode="nearest")
+    dev = y - med
+    scale = 1.4826 * float(np.median(np.abs(dev)))
+    if not scale > 0:
+        return y
+    return np.where(np.abs(dev) > k * scale, med, y)
+
+
+class Detector:
+    """Sliding-window GP z-score detector for one rake (make a new one, or `reset()`, per rake)."""
+
+    def __init__(self, config: DetectorConfig, engine: GPEngine | None = None):
+        self.config = config
+        self.engine = engine if engine is not None else make_engine(config.engine)
+        self.reset()
+
+    def reset(self) -> None:
+        n = self.config.train_window
+        self._buf_t = np.empty(n)
+        self._buf_y = np.empty(n)
+        self._pos = 0
+        self._filled = 0
+        self._seq = 0                      # samples appended to the training buffer
+        self._index = 0                    # samples seen
+        self._n_valid = 0
+        self._last_t = -math.inf
+        self._taken_seq: int | None = None
+        self._in_flight = False
+        self._run = 0
+        self.prediction: Prediction | None = None
+        self.hyper: Hyper | None = None
+        self.first_alarm: Decision | None = None
+        self.n_invalid = 0                 # NaN/inf samples or timestamps
+        self.n_out_of_order = 0            # timestamps not after the previous valid one
+        self.n_unscored = 0                # valid samples after the first fit with no prediction covering them
+        self.n_refits = 0
+        self.n_fit_failures = 0
+
+    # -- hot path -----------------------------------------------------------------------------------
+    def observe(self, x: float, t: float | None = None) -> Decision:
+        cfg = self.config
+        idx = self._index
+        self._index += 1
+        if t is None:
+            t = idx / cfg.fs
+        x = float(x)
+        t = float(t)
+        if not (math.isfinite(x) and math.isfinite(t)):
+            self.n_invalid += 1
+            return Decision(idx, t, x, math.nan, math.nan, math.nan, False, cfg.threshold, False)
+        if t <= self._last_t:
+            self.n_out_of_order += 1
+            return Decision(idx, t, x, math.nan, math.nan, math.nan, False, cfg.threshold, False)
+        self._last_t = t
+        self._n_valid += 1
+        z = mu = sigma = math.nan
+        alarm = trained = False
+        pred = self.prediction
+        if pred is not None:
+            ms = pred.at(t)
+            if ms is None:
+                self.n_unscored += 1
+                self._run = 0
+            else:
+                mu, sigma = ms
+                z = (x - mu) / sigma
+                trained = True
+                stat = abs(z) if cfg.two_sided else z
+                self._run = self._run + 1 if stat > cfg.threshold else 0
+                alarm = self._run >= cfg.min_consecutive
+        if self._n_valid > cfg.skip:
+            self._buf_t[self._pos] = t
+            self._buf_y[self._pos] = x
+            self._pos = (self._pos + 1) % cfg.train_window
+            self._filled = min(self._filled + 1, cfg.train_window)
+            self._seq += 1
+        d = Decision(idx, t, x, z, mu, sigma, alarm, cfg.threshold, trained)
+        if alarm and self.first_alarm is None:
+            self.first_alarm = d
+        return d
+
+    def update(self, x: float, t: float | None = None) -> Decision:
+        """observe + synchronous refit when due (offline / bench / tests)."""
+        d = self.observe(x, t)
+        if self.needs_refit():
+            self.install(self.refit(self.take_window()))
+        return d
+
+    # -- refit (split API) ----------------------------------------------------------------------------
+    def needs_refit(self) -> bool:
+        if self._in_flight or self._filled < self.config.train_window:
+            return False
+        return self._taken_seq is None or self._seq - self._taken_seq >= self.config.refit_every
+
+    def take_window(self) -> TrainingWindow:
+        """Snapshot of the training buffer (oldest first); marks a refit in flight until install()."""
+        if self._filled < self.config.train_window:
+            raise RuntimeError("training window not full yet")
+        p = self._pos
+        t = np.concatenate([self._buf_t[p:], self._buf_t[:p]])
+        y = np.concatenate([self._buf_y[p:], self._buf_y[:p]])
+        self._taken_seq = self._seq
+        self._in_flight = True
+        return TrainingWindow(t, y, self._seq, self.hyper)
+
+    def refit(self, window: TrainingWindow) -> Prediction | None:
+        """Fit the engine on the window and tabulate the next `horizon` samples. Never raises for
+        bad data: falls back to the previous hyper without optimisation, then gives None."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        y = despike(window.y, cfg.despike_k) if cfg.despike_k else window.y
+        dts = np.diff(window.t)
+        dt = float(np.median(dts)) if len(dts) else 1.0 / cfg.fs
+        if not (math.isfinite(dt) and dt > 0):
+            dt = 1.0 / cfg.fs
+        bounds = HyperBounds.for_window(y, cfg.period_prior_s, cfg.period_tolerance)
+        cold = window.init_hyper is None
+        if not cold:
+            init = window.init_hyper
+        elif cfg.init_hyper is not None:
+            init = cfg.init_hyper
+        else:
+            init = initial_hyper(y, cfg.period_prior_s, bounds)
+        optimized = cfg.optimize
+        try:
+            hyper = self.engine.fit(window.t, y, init, bounds=bounds, optimize=cfg.optimize, scan_period=cold)
+            optimized = cfg.optimize and getattr(self.engine, "optimizer_ok_", True)
+        except Exception:
+            self.n_fit_failures += 1
+            optimized = False
+            try:
+                hyper = self.engine.fit(window.t, y, init, optimize=False)
+            except Exception:
+                return None
+        t1 = time.perf_counter()
+        # A little past the horizon, so NaN dropouts and clock jitter do not leave the last
+        # samples of a horizon unscored when the refit cadence equals the horizon.
+        grid = window.t[-1] + dt * np.arange(1, cfg.horizon + max(2, cfg.horizon // 10) + 1)
+        try:
+            mu, sigma = self.engine.predict(grid)
+        except Exception:
+            self.n_fit_failures += 1
+            return None
+        if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(sigma))):
+            self.n_fit_failures += 1
+            return None
+        sigma = np.maximum(sigma, 1e-9)
+        return Prediction(float(window.t[-1]), dt, mu, sigma, hyper, window.end_seq, t1 - t0,
+                          time.perf_counter() - t1, optimized, float(getattr(self.engine, "lml_", math.nan)))
+
+    def install(self, prediction: Prediction | None) -> None:
+        """Make a refit's prediction current (None: the refit failed, keep the old one)."""
+        self._in_flight = False
+        if prediction is None:
+            return
+        if self.prediction is not None and prediction.end_seq <= self.prediction.end_seq:
+            return
+        self.prediction = prediction
+        self.hyper = prediction.hyper
+        self.n_refits += 1
+
+    def stats(self) -> dict:
+        return {"samples": self._index, "valid": self._n_valid, "invalid": self.n_invalid,
+                "out_of_order": self.n_out_of_order, "unscored": self.n_unscored, "refits": self.n_refits,
+                "fit_failures": self.n_fit_failures,
+                "hyper": self.hyper.as_dict() if self.hyper else None}
+
+
+@dataclass
+class TraceResult:
+    """Synchronous run of a detector over a whole recorded trace."""
+    z: np.ndarray                  # per sample, NaN where not scored
+    stat: np.ndarray               # z or |z| (two-sided), NaN where not scored
+    alarm_index: int | None
+    alarm_t_s: float | None
+    max_stat: float                # NaN if nothing was scored
+    n_scored: int
+    predictions: list[Prediction] = field(default_factory=list)
+    stats: dict = field(default_factory=dict)
+
+
+def run_trace(t_s, x, config: DetectorConfig, engine: GPEngine | None = None) -> TraceResult:
+    """Feed a recorded trace through a fresh detector (synchronous refits), whole trace scored."""
+    t_s = np.asarray(t_s, dtype=float)
+    x = np.asarray(x, dtype=float)
+    if t_s.shape != x.shape:
+        raise ValueError("t_s and x must have the same length")
+    det = Detector(config, engine)
+    z = np.full(len(x), np.nan)
+    preds: list[Prediction] = []
+    for i in range(len(x)):
+        d = det.observe(x[i], t_s[i])
+        z[i] = d.z
+        if det.needs_refit():
+            p = det.refit(det.take_window())
+            det.install(p)
+            if p is not None and det.prediction is p:
+                preds.append(p)
+    stat = np.abs(z) if config.two_sided else z
+    scored = np.isfinite(stat)
+    fa = det.first_alarm
+    return TraceResult(z=z, stat=stat, alarm_index=fa.index if fa else None, alarm_t_s=fa.t_s if fa else None,
+                       max_stat=float(np.max(stat[scored])) if scored.any() else math.nan,
+                       n_scored=int(scored.sum()), predictions=preds, stats=det.stats())
+
+
+def sustained_max(stat: np.ndarray, run: int) -> float:
+    """Largest value exceeded by `run` consecutive scored samples (NaNs dropped): the threshold
+    below which a detector with min_consecutive=run would have alarmed."""
+    s = np.asarray(stat, dtype=float)
+    s = s[np.isfinite(s)]
+    if len(s) < run:
+        return math.nan
+    if run == 1:
+        return float(np.max(s))
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    return float(np.max(np.min(sliding_window_view(s, run), axis=1)))
+
+
+def with_overrides(config: DetectorConfig, **kw) -> DetectorConfig:
+    """A copy of config with the non-None keyword values replaced."""
+    return replace(config, **{k: v for k, v in kw.items() if v is not None})
