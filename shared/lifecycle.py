@@ -42,6 +42,7 @@ class Service:
         self.clock: Clock = bus.clock
         self.stop = stop
         self.args = args or argparse.Namespace()
+        self.name = getattr(self.args, "instance", None) or type(self).name
         self.started_mono = time.monotonic()
         self.ready = True           # shown in the heartbeat; e.g. detector armed
         self.detail = ""
@@ -73,6 +74,8 @@ def common_parser(service_cls: type[Service]) -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=["wall", "sim"], default="wall")
     p.add_argument("--profile", default="onboard")
     p.add_argument("--credentials", default=None, help="file with 'user:password' for the router")
+    p.add_argument("--instance", default=service_cls.name,
+                   help="service name on the bus (the registry entry's name)")
     p.add_argument("--log-level", default=os.environ.get("GRAINS_LOG", "INFO"))
     service_cls.add_arguments(p)
     return p
@@ -122,12 +125,13 @@ def watch_parent(stop: threading.Event, period_s: float = 0.5) -> None:
 
 def run_service(service_cls: type[Service], argv: list[str] | None = None) -> int:
     args = common_parser(service_cls).parse_args(argv)
+    name = args.instance
     logging.basicConfig(level=args.log_level.upper(),
-                        format=f"%(asctime)s {service_cls.name} %(levelname)s %(message)s")
+                        format=f"%(asctime)s {name} %(levelname)s %(message)s")
     stop = threading.Event()
 
     def on_signal(signum, _frame):
-        log.info("%s: signal %d, stopping", service_cls.name, signum)
+        log.info("%s: signal %d, stopping", name, signum)
         stop.set()
 
     signal.signal(signal.SIGINT, on_signal)
@@ -136,7 +140,7 @@ def run_service(service_cls: type[Service], argv: list[str] | None = None) -> in
 
     clock: Clock = SimClock() if args.clock == "sim" else WallClock()
     cfg = client_config(args.connect, credentials=read_credentials(args.credentials))
-    bus = ZenohBus(service_cls.name, cfg, clock=clock)
+    bus = ZenohBus(name, cfg, clock=clock)
     try:
         if isinstance(clock, SimClock):
             bus.subscribe("clock", lambda tick, _key: clock.on_tick(tick))
@@ -152,9 +156,9 @@ def run_service(service_cls: type[Service], argv: list[str] | None = None) -> in
             hb.join(timeout=2.0)
             svc.close()
     except Exception:
-        log.exception("%s: fatal error", service_cls.name)
+        log.exception("%s: fatal error", name)
         bus.close()
         return 1
     bus.close()
-    log.info("%s: stopped cleanly", service_cls.name)
+    log.info("%s: stopped cleanly", name)
     return 0

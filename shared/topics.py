@@ -137,6 +137,11 @@ _TOPICS: list[Topic] = [
           "ground station acknowledgements, carried back by the link"),
     Topic("ground_heartbeat", "ground/health/{service}", m.Heartbeat, HEALTH, 2.0, False, False,
           "ground segment heartbeats"),
+    # benchmarks (never logged)
+    Topic("bench_ping", "rover/bench/ping", m.WrenchSample, STREAM, None, False, False,
+          "bus benchmark: ping"),
+    Topic("bench_pong", "rover/bench/pong", m.WrenchSample, STREAM, None, False, False,
+          "bus benchmark: pong"),
     # simulator ground truth
     Topic("truth", "sim/truth/probe", m.TruthSample, STREAM, 62.5, True, False,
           "gap to the nearest object and contact flag (ground truth)"),

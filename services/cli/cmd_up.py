@@ -52,7 +52,10 @@ def run_service_cmd(args) -> int:
     except KeyError as exc:
         raise CliError(str(exc.args[0])) from None
     module = importlib.import_module(spec.module)
-    return int(module.main(args.rest) or 0)
+    rest = list(args.rest)
+    if "--instance" not in rest:
+        rest = ["--instance", spec.name, *rest]
+    return int(module.main(rest) or 0)
 
 
 def run_router(args) -> int:

@@ -19,6 +19,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 COMMAND_MODULES = [
     "services.cli.cmd_trajectory",
     "services.cli.cmd_up",
+    "services.cli.cmd_topic",
+    "services.cli.cmd_bench",
 ]
 
 

@@ -1,7 +1,9 @@
-"""A minimal service for supervisor tests: heartbeats, and hangs (no heartbeats) on request."""
+"""A minimal service for supervisor tests. `--stall-after S` stops its heartbeats after S seconds
+(the process stays alive), so the watchdog has something to catch."""
 from __future__ import annotations
 
 import sys
+import time
 
 from shared.lifecycle import Service, run_service
 
@@ -11,15 +13,16 @@ class Dummy(Service):
 
     @classmethod
     def add_arguments(cls, parser):
-        parser.add_argument("--name", default="dummy")
+        parser.add_argument("--stall-after", type=float, default=0.0)
+
+    def heartbeat(self):
+        if self.args.stall_after and time.monotonic() - self.started_mono > self.args.stall_after:
+            raise RuntimeError("stalled on purpose")
+        return super().heartbeat()
 
 
 def main(argv=None) -> int:
-    args_name = "dummy"
-    if argv and "--name" in argv:
-        args_name = argv[argv.index("--name") + 1]
-    cls = type("DummyService", (Dummy,), {"name": args_name})
-    return run_service(cls, argv)
+    return run_service(Dummy, argv)
 
 
 if __name__ == "__main__":

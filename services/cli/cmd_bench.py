@@ -1,0 +1,40 @@
+"""`grains bench NAME [options] [--json]`: benchmarks. They report figures; they never assert.
+
+Each bench is a function `bench_x(args) -> dict` in some module, registered below as
+"module:function". The module may define `bench_x_arguments(parser)` to add options. Modules are
+imported only when their bench runs (sklearn, zenoh and friends are slow to import).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+
+BENCHES: dict[str, str] = {
+    "bus": "services.router.bench:bench_bus",
+}
+
+
+def register(sub) -> None:
+    p = sub.add_parser("bench", help=f"benchmarks: {', '.join(sorted(BENCHES))}")
+    p.add_argument("name", choices=sorted(BENCHES))
+    p.add_argument("rest", nargs=argparse.REMAINDER)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    module_name, func_name = BENCHES[args.name].split(":")
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(prog=f"grains bench {args.name}")
+    parser.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    add_args = getattr(module, f"{func_name}_arguments", None)
+    if add_args is not None:
+        add_args(parser)
+    bench_args = parser.parse_args(args.rest)
+    result = getattr(module, func_name)(bench_args)
+    if bench_args.json:
+        print(json.dumps(result, indent=1, default=float))
+    else:
+        for k, v in result.items():
+            print(f"{k:32s} {v}")
+    return 0

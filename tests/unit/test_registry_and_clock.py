@@ -1,0 +1,76 @@
+"""The process registry parses and is consistent; the clocks behave."""
+import threading
+
+from shared import topics as T
+from shared.clock import ManualClock, Rate, SimClock, WallClock
+from shared.process_registry import load_registry
+
+
+def test_registry_loads_and_every_module_exists():
+    import importlib.util
+    reg = load_registry()
+    assert {"sim", "onboard", "ground"} <= set(reg.profiles)
+    for p in reg.processes:
+        assert importlib.util.find_spec(p.module) is not None, p.module
+        assert p.restart in ("always", "on-failure", "never")
+        assert p.watchdog_s >= 0 and p.max_restarts >= 0
+        assert p.segment in ("rover", "ground")
+    for prof in reg.profiles.values():
+        for r in prof.routers:
+            assert r in reg.routers
+
+
+def test_sim_clock_sleeps_until_ticked():
+    clock = SimClock(max_wait_s=0.01)
+    woke = threading.Event()
+
+    def sleeper():
+        clock.sleep_until(2_000_000_000)
+        woke.set()
+    th = threading.Thread(target=sleeper)
+    th.start()
+    clock.advance_to(1_000_000_000)
+    assert not woke.wait(0.05)
+    clock.advance_to(2_000_000_000)
+    assert woke.wait(5.0)
+    th.join(5.0)
+
+
+def test_sim_clock_sleep_returns_false_on_stop():
+    clock = SimClock(max_wait_s=0.01)
+    stop = threading.Event()
+    stop.set()
+    assert clock.sleep(10.0, stop) is False
+
+
+def test_rate_follows_the_manual_clock():
+    clock = ManualClock()
+    rate = Rate(clock, 10.0)
+    stop = threading.Event()
+    ticks = []
+
+    def loop():
+        for _ in range(3):
+            if rate.sleep(stop):
+                ticks.append(clock.now_ns())
+    th = threading.Thread(target=loop)
+    th.start()
+    for _ in range(400):
+        if not th.is_alive():
+            break
+        clock.tick(0.05)
+        th.join(0.005)
+    stop.set()
+    th.join(5.0)
+    assert len(ticks) == 3 and ticks[0] >= 100_000_000
+
+
+def test_wall_clock_is_monotonic():
+    c = WallClock()
+    a = c.now_ns()
+    assert c.now_ns() >= a and not c.is_sim
+
+
+def test_liveliness_keys_per_segment():
+    assert T.liveliness_key("x").startswith(T.LIVELINESS_PREFIX)
+    assert T.liveliness_key("x", "ground").startswith(T.GROUND_LIVELINESS_PREFIX)
