@@ -12,6 +12,7 @@ import json
 
 BENCHES: dict[str, str] = {
     "bus": "services.router.bench:bench_bus",
+    "gp": "services.jamming_detector.bench:bench_gp",
 }
 
 

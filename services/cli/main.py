@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "services.cli.cmd_up",
     "services.cli.cmd_topic",
     "services.cli.cmd_bench",
+    "services.cli.cmd_detect",
 ]
 
 

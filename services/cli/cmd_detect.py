@@ -1,0 +1,181 @@
+"""`grains calibrate` (Table 2 from object-free rakes) and `grains detect` (offline jamming detection).
+
+calibrate: CSV mode `--csv PATH:MV ...` (columns t_s, fx_N, fy_N); without --csv but with --material
+the simulator's calibration is used (services.jamming_detector.sim_calibration:calibrate_in_sim).
+detect: one trace (`--csv PATH`) against a calibration file; prints
+{"alarm", "alarm_index", "alarm_t_s", "max_z", "threshold"} with --json.
+Progress goes to stderr; results to stdout.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+
+ENGINE_CHOICES = ("fast", "sklearn")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("calibrate", help="offline calibration: MV*, T* and z threshold (paper Table 2)")
+    p.add_argument("--csv", nargs="+", default=[], metavar="PATH:MV",
+                   help="object-free rake CSV (t_s, fx_N, fy_N) and its motion velocity")
+    p.add_argument("--material", default=None, help="material name (without --csv: calibrate in the simulator)")
+    p.add_argument("--cr", type=float, default=None, help="circular radius of the calibration rakes, m")
+    p.add_argument("--av", type=float, default=None, help="advance per revolution of the calibration rakes, m")
+    _add_window_args(p, defaults=True)
+    p.add_argument("--min-consecutive", type=int, default=None,
+                   help="samples in a row above threshold for an alarm (default 2; 1 = paper)")
+    p.add_argument("--two-sided", action="store_true", help="score |z| instead of z")
+    p.add_argument("--margin", type=float, default=0.0, help="added to the calibrated threshold (default 0)")
+    p.add_argument("--out", default=None, help="calibration JSON to write")
+    p.add_argument("--json", action="store_true", help="print the calibration as JSON instead of the table")
+    p.set_defaults(func=run_calibrate)
+
+    d = sub.add_parser("detect", help="offline jamming detection on a recorded trace")
+    d.add_argument("--csv", default=None, metavar="PATH", help="trace CSV (t_s, fx_N, fy_N)")
+    d.add_argument("--calibration", required=True, help="calibration JSON from `grains calibrate`")
+    d.add_argument("--cr", type=float, required=True, help="circular radius of this rake, m")
+    d.add_argument("--av", type=float, required=True, help="advance per revolution of this rake, m")
+    d.add_argument("--mv", type=float, required=True, help="motion velocity of this rake, 0..1")
+    _add_window_args(d, defaults=False)
+    d.add_argument("--json", action="store_true")
+    d.set_defaults(func=run_detect)
+
+
+def _add_window_args(p, defaults: bool) -> None:
+    src = "" if defaults else " (default: from the calibration file)"
+    p.add_argument("--fs", type=float, default=62.5 if defaults else None, help=f"F/T sampling rate, Hz{src}")
+    p.add_argument("--train-window", type=int, default=2000 if defaults else None,
+                   help=f"GP training window, samples{src or ' (default 2000)'}")
+    p.add_argument("--horizon", type=int, default=1000 if defaults else None,
+                   help=f"prediction horizon, samples{src or ' (default 1000)'}")
+    p.add_argument("--refit-every", type=int, default=None,
+                   help=f"samples between refits{src or ' (default min(250, horizon))'}")
+    p.add_argument("--engine", choices=ENGINE_CHOICES, default="fast" if defaults else None,
+                   help=f"GP engine{src or ' (default fast)'}")
+
+
+def _progress(msg: str) -> None:
+    print(f"[calibrate] {msg}", file=sys.stderr, flush=True)
+
+
+def _parse_run_spec(spec: str) -> tuple[str, float]:
+    from services.cli.main import CliError
+
+    path, sep, mv_text = spec.rpartition(":")
+    if not sep or not path:
+        raise CliError(f"--csv {spec!r}: expected PATH:MV, e.g. rake_mv02.csv:0.2")
+    try:
+        mv = float(mv_text)
+    except ValueError:
+        raise CliError(f"--csv {spec!r}: MV {mv_text!r} is not a number") from None
+    if not 0.0 < mv <= 1.0:
+        raise CliError(f"--csv {spec!r}: MV must be in (0, 1], got {mv:g}")
+    return path, mv
+
+
+def _read_csv(path: str):
+    from services.cli.main import CliError
+    from services.jamming_detector.csvio import ForceCsvError, read_force_csv
+
+    try:
+        return read_force_csv(path)
+    except ForceCsvError as exc:
+        raise CliError(str(exc)) from None
+
+
+def run_calibrate(args) -> int:
+    from services.cli.main import CliError
+
+    if not args.csv:
+        if not args.material:
+            raise CliError("give --csv PATH:MV ... (recorded rakes) or --material NAME (simulator)")
+        try:
+            from services.jamming_detector.sim_calibration import calibrate_in_sim
+        except ImportError:
+            raise CliError("sim calibration not available (services.jamming_detector.sim_calibration missing); "
+                           "use --csv PATH:MV") from None
+        cal = calibrate_in_sim(args)
+    else:
+        cal = _calibrate_csv(args)
+    if args.out:
+        try:
+            cal.save(args.out)
+        except OSError as exc:
+            raise CliError(f"{args.out}: cannot write ({exc.strerror or exc})") from None
+        _progress(f"wrote {args.out}")
+    if args.json:
+        print(json.dumps(cal.to_dict()))
+    else:
+        from services.jamming_detector.calibration import format_table
+        print(format_table(cal))
+    return 0
+
+
+def _calibrate_csv(args):
+    from services.cli.main import CliError
+    from services.jamming_detector.calibration import CalibrationRun, calibrate
+    from services.jamming_detector.core import DEFAULT_MIN_CONSECUTIVE
+
+    if args.cr is None or args.av is None:
+        raise CliError("--cr and --av (of the calibration rakes) are required with --csv")
+    if not args.out:
+        raise CliError("--out PATH (calibration JSON) is required with --csv")
+    runs = []
+    for spec in args.csv:
+        path, mv = _parse_run_spec(spec)
+        trace = _read_csv(path)
+        runs.append(CalibrationRun(mv=mv, t_s=trace.t_s, f_xy=trace.f_xy, source=path))
+    try:
+        return calibrate(runs, args.cr, args.av, fs=args.fs, train_window=args.train_window, horizon=args.horizon,
+                         refit_every=args.refit_every,
+                         min_consecutive=args.min_consecutive or DEFAULT_MIN_CONSECUTIVE,
+                         two_sided=args.two_sided, threshold_margin=args.margin,
+                         material=args.material or "unknown", engine=args.engine, progress=_progress)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _load_trace(args):
+    """The trace to run the detector on. (`--bag FILE` from the logger will branch here.)"""
+    from services.cli.main import CliError
+
+    if args.csv:
+        return _read_csv(args.csv)
+    raise CliError("give --csv PATH (a trace with columns t_s, fx_N, fy_N)")
+
+
+def run_detect(args) -> int:
+    from services.cli.main import CliError
+    from services.jamming_detector.calibration import Calibration
+    from services.jamming_detector.core import run_trace
+
+    try:
+        cal = Calibration.load(args.calibration)
+    except OSError as exc:
+        raise CliError(f"{args.calibration}: cannot read ({exc.strerror or exc})") from None
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CliError(f"{args.calibration}: not a calibration file ({exc})") from None
+    try:
+        cfg = cal.detector_config(args.cr, args.av, args.mv, fs=args.fs, train_window=args.train_window,
+                                  horizon=args.horizon, refit_every=args.refit_every, engine=args.engine)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    trace = _load_trace(args)
+    if trace.n_valid < cfg.min_samples:
+        raise CliError(f"{trace.path}: {trace.n_valid} valid samples, need at least {cfg.min_samples} "
+                       f"(start skip {cfg.skip} + train window {cfg.train_window} + 1); see --train-window")
+    res = run_trace(trace.t_s, trace.f_xy, cfg)
+    if res.n_scored == 0:
+        raise CliError(f"{trace.path}: no sample could be scored (timestamps not increasing?)")
+    out = {"alarm": res.alarm_index is not None, "alarm_index": res.alarm_index,
+           "alarm_t_s": res.alarm_t_s, "max_z": res.max_stat, "threshold": cfg.threshold}
+    if args.json:
+        print(json.dumps(out))
+    elif out["alarm"]:
+        print(f"ALARM at sample {res.alarm_index} (t = {res.alarm_t_s:.3f} s); max z {res.max_stat:.2f}, "
+              f"threshold {cfg.threshold:.2f}")
+    else:
+        print(f"no alarm; max z {res.max_stat:.2f}, threshold {cfg.threshold:.2f}"
+              f"{'' if math.isfinite(res.max_stat) else ' (nothing scored)'}")
+    return 0
