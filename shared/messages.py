@@ -157,6 +157,52 @@ class StopCommand(Message):
     z: float | None = None
 
 
+# --- arm controller link (rover/hw/...: the driver <-> controller stream, RTDE-like) -----------------
+class PathSpec(BaseModel):
+    """A raking path the controller follows itself (shared.trajectory.TrajectorySpec on the wire)."""
+    model_config = ConfigDict(extra="forbid")
+    kind: Literal["spiral", "linear"]
+    start: Vec2
+    goal: Vec2
+    mv: float
+    cr: float = 0.02
+    av: float = 0.01
+    rate_hz: float = 500.0
+
+
+class ArmHwCommand(Message):
+    """Driver -> arm controller. `halt` is applied by the controller as soon as it arrives."""
+    SCHEMA: ClassVar[str] = "grains.ArmHwCommand"
+    cmd_id: int
+    op: Literal["penetrate", "move_path", "halt", "retract", "servo"]
+    rake_id: int | None = None
+    x: float | None = None          # penetrate / servo target (bed frame, m)
+    y: float | None = None
+    z: float | None = None          # servo target height (m, negative = buried)
+    depth_m: float | None = None    # penetrate: depth below the surface
+    speed_m_s: float | None = None  # penetrate / retract vertical speed
+    path: PathSpec | None = None    # move_path
+
+
+class ArmHwState(Message):
+    """Arm controller -> driver, every control tick (500 Hz) and at once after a halt."""
+    SCHEMA: ClassVar[str] = "grains.ArmHwState"
+    tick: int                       # controller cycle counter
+    t_ns: int                       # controller time (the sim clock in the sim)
+    x: float
+    y: float
+    z: float                        # tool tip height relative to the bed surface
+    vx: float = 0.0
+    vy: float = 0.0
+    vz: float = 0.0
+    mode: Literal["idle", "penetrating", "moving", "halted", "retracting", "fault"] = "idle"
+    last_cmd_id: int = 0            # the last command the controller accepted
+    halt_cmd_id: int | None = None  # the halt that stopped the current motion
+    progress: float = 0.0           # along the current path, 0..1
+    path_s_m: float = 0.0
+    fault: str = ""
+
+
 # --- detection ------------------------------------------------------------------------------------
 class JammingAlarm(Message):
     SCHEMA: ClassVar[str] = "grains.JammingAlarm"
@@ -315,5 +361,5 @@ class SceneTruth(Message):
 ALL_MESSAGES: tuple[type[Message], ...] = (
     ClockTick, FlowAck, WrenchSample, ProbeState, RakeCommand, RakeResult, StopCommand,
     JammingAlarm, CalibrationInfo, DetectorStatus, ExplorationObservation, MapSummary, Heartbeat,
-    DownlinkSummary, LinkAck, TruthSample, SceneTruth, SupervisorStatus,
+    DownlinkSummary, LinkAck, TruthSample, SceneTruth, SupervisorStatus, ArmHwCommand, ArmHwState,
 )

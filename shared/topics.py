@@ -99,14 +99,19 @@ _TOPICS: list[Topic] = [
     # sensing and the arm
     Topic("wrench", "rover/ft/wrench", m.WrenchSample, STREAM, 62.5, True, True,
           "tared 6-axis F/T samples from ft_reader"),
-    Topic("probe_state", "rover/arm/state", m.ProbeState, STREAM, 500.0, True, False,
-          "tool pose and raking state at the controller rate"),
+    Topic("probe_state", "rover/arm/state", m.ProbeState, STREAM, 100.0, True, False,
+          "tool pose and raking state: the 500 Hz controller state decimated 5:1, plus every transition"),
     Topic("rake_cmd", "rover/arm/cmd/rake", m.RakeCommand, COMMAND, None, True, True,
           "rake commands to the arm driver"),
     Topic("stop", "rover/arm/cmd/stop", m.StopCommand, CRITICAL, None, True, True,
           "stop key: the arm halts within one control tick"),
     Topic("rake_result", "rover/arm/result", m.RakeResult, COMMAND, None, True, True,
           "outcome of every rake command"),
+    # arm controller link (RTDE-like; the sim stands in for the controller): arm_driver <-> controller
+    Topic("arm_hw_cmd", "rover/hw/arm/cmd", m.ArmHwCommand, CRITICAL, None, False, False,
+          "motion commands and halts to the arm controller (only arm_driver sends them)"),
+    Topic("arm_hw_state", "rover/hw/arm/state", m.ArmHwState, QoS("data_high", "block", False), 500.0,
+          False, False, "tool pose and controller mode at the controller rate (only arm_driver reads it)"),
     # detection
     Topic("alarm", "rover/detector/alarm", m.JammingAlarm, COMMAND, None, True, True,
           "granular jamming alarm (after the stop key)"),
