@@ -1,5 +1,6 @@
 """The supervisor with real processes on a private loopback port: restart on crash, watchdog,
 clean stop on SIGINT with no orphans."""
+import json
 import signal
 import subprocess
 import time
@@ -71,6 +72,22 @@ def test_supervisor_restarts_watchdogs_and_stops_cleanly(tmp_path, procs):
         st = wait_until(lambda: (s := _status(bus)) and s["staller"].state == "stopped" and s, 30,
                         what="watchdog fired on the staller")
         assert "watchdog" in st["staller"].reason
+        # the operator's view from another terminal
+        ep = endpoint(port)
+        out = subprocess.run(grains_cmd("status", "--json", "--connect", ep, "--window", "1.5"),
+                             capture_output=True, text=True, timeout=60)
+        rows = {r["service"]: r for r in json.loads(out.stdout)["services"]}
+        assert rows["dummy"]["alive"] and rows["dummy"]["restarts"] >= 1
+        assert rows["dummy"]["rates_hz"].get("heartbeat", 0) > 0
+        echo = subprocess.run(grains_cmd("topic", "echo", "heartbeat", "-n", "2", "--timeout", "20",
+                                         "--connect", ep), capture_output=True, text=True, timeout=60)
+        lines = [json.loads(x) for x in echo.stdout.splitlines()]
+        assert len(lines) == 2 and lines[0]["type"] == "Heartbeat"
+        hz = subprocess.run(grains_cmd("topic", "hz", T.topic("heartbeat").key(service="dummy"), "--window", "2", "--connect", ep),
+                            capture_output=True, text=True, timeout=60)
+        assert json.loads(hz.stdout)["rate_hz"] > 0
+        listing = subprocess.run(grains_cmd("topic", "list"), capture_output=True, text=True, timeout=60)
+        assert T.topic("stop").key() in listing.stdout
     finally:
         if bus is not None:
             bus.close()
