@@ -13,6 +13,7 @@ import json
 BENCHES: dict[str, str] = {
     "bus": "services.router.bench:bench_bus",
     "gp": "services.jamming_detector.bench:bench_gp",
+    "logger": "services.logger.bench:bench_logger",
 }
 
 

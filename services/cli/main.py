@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "services.cli.cmd_topic",
     "services.cli.cmd_bench",
     "services.cli.cmd_detect",
+    "services.cli.cmd_bag",
 ]
 
 

@@ -1,0 +1,148 @@
+"""`grains bag info|export|replay|recover`: inspect, convert, republish and salvage MCAP recordings.
+
+  grains bag info FILE [--json]                       keys, counts, rates, duration, schemas
+  grains bag export FILE --key K --csv OUT            one key (or registry name) as flat CSV
+  grains bag replay FILE [--rate 1|N|max] [--connect EP] [--keys K ...]
+                                                      republish unchanged (put_raw), recorded timing / rate
+  grains bag recover FILE [--out FILE]                salvage the complete chunks of a crashed recording
+"""
+from __future__ import annotations
+
+import json
+import math
+
+
+def register(sub) -> None:
+    p = sub.add_parser("bag", help="inspect, export, replay and recover MCAP recordings")
+    bsub = p.add_subparsers(dest="bag_command", required=True)
+
+    i = bsub.add_parser("info", help="keys, message counts, rates, duration, schemas")
+    i.add_argument("file")
+    i.add_argument("--json", action="store_true")
+    i.set_defaults(func=run_info)
+
+    e = bsub.add_parser("export", help="export one key as CSV (wrench: t_s, fx_N, fy_N first)")
+    e.add_argument("file")
+    e.add_argument("--key", required=True, help="zenoh key, key expression or registry topic name")
+    e.add_argument("--csv", required=True, help="output CSV file")
+    e.set_defaults(func=run_export)
+
+    r = bsub.add_parser("replay", help="republish a recording with its original timing")
+    r.add_argument("file")
+    r.add_argument("--rate", default="1", help="time scale: 1 = real time, N = N times faster, max = no pacing")
+    r.add_argument("--connect", default=None, help="router endpoint (default: the rover router)")
+    r.add_argument("--keys", nargs="+", default=None, help="only these keys / key expressions / topic names")
+    r.add_argument("--source", default="bag_replay", help="bus source name of this replayer")
+    r.set_defaults(func=run_replay)
+
+    c = bsub.add_parser("recover", help="salvage every complete chunk of a file whose writer died")
+    c.add_argument("file")
+    c.add_argument("--out", default=None, help="recovered file (default FILE stem + .recovered.mcap)")
+    c.set_defaults(func=run_recover)
+
+
+def _existing(path: str) -> str:
+    from pathlib import Path
+
+    from services.cli.main import CliError
+    if not Path(path).is_file():
+        raise CliError(f"no such file: {path}")
+    return path
+
+
+def run_info(args) -> int:
+    from services.cli.main import CliError
+    from shared import bag
+
+    try:
+        bi = bag.info(_existing(args.file))
+    except bag.BagError as exc:
+        raise CliError(str(exc)) from None
+    print(json.dumps(bi.as_dict(), indent=1) if args.json else bag.format_info(bi))
+    return 0
+
+
+def run_export(args) -> int:
+    from services.cli.main import CliError
+    from shared import bag
+
+    try:
+        n = bag.export_csv(_existing(args.file), args.key, args.csv)
+    except bag.BagError as exc:
+        raise CliError(str(exc)) from None
+    print(f"wrote {n} rows to {args.csv}")
+    return 0
+
+
+def parse_rate(text: str) -> float:
+    from services.cli.main import CliError
+
+    if text.lower() in ("max", "inf"):
+        return math.inf
+    try:
+        rate = float(text)
+    except ValueError:
+        raise CliError(f"--rate must be a number or 'max', not {text!r}") from None
+    if not rate > 0:
+        raise CliError("--rate must be > 0")
+    return rate
+
+
+def run_replay(args) -> int:
+    import signal
+    import threading
+
+    from services.cli.main import CliError
+    from shared import bag
+    from shared import topics as T
+    from shared.bus import ZenohBus
+    from shared.zenoh_config import DEFAULT_ROVER_PORT, client_config, endpoint
+
+    rate = parse_rate(args.rate)
+    path = _existing(args.file)
+    try:
+        bag.info(path)      # fail early, with the bag's own message, on an unfinished file
+    except bag.BagError as exc:
+        raise CliError(str(exc)) from None
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        bus = ZenohBus(args.source, client_config(args.connect or endpoint(DEFAULT_ROVER_PORT)), retry_s=3.0)
+    except ConnectionError as exc:
+        raise CliError(str(exc)) from None
+    publishers = {}
+
+    def sink(key: str, payload: bytes) -> None:
+        pub = publishers.get(key)
+        if pub is None:
+            topic = T.topic_for_key(key)
+            if topic is None:
+                raise CliError(f"recorded key {key!r} is not in the topic registry")
+            pub = publishers[key] = bus.publisher(topic, **bag.key_parts(topic, key))
+        pub.put_raw(payload)
+
+    try:
+        n = bag.replay(path, sink, rate=rate, topics=args.keys, stop=stop.is_set,
+                       sleep=lambda dt: stop.wait(dt))
+    finally:
+        bus.close()
+    print(f"replayed {n} messages from {path} at rate {args.rate}")
+    return 0
+
+
+def run_recover(args) -> int:
+    from pathlib import Path
+
+    from services.cli.main import CliError
+    from shared import bag
+
+    src = Path(_existing(args.file))
+    out = args.out or str(src.with_name(src.stem + ".recovered.mcap"))
+    try:
+        rep = bag.recover(src, out)
+    except bag.BagError as exc:
+        raise CliError(str(exc)) from None
+    print(f"recovered {rep.messages} messages on {rep.channels} channel(s) ({rep.schemas} schemas) "
+          f"into {rep.out}; salvage stopped at: {rep.stopped_by}")
+    return 0

@@ -1,0 +1,104 @@
+"""The MCAP logger service: records every key the registry marks `logged` into rotated MCAP files.
+
+Subscribes to: the pattern of every `logged` topic of its segment (shared/topics.logged_topics),
+  raw payloads, unchanged. The publishers of those keys use BLOCK congestion control (registry
+  QoS), so the network never drops silently; inside this process the receive callback only
+  enqueues into a bounded queue, and a full queue is a counted drop (heartbeat counter `dropped`).
+Publishes: `flow_ack` (rover/flow/logger: consumer "logger", stream "wrench", last_seq = the last
+  wrench header.seq written) so a faster-than-real-time simulator can wait for the logger, and its
+  heartbeat with counters written / dropped / queue_depth / queue_high_water / rejected / files /
+  bytes.
+Files: `--out DIR/grains_<start>_<NNN>.mcap` (see services/logger/core.py for the layout); on
+  SIGINT/SIGTERM the queue is drained and every file is finished (summary + indexes). A file whose
+  writer died is salvaged with `grains bag recover`.
+"""
+from __future__ import annotations
+
+import logging
+import sys
+import time
+
+from shared import topics as T
+from shared.lifecycle import Service, run_service
+from shared.messages import FlowAck
+from services.logger.core import DEFAULT_CHUNK_BYTES, DEFAULT_FLUSH_S, IngestQueue, McapRecorder
+
+log = logging.getLogger("grains.logger")
+
+ACK_STREAM = "wrench"
+ACK_MIN_INTERVAL_S = 0.01     # under a flood, at most 100 acks/s; an idle queue acks at once
+
+
+class Logger(Service):
+    name = "logger"
+
+    @classmethod
+    def add_arguments(cls, parser) -> None:
+        parser.add_argument("--out", default="runs/latest", help="folder of the MCAP files (created)")
+        parser.add_argument("--rotate-mb", type=float, default=256.0, help="start a new file at this size (0: never)")
+        parser.add_argument("--rotate-s", type=float, default=0.0, help="start a new file after this long (0: never)")
+        parser.add_argument("--chunk-kib", type=float, default=DEFAULT_CHUNK_BYTES / 1024)
+        parser.add_argument("--flush-s", type=float, default=DEFAULT_FLUSH_S,
+                            help="close the open chunk after this long: the most a crash can lose")
+        parser.add_argument("--queue", type=int, default=100_000, help="receive queue capacity (records)")
+
+    def setup(self) -> None:
+        a = self.args
+        self.recorder = McapRecorder(
+            a.out, T.logged_topics(self.segment), chunk_bytes=int(a.chunk_kib * 1024), flush_s=a.flush_s,
+            rotate_bytes=int(a.rotate_mb * 1e6) if a.rotate_mb > 0 else None,
+            rotate_s=a.rotate_s if a.rotate_s > 0 else None)
+        self.ingest = IngestQueue(a.queue)
+        self._subs = [self.bus.subscribe_raw(t.pattern, self.ingest.offer) for t in self.recorder.topics]
+        self._ack = self.bus.publisher("flow_ack", consumer=self.name)
+        self._acked_seq = 0
+        self._last_ack = 0.0
+        self.detail = f"recording to {a.out}"
+        log.info("logger: recording %d topics to %s", len(self._subs), a.out)
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            self.ingest.drain_into(self.recorder, timeout_s=0.05)
+            self._maybe_ack()
+            self._update_counters()
+
+    def _maybe_ack(self, force: bool = False) -> None:
+        seq = self.recorder.stats.last_seq.get(ACK_STREAM, 0)
+        if seq == self._acked_seq:
+            return
+        now = time.monotonic()
+        if force or self.ingest.depth() == 0 or now - self._last_ack >= ACK_MIN_INTERVAL_S:
+            self._ack.put(FlowAck(consumer=self.name, stream=ACK_STREAM, last_seq=seq))
+            self._acked_seq, self._last_ack = seq, now
+
+    def _update_counters(self) -> None:
+        st, q = self.recorder.stats, self.ingest
+        self.counters.update(
+            written=st.written, dropped=q.dropped, queue_depth=q.depth(), queue_high_water=q.high_water,
+            queue_capacity=q.maxsize, rejected=st.rejected + st.unknown_key, files=st.files,
+            bytes=self.recorder.bytes_written())
+        path = self.recorder.current_path
+        self.detail = f"recording to {path}" if path else f"waiting for messages ({self.args.out})"
+
+    def close(self) -> None:
+        for sub in self._subs:           # stop intake, then write what is already queued
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
+        while self.ingest.drain_into(self.recorder, timeout_s=0.0):
+            pass
+        self._maybe_ack(force=True)
+        self.recorder.finish()
+        self._update_counters()
+        log.info("logger: %d messages in %d file(s), %d dropped, %d rejected: %s",
+                 self.recorder.stats.written, self.recorder.stats.files, self.ingest.dropped,
+                 self.recorder.stats.rejected, ", ".join(str(p) for p in self.recorder.paths))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service(Logger, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
