@@ -1,0 +1,236 @@
+"""The simulator process: the world clock, the arm controller, the F/T sensor, and ground truth.
+
+It stands in for hardware and speaks as the hardware does:
+  arm controller  subscribes rover/hw/arm/cmd (ArmHwCommand), publishes rover/hw/arm/state
+                  (ArmHwState) every 2 ms control tick (capped at 1 kHz wall when faster than real
+                  time; always at once after a halt or a mode change)
+  F/T sensor      three CAN frames per sample (shared/ft300.dbc) on a python-can bus, by default
+                  the grains_loopback TCP hub; the sensor model and the physics run at the sensor
+                  rate (at most one sample per control tick, so <= 500 Hz)
+  clock           owns the sim clock and publishes rover/clock (ClockTick) every 10 ms of sim time,
+                  at most every 2 ms of wall time
+  ground truth    sim/truth/probe (TruthSample) per sensor sample while the probe is in the bed,
+                  sim/truth/scene (SceneTruth) at start and every 5 s of wall time
+Flow control: subscribes rover/flow/* (FlowAck). With `--flow-consumers a,b` the sim never emits
+sensor sample n while some listed consumer has acknowledged less than n - `--flow-lag`; so
+`--speed 0` (as fast as possible) runs exactly as fast as the slowest consumer, and no sample is
+dropped for being too fast. `--speed N` paces sim time at N x wall time (it never bursts to catch
+up after an overload: it slips instead).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import sys
+import threading
+import time
+
+import can
+import numpy as np
+
+from shared.clock import ManualClock, SimClock
+from shared.lifecycle import Service, run_service
+from shared.messages import ArmHwState, ClockTick, SceneTruth, TruthSample
+
+log = logging.getLogger("grains.sim")
+
+CONTROL_DT_NS = 2_000_000           # 500 Hz controller
+CLOCK_TICK_SIM_NS = 10_000_000      # ClockTick every 10 ms of sim time ...
+CLOCK_TICK_MIN_WALL_S = 0.002       # ... but at most 500 per wall second
+STATE_MIN_WALL_S = 0.001            # arm state at most 1 kHz wall when faster than real time
+SCENE_REPEAT_WALL_S = 5.0
+NO_OBJECT_GAP_M = 10.0              # gap reported when no object is in reach (JSON has no inf)
+MAX_SUBSTEP_M = 0.001               # physics substeps of <= 1 mm between sensor samples
+
+
+class FlowGate:
+    """Back-pressure: sample n waits until every declared consumer acknowledged >= n - lag."""
+
+    def __init__(self, consumers: list[str], lag: int):
+        self.consumers = consumers
+        self.lag = lag
+        self.acks = {c: 0 for c in consumers}
+        self._cond = threading.Condition()
+        self.waits = 0
+
+    def on_ack(self, consumer: str, last_seq: int) -> None:
+        if consumer not in self.acks:
+            return
+        with self._cond:
+            if last_seq > self.acks[consumer]:
+                self.acks[consumer] = last_seq
+                self._cond.notify_all()
+
+    def wait_for(self, seq: int, stop: threading.Event) -> bool:
+        if not self.consumers:
+            return True
+        with self._cond:
+            waited_since = None
+            while min(self.acks.values()) < seq - self.lag:
+                if stop.is_set():
+                    return False
+                if waited_since is None:
+                    waited_since, self.waits = time.monotonic(), self.waits + 1
+                elif time.monotonic() - waited_since > 5.0:
+                    slow = sorted(c for c, a in self.acks.items() if a < seq - self.lag)
+                    log.warning("sim held at sample %d: waiting for %s", seq, ", ".join(slow))
+                    waited_since = time.monotonic()
+                self._cond.wait(0.1)
+        return True
+
+
+class Sim(Service):
+    name = "sim"
+    reads_ground_truth = True       # it is the ground truth
+
+    @classmethod
+    def add_arguments(cls, p):
+        p.add_argument("--scene", default="sandbox_square", help="scene name or JSON path")
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--planet", default="earth")
+        p.add_argument("--packing", type=float, default=None)
+        p.add_argument("--speed", type=float, default=1.0, help="sim time / wall time; 0 = as fast as consumers allow")
+        p.add_argument("--flow-consumers", default="", help="comma list of consumers whose FlowAck holds the sim")
+        p.add_argument("--flow-lag", type=int, default=64, help="samples the sim may run ahead of a consumer")
+        p.add_argument("--can-interface", default="grains_loopback")
+        p.add_argument("--can-channel", default="tcp/127.0.0.1:7460")
+        p.add_argument("--sensor-rate", type=float, default=62.5, help="F/T sample rate, Hz (<= 500)")
+        p.add_argument("--penetrate-speed", type=float, default=0.02, help="m/s")
+        p.add_argument("--retract-speed", type=float, default=0.05, help="m/s")
+
+    def setup(self):
+        from services.sim.ft_model import FTSensorModel
+        from services.sim.hardware import FtCanEncoder, SimArmController
+        from services.sim.physics import GranularBed
+
+        a = self.args
+        if a.speed < 0:
+            raise ValueError("--speed must be >= 0")
+        if not 0 < a.sensor_rate <= 500:
+            raise ValueError("--sensor-rate must be in (0, 500] Hz")
+        if not isinstance(self.clock, SimClock):
+            # Run standalone on a wall-clock bus: the sim still owns sim time and stamps with it.
+            self.clock = ManualClock(0)
+            self.bus.clock = self.clock
+        self.bed = GranularBed(a.scene, seed=a.seed, planet=a.planet, packing=a.packing)
+        self.scene = self.bed.scene
+        bed_box = self.scene.bed
+        home = ((bed_box.x_min + bed_box.x_max) / 2, (bed_box.y_min + bed_box.y_max) / 2)
+        self.arm = SimArmController(self.bed, penetrate_speed_m_s=a.penetrate_speed,
+                                    retract_speed_m_s=a.retract_speed, start_xy=home)
+        self.sensor = FTSensorModel(rate_hz=a.sensor_rate, seed=a.seed + 7919)
+        self.encoder = FtCanEncoder()
+        self.canbus = can.Bus(interface=a.can_interface, channel=a.can_channel)
+        consumers = [c for c in a.flow_consumers.split(",") if c]
+        self.gate = FlowGate(consumers, a.flow_lag)
+        self.pub_state = self.bus.publisher("arm_hw_state")
+        self.pub_clock = self.bus.publisher("clock")
+        self.pub_truth = self.bus.publisher("truth")
+        self.pub_scene = self.bus.publisher("scene")
+        self._state_lock = threading.Lock()
+        self.bus.subscribe("arm_hw_cmd", self._on_cmd)
+        self.bus.subscribe("flow_ack", lambda ack, _k: self.gate.on_ack(ack.consumer, ack.last_seq))
+        self.sensor_seq = 0
+        self._phys_xy: tuple[float, float] | None = None
+        self.counters.update(sensor_samples=0, can_errors=0, flow_waits=0, halts=0, slips=0)
+
+    # --- arm link -------------------------------------------------------------------------------
+    def _on_cmd(self, cmd, _key) -> None:
+        self.arm.command(cmd)
+        if cmd.op == "halt":
+            # The halt took effect now: report it at once, not at the next tick.
+            self.counters["halts"] += 1
+            self._publish_state()
+
+    def _publish_state(self) -> None:
+        with self._state_lock:
+            self.pub_state.put(ArmHwState(**self.arm.state_fields()))
+            self._last_state_wall = time.monotonic()
+
+    # --- sensor and truth -----------------------------------------------------------------------------
+    def _sensor_sample(self, t_ns: int) -> None:
+        x, y, vx, vy, buried = self.arm.motion()
+        truth = None
+        if buried:
+            if self._phys_xy is None:
+                self._phys_xy = (x, y)
+            px, py = self._phys_xy
+            n_sub = max(1, int(math.ceil(math.hypot(x - px, y - py) / MAX_SUBSTEP_M)))
+            dt = 1.0 / self.args.sensor_rate
+            wrench = np.zeros(6)
+            for k in range(1, n_sub + 1):
+                f = k / n_sub
+                w, truth = self.bed.step(px + (x - px) * f, py + (y - py) * f, vx, vy, dt / n_sub)
+                wrench += w / n_sub
+            self._phys_xy = (x, y)
+        else:
+            self._phys_xy = None
+            wrench = np.zeros(6)
+        self.sensor_seq += 1
+        measured = self.sensor.measure(wrench, t_ns / 1e9)
+        for frame in self.encoder.frames(self.sensor_seq, t_ns // 1000, measured):
+            try:
+                self.canbus.send(frame)
+            except can.CanError:
+                self.counters["can_errors"] += 1
+        self.counters["sensor_samples"] += 1
+        if truth is not None:
+            gap = truth.gap_m if math.isfinite(truth.gap_m) else NO_OBJECT_GAP_M
+            self.pub_truth.put(TruthSample(x=truth.x_m, y=truth.y_m, gap_m=gap, contact=bool(truth.contact),
+                                           nearest_object=truth.nearest_object))
+
+    def _publish_scene(self) -> None:
+        self.pub_scene.put(SceneTruth(scene=self.scene.name, material=self.scene.material.name,
+                                      planet=str(self.args.planet), objects=[o.to_dict() for o in self.scene.objects]))
+
+    # --- the world loop ---------------------------------------------------------------------------
+    def run(self) -> None:
+        speed = self.args.speed
+        sensor_period_ns = int(round(1e9 / self.args.sensor_rate))
+        t = self.clock.now_ns()
+        t_anchor, wall_anchor = t, time.monotonic()
+        next_sensor, last_tick_t = t + sensor_period_ns, t
+        last_tick_wall = last_scene_wall = 0.0
+        self._last_state_wall = 0.0
+        self._publish_scene()
+        last_scene_wall = time.monotonic()
+        while not self.stop.is_set():
+            t += CONTROL_DT_NS
+            if speed > 0:
+                target = wall_anchor + (t - t_anchor) / 1e9 / speed
+                lag = target - time.monotonic()
+                if lag > 0:
+                    self.stop.wait(lag)
+                elif lag < -0.1:            # overloaded: slip, never burst to catch up
+                    t_anchor, wall_anchor = t, time.monotonic()
+                    self.counters["slips"] += 1
+            if t >= next_sensor:
+                if not self.gate.wait_for(self.sensor_seq + 1, self.stop):
+                    break
+                self.counters["flow_waits"] = self.gate.waits
+            self.clock.advance_to(t, speed)
+            self.arm.tick(t)
+            if t >= next_sensor:
+                self._sensor_sample(t)
+                next_sensor += sensor_period_ns
+            now = time.monotonic()
+            if self.arm.changed.is_set() or speed and speed <= 1 or now - self._last_state_wall >= STATE_MIN_WALL_S:
+                self.arm.changed.clear()
+                self._publish_state()
+            if t - last_tick_t >= CLOCK_TICK_SIM_NS and now - last_tick_wall >= CLOCK_TICK_MIN_WALL_S:
+                self.pub_clock.put(ClockTick(sim_time_ns=t, speed=speed))
+                last_tick_t, last_tick_wall = t, now
+            if now - last_scene_wall >= SCENE_REPEAT_WALL_S:
+                self._publish_scene()
+                last_scene_wall = now
+
+    def close(self) -> None:
+        self.canbus.shutdown()
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service(Sim, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
