@@ -96,6 +96,8 @@ class ExplorerConfig:
     min_first_goal_m: float = 0.10
     restart: Literal["nearest", "init"] = "nearest"
     n_goal_candidates: int = 96
+    keep_fraction: float = 0.5       # BO goal kept if the safety clip leaves this much of it
+    restart_pool: int = 8            # safe restart points scored (nearest first)
     max_actions_per_slide: int = 4
     seed: int = 0
     map: MapConfig = MapConfig()
@@ -239,25 +241,36 @@ class Explorer(_Planner):
         z = a / std
         return a * norm.cdf(z) + std * norm.pdf(z)
 
-    def _goal_from(self, start: XY) -> XY | None:
-        """BO suggestion clipped by the safety rule; else the best admissible candidate by EI."""
+    def _goal_from(self, start: XY) -> tuple[XY | None, float]:
+        """(goal, score) for a rake from start: the BO suggestion if the safety clip keeps at least
+        `keep_fraction` of it, else the candidate rake with the largest EI summed along its clipped
+        axis (the information a slide buys; a slide, not travel, is the budget)."""
         c = self.config
-        if self.map.suggestion is not None and _dist(start, self.map.suggestion) >= self.safety.min_rake_m:
-            clipped = self.safety.clip_rake(start, self.map.suggestion, c.kind, c.cr)
-            if clipped is not None:
-                return clipped
         ei = self.ei_grid()
+        s = self.map.suggestion
+        if s is not None and _dist(start, s) >= self.safety.min_rake_m:
+            clipped = self.safety.clip_rake(start, s, c.kind, c.cr)
+            if clipped is not None and _dist(start, clipped) >= c.keep_fraction * _dist(start, s):
+                return clipped, np.inf
         pts = self.map.grid.points()
         best, best_score = None, -np.inf
         for k in self.rng.choice(len(pts), size=min(c.n_goal_candidates, len(pts)), replace=False):
             clipped = self.safety.clip_rake(start, pts[k], c.kind, c.cr)
             if clipped is None:
                 continue
-            j, i = self.map.grid.index_of(clipped)
-            score = float(ei[j[0], i[0]])
+            score = self._path_ei(ei, start, clipped)
             if score > best_score:
                 best, best_score = clipped, score
-        return best
+        return best, best_score
+
+    def _path_ei(self, ei: np.ndarray, start: XY, goal: XY) -> float:
+        n = max(2, int(_dist(start, goal) / self.safety.axis_step_m) + 1)
+        axis = np.asarray(start) + np.linspace(0.0, 1.0, n)[:, None] * np.subtract(goal, start)
+        if self.config.kind == "spiral":   # the swept circle's centre, CR left of the axis
+            u = np.subtract(goal, start) / max(_dist(start, goal), 1e-12)
+            axis = axis + np.array([-u[1], u[0]]) * self.config.cr
+        j, i = self.map.grid.index_of(axis)
+        return float(ei[j, i].sum() * self.safety.axis_step_m)
 
     def _plan_first(self) -> Action:
         c = self.config
@@ -279,7 +292,7 @@ class Explorer(_Planner):
         if not outcome.alarm:
             self.phase = "explore"
             self.position = _xy(outcome.stop_xy)
-            goal = self._goal_from(self.position)
+            goal, _ = self._goal_from(self.position)
             if goal is not None:
                 return Rake(self.position, goal, self.config.kind, reason="EI suggestion")
             return self._restart("no admissible goal from the current position")
@@ -348,31 +361,37 @@ class Explorer(_Planner):
             order = [c.x_init] + self.penetrations[:1]
         else:
             here = self.paths[-1][-1] if self.paths else c.x_init
-            order = sorted(visited, key=lambda p: _dist(p, here))
+            order = sorted(visited[::3], key=lambda p: _dist(p, here))
         return [_xy(p) for p in order]
 
     def _restart(self, why: str) -> Action:
+        """Leave the GM; penetrate at the best of the first `restart_pool` safe candidates."""
         self.position = None
+        best, best_score = None, -np.inf
         tried = 0
         for p in self.restart_candidates():
-            if tried >= 40:
+            if tried >= self.config.restart_pool:
                 break
             if self._failed_near(p) or not self.safety.check_penetration(p).ok:
                 continue
             tried += 1
-            goal = self._goal_from(p)
-            if goal is not None:
-                return Rake(p, goal, self.config.kind, penetrate_at=p, reason=f"restart: {why}")
-        return Done(f"no safe restart ({why})")
+            goal, score = self._goal_from(p)
+            if goal is not None and score > best_score:
+                best, best_score = (p, goal), score
+        if best is None:
+            return Done(f"no safe restart ({why})")
+        return Rake(best[0], best[1], self.config.kind, penetrate_at=best[0], reason=f"restart: {why}")
 
 
 class RasterPlanner(_Planner):
-    """Lawnmower baseline: `max_slides` parallel +x rakes covering the area, same interface.
+    """Lawnmower baseline: `max_slides` parallel rakes alternating +x / -x, same interface.
 
-    Line k runs at y_k = ymin + k*(H - 2CR)/(n - 1) (the spiral sweeps 2*CR to its left, so the
-    lines tile the area); each line penetrates at its start. Same map, same safety rule: an unsafe
-    start is moved along +x in 1 cm steps, a goal is clipped, a line with nothing left is skipped.
-    An alarm ends the line (a 7 at the stop) and the next line starts.
+    The spiral sweeps 2*CR to the left of its axis, so band k = [b_k, b_k + 2CR] with
+    b_k = ymin + k*(H - 2CR)/(n - 1) is raked along y = b_k going +x (k even) or along
+    y = b_k + 2CR going -x (k odd): the bands tile the area and alternate sides meet each object
+    from both directions. Each line penetrates at its start. Same map and safety rule as the
+    explorer: an unsafe start moves along the line in 1 cm steps, a goal is clipped, a line with
+    nothing left is skipped. An alarm ends the line (a 7 at the stop); the next line follows.
     """
 
     def __init__(self, config: ExplorerConfig, safety: SafetyPolicy | None = None):
@@ -381,22 +400,24 @@ class RasterPlanner(_Planner):
         n = config.max_slides
         band = 2 * config.cr if config.kind == "spiral" else 0.0
         span = max(ymax - ymin - band, 0.0)
-        self.lines = [(xmin, ymin + (span * k / (n - 1) if n > 1 else span / 2)) for k in range(n)]
+        bottoms = [ymin + (span * k / (n - 1) if n > 1 else span / 2) for k in range(n)]
+        self.lines = [((xmin, b), (xmax, b)) if k % 2 == 0 else ((xmax, b + band), (xmin, b + band))
+                      for k, b in enumerate(bottoms)]
         self._line = 0
 
     def _plan_line(self) -> Action:
         c = self.config
-        xmax = c.bounds[0][1]
         while self._line < len(self.lines):
-            x, y = self.lines[self._line]
+            start, end = (np.asarray(p, dtype=float) for p in self.lines[self._line])
             self._line += 1
-            while xmax - x >= self.safety.min_rake_m:
-                p = (x, y)
+            u = (end - start) / max(float(np.hypot(*(end - start))), 1e-12)
+            p = start
+            while float(np.hypot(*(end - p))) >= self.safety.min_rake_m:
                 if self.safety.check_penetration(p).ok and not any(_dist(p, f) < 0.01 for f in self.failed_penetrations):
-                    goal = self.safety.clip_rake(p, (xmax, y), c.kind, c.cr)
+                    goal = self.safety.clip_rake(_xy(p), _xy(end), c.kind, c.cr)
                     if goal is not None:
-                        return Rake(p, goal, c.kind, penetrate_at=p, reason=f"raster line {self._line}")
-                x += 0.01
+                        return Rake(_xy(p), goal, c.kind, penetrate_at=_xy(p), reason=f"raster line {self._line}")
+                p = p + 0.01 * u
         return Done("raster lines exhausted")
 
     def _plan_first(self) -> Action:
