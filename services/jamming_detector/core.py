@@ -13,7 +13,8 @@ over the next `horizon` samples (paper: 1000) at fit time. Choices where the pap
   of samples) is caught one sample (16 ms) later. The calibration computes its threshold with the
   same rule (max of the running minimum of z over that many samples), so on object-free calibration
   data the detector stays silent; min_consecutive=1 is exactly the paper's rule. Training windows
-  are despiked (Hampel filter, width 7, 6 robust sigmas) so a glitch does not inflate the fitted noise.
+  are despiked (single-sample glitches beyond 6 robust sigmas, see `despike`) so a glitch does not
+  inflate the fitted noise; the scored samples themselves are never altered.
 * Start transient (static friction, paper: the first ~500 of 2000 samples): the first `start_skip`
   valid samples of a rake (default train_window // 4) are neither trained on nor scored. Nothing is
   scored before the first window is trained, so the transient can never alarm.
@@ -152,17 +153,28 @@ class Prediction:
                 float(self.sigma[i] + f * (self.sigma[i + 1] - self.sigma[i])))
 
 
-def despike(y: np.ndarray, k: float = 6.0, width: int = 7) -> np.ndarray:
-    """Hampel filter: samples further than k robust sigmas from their running median are replaced
-    by it. Peaks of the periodic pattern span far more than `width` samples and are kept."""
-    from scipy.ndimage import median_filter
-
-    med = median_filter(y, size=width, mode="nearest")
-    dev = y - med
-    scale = 1.4826 * float(np.median(np.abs(dev)))
+def despike(y: np.ndarray, k: float = 6.0) -> np.ndarray:
+    """Remove single-sample glitches: a sample further than k noise sigmas from the mean of its two
+    neighbours, and further than both neighbours are from theirs (a spike of height h gives h at
+    itself, h/2 beside it), is replaced by that mean. The linear interpolation only misses the
+    pattern by half its curvature per sample^2, so the peaks of the periodic pattern survive, where
+    a running median would clip them; sigma is the robust spread (MAD) of the same residual."""
+    y = np.asarray(y, dtype=float)
+    if len(y) < 5:
+        return y
+    resid = y[1:-1] - 0.5 * (y[:-2] + y[2:])
+    scale = 1.4826 * float(np.median(np.abs(resid - np.median(resid))))
     if not scale > 0:
         return y
-    return np.where(np.abs(dev) > k * scale, med, y)
+    a = np.abs(resid)
+    spike = np.zeros(len(y), dtype=bool)
+    spike[2:-2] = (a[1:-1] > k * scale) & (a[1:-1] > a[:-2]) & (a[1:-1] > a[2:])
+    if not spike.any():
+        return y
+    out = y.copy()
+    idx = np.flatnonzero(spike)
+    out[idx] = 0.5 * (y[idx - 1] + y[idx + 1])
+    return out
 
 
 class Detector:

@@ -33,6 +33,17 @@ import numpy as np
 LOG_2PI = math.log(2.0 * math.pi)
 
 
+def _one_blas_thread():
+    """The fast engine's matrices are tiny (D <= ~160): BLAS threads only spin against each other
+    (measured 10x slower with 2 threads on a loaded 2-core machine), whatever the process set."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:            # sklearn brings threadpoolctl; without it, run as configured
+        import contextlib
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 @dataclass(frozen=True)
 class Hyper:
     """Kernel hyperparameters: s2 * ExpSineSquared(l, T) + c2 + White(sn2)."""
@@ -171,9 +182,11 @@ class FourierPeriodicEngine:
     def log_marginal_likelihood(self, theta: np.ndarray, t: np.ndarray, y: np.ndarray,
                                 grad: bool = True):
         """LML of centred (t, y) at log-hyper theta, and its gradient w.r.t. theta (if grad)."""
+        return self._lml(Hyper.from_log(theta), t, y, grad)
+
+    def _lml(self, h: Hyper, t: np.ndarray, y: np.ndarray, grad: bool):
         from scipy.linalg import cho_solve, cholesky
 
-        h = Hyper.from_log(theta)
         n = len(y)
         phi, lam, w, dw, ang, cos, sin = self._features(t, h)
         d = phi.shape[1]
@@ -214,6 +227,10 @@ class FourierPeriodicEngine:
     # -- GPEngine -----------------------------------------------------------------------------------
     def fit(self, t, y, init_hyper: Hyper, *, bounds: HyperBounds | None = None, optimize: bool = True,
             scan_period: bool = False) -> Hyper:
+        with _one_blas_thread():
+            return self._fit(t, y, init_hyper, bounds, optimize, scan_period)
+
+    def _fit(self, t, y, init_hyper: Hyper, bounds: HyperBounds | None, optimize: bool, scan_period: bool) -> Hyper:
         from scipy.optimize import minimize
 
         t = np.asarray(t, dtype=float)
@@ -253,8 +270,7 @@ class FourierPeriodicEngine:
                     h, self.optimizer_ok_ = Hyper.from_log(theta0), False
             except Exception:            # keep the warm start: a failed fit must never stop the rake
                 h, self.optimizer_ok_ = Hyper.from_log(theta0), False
-        self.lml_, (chol, beta, h) = self.log_marginal_likelihood(h.to_log(), tc, yc, grad=False)
-        self._state = (chol, beta, h)
+        self.lml_, self._state = self._lml(h, tc, yc, grad=False)
         self.hyper_ = h
         return h
 
@@ -282,7 +298,8 @@ class FourierPeriodicEngine:
         chol, beta, h = self._state
         phi, *_ = self._features(np.asarray(t_new, dtype=float) - self._t_ref, h)
         mean = phi @ beta + self._y_mean
-        v = solve_triangular(chol, phi.T, lower=True, check_finite=False)
+        with _one_blas_thread():
+            v = solve_triangular(chol, phi.T, lower=True, check_finite=False)
         var = np.sum(v * v, axis=0) + h.noise_var
         return mean, np.sqrt(var)
 

@@ -1,0 +1,195 @@
+"""Detector core: alarms on jamming ramps only, never before the first window or on the start
+transient; robust to NaN, spikes, jitter and dropped samples; split refit API."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.jamming_detector.core import Detector, DetectorConfig, despike, run_trace, sustained_max
+from services.jamming_detector.engines import FourierPeriodicEngine
+from services.jamming_detector.synthetic import synthetic_trace
+
+FS = 62.5
+PERIOD = 44.1          # samples: eq. S2 at CR = AV = 0.005 m, MV 0.5
+N, M = 300, 150        # window, horizon
+FIRST_SCORED = N // 4 + N
+
+
+def config(threshold=6.0, **kw) -> DetectorConfig:
+    kw = {"train_window": N, "horizon": M, "refit_every": 100, **kw}
+    return DetectorConfig(threshold=threshold, period_prior_s=PERIOD / FS, fs=FS, **kw)
+
+
+def test_for_rake_uses_eq_s2_prior():
+    from shared.trajectory import period_prior_samples
+
+    cfg = DetectorConfig.for_rake(4.0, cr=0.005, av=0.005, mv=0.5, train_window=N, horizon=M, refit_every=M)
+    assert cfg.period_prior_s == pytest.approx(period_prior_samples(0.005, 0.005, 0.5) / 62.5)
+    assert cfg.skip == N // 4 and cfg.min_samples == N // 4 + N + 1
+
+
+def test_no_alarm_on_clean_periodic_data():
+    tr = synthetic_trace(1800, PERIOD, FS, seed=11)
+    res = run_trace(tr.t_s, tr.f_xy, config())
+    assert res.alarm_index is None
+    assert res.n_scored == 1800 - FIRST_SCORED
+    z = res.z[np.isfinite(res.z)]
+    assert 0.7 < math.sqrt(np.mean(z * z)) < 1.5        # a calibrated GP: z ~ N(0, 1)
+
+
+def test_alarm_on_injected_jamming_ramp():
+    tr = synthetic_trace(1800, PERIOD, FS, seed=12, ramp_start=1300, ramp_gain=0.6)
+    res = run_trace(tr.t_s, tr.f_xy, config())
+    assert res.alarm_index is not None
+    assert 1300 <= res.alarm_index <= 1300 + 2 * FS     # within 2 s of the onset
+    assert res.alarm_t_s == pytest.approx(tr.t_s[res.alarm_index])
+
+
+def test_nothing_scored_or_alarmed_before_the_first_window():
+    tr = synthetic_trace(FIRST_SCORED + 50, PERIOD, FS, seed=13)
+    x = tr.f_xy.copy()
+    x[: FIRST_SCORED] += 50.0                   # would alarm at once if it were scored
+    det = Detector(config(threshold=0.5, min_consecutive=1))
+    decisions = [det.update(v, t) for v, t in zip(x, tr.t_s)]
+    assert not any(d.trained or d.alarm for d in decisions[:FIRST_SCORED])
+    assert all(d.trained for d in decisions[FIRST_SCORED:])
+    assert det.needs_refit() is False
+
+
+def test_start_transient_never_alarms():
+    # Static friction at the start: +8 N decaying over ~60 samples (paper Fig. 4-A/B).
+    tr = synthetic_trace(1500, PERIOD, FS, seed=14, transient=8.0, transient_tau=30)
+    res = run_trace(tr.t_s, tr.f_xy, config(threshold=6.0))
+    assert res.alarm_index is None
+    assert np.all(np.isnan(res.z[:FIRST_SCORED]))
+
+
+def test_nan_samples_are_skipped_and_counted():
+    tr = synthetic_trace(1500, PERIOD, FS, seed=15, nan_count=40)
+    t = tr.t_s.copy()
+    t[[500, 900]] = np.nan
+    res = run_trace(t, tr.f_xy, config())
+    assert res.stats["invalid"] == 42
+    assert res.alarm_index is None
+    assert np.isnan(res.z[500]) and np.isnan(res.z[900])
+    assert res.stats["unscored"] == 0             # dropouts do not run a horizon out
+
+
+def test_single_sample_spikes_need_consecutive_exceedances():
+    tr = synthetic_trace(1500, PERIOD, FS, seed=16, spikes=6, spike_height=3.0)
+    assert run_trace(tr.t_s, tr.f_xy, config(min_consecutive=2)).alarm_index is None
+    assert run_trace(tr.t_s, tr.f_xy, config(min_consecutive=1)).alarm_index is not None
+
+
+def test_jittered_and_dropped_samples_use_time_not_index():
+    tr = synthetic_trace(2200, PERIOD, FS, seed=17, time_jitter=0.15, ramp_start=1700)
+    keep = np.random.default_rng(0).random(2200) > 0.05          # 5 % of samples lost
+    keep[1700] = True
+    t, x = tr.t_s[keep], tr.f_xy[keep]
+    res = run_trace(t, x, config())
+    onset = int(np.flatnonzero(np.flatnonzero(keep) == 1700)[0])
+    assert res.alarm_index is not None and res.alarm_index >= onset
+    assert res.alarm_t_s - t[onset] < 2.0
+    clean = run_trace(t[:onset], x[:onset], config())
+    assert clean.alarm_index is None
+
+
+def test_out_of_order_timestamps_are_skipped():
+    det = Detector(config())
+    det.observe(5.0, 1.0)
+    d = det.observe(5.0, 0.5)
+    assert not d.trained and det.n_out_of_order == 1
+
+
+def test_force_drop_alarms_only_two_sided():
+    tr = synthetic_trace(1500, PERIOD, FS, seed=18, ramp_start=1100, ramp_gain=-0.8)
+    assert run_trace(tr.t_s, tr.f_xy, config()).alarm_index is None
+    two = run_trace(tr.t_s, tr.f_xy, config(two_sided=True))
+    assert two.alarm_index is not None and two.alarm_index >= 1100
+
+
+def test_split_api_matches_synchronous_update():
+    tr = synthetic_trace(1200, PERIOD, FS, seed=19, ramp_start=900)
+    sync = Detector(config())
+    zs = [sync.update(x, t).z for x, t in zip(tr.f_xy, tr.t_s)]
+    split = Detector(config())
+    zsplit = []
+    for x, t in zip(tr.f_xy, tr.t_s):
+        zsplit.append(split.observe(x, t).z)
+        if split.needs_refit():
+            window = split.take_window()
+            assert not split.needs_refit()          # one refit in flight at a time
+            split.install(split.refit(window))
+    assert np.allclose(zs, zsplit, equal_nan=True)
+    assert sync.first_alarm.index == split.first_alarm.index
+    assert split.n_refits == sync.n_refits > 1
+
+
+def test_stale_prediction_is_ignored_and_horizon_expires():
+    tr = synthetic_trace(FIRST_SCORED + 3 * M, PERIOD, FS, seed=20)
+    det = Detector(config(refit_every=M))
+    i = 0
+    while not det.needs_refit():
+        det.observe(tr.f_xy[i], tr.t_s[i])
+        i += 1
+    old_window = det.take_window()
+    old = det.refit(old_window)
+    det.install(old)
+    for _ in range(M):
+        det.observe(tr.f_xy[i], tr.t_s[i])
+        i += 1
+    newer = det.refit(det.take_window())
+    det.install(newer)
+    det.install(det.refit(old_window))             # a late, older result must not replace it
+    assert det.prediction is newer
+    # No more refits: samples past the horizon (plus its slack) are not scored.
+    decisions = [det.observe(tr.f_xy[j], tr.t_s[j]) for j in range(i, i + 2 * M)]
+    assert all(d.trained for d in decisions[: M])
+    assert not any(d.trained for d in decisions[-M // 2:])
+    assert det.n_unscored > 0
+
+
+class _BrokenEngine(FourierPeriodicEngine):
+    def __init__(self, fail_always: bool):
+        super().__init__()
+        self.fail_always = fail_always
+
+    def fit(self, t, y, init_hyper, *, bounds=None, optimize=True, scan_period=False):
+        if optimize or self.fail_always:
+            raise np.linalg.LinAlgError("boom")
+        return super().fit(t, y, init_hyper, optimize=False)
+
+
+def test_refit_failures_fall_back_and_never_raise():
+    tr = synthetic_trace(900, PERIOD, FS, seed=21)
+    res = run_trace(tr.t_s, tr.f_xy, config(), _BrokenEngine(fail_always=False))
+    assert res.n_scored > 0 and res.stats["fit_failures"] > 0
+    assert all(not p.optimized for p in res.predictions)
+    res = run_trace(tr.t_s, tr.f_xy, config(), _BrokenEngine(fail_always=True))
+    assert res.n_scored == 0 and res.alarm_index is None
+
+
+def test_despike_removes_glitches_but_keeps_the_pattern():
+    tr = synthetic_trace(600, PERIOD, FS, seed=22, noise=0.02)
+    y = tr.f_xy.copy()
+    y[[100, 333]] += 5.0
+    clean = despike(y)
+    assert abs(clean[100] - tr.clean[100]) < 0.3 and abs(clean[333] - tr.clean[333]) < 0.3
+    others = np.setdiff1d(np.arange(600), [100, 333])
+    assert np.max(np.abs(clean[others] - y[others])) < 0.1
+
+
+def test_sustained_max():
+    s = np.array([1.0, 5.0, 2.0, 4.0, 4.5, np.nan, 3.0])
+    assert sustained_max(s, 1) == 5.0
+    assert sustained_max(s, 2) == 4.0
+    assert sustained_max(s, 3) == 3.0        # NaN dropped: min(4.0, 4.5, 3.0)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError):
+        config(refit_every=M + 1)
+    with pytest.raises(ValueError):
+        config(optimize=False)
