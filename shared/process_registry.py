@@ -43,6 +43,7 @@ class Profile:
     clock: str
     routers: tuple[str, ...]
     description: str = ""
+    auth: bool = False                  # routers admit only sessions with credentials (shared/credentials.py)
 
 
 @dataclass(frozen=True)
@@ -68,7 +69,8 @@ def load_registry(path: str | Path = DEFAULT_REGISTRY) -> Registry:
     path = Path(path)
     data = tomllib.loads(path.read_text(encoding="utf-8"))
     defaults = data.get("defaults", {})
-    profiles = {name: Profile(name, p.get("clock", "wall"), tuple(p.get("routers", ())), p.get("description", ""))
+    profiles = {name: Profile(name, p.get("clock", "wall"), tuple(p.get("routers", ())), p.get("description", ""),
+                              bool(p.get("auth", False)))
                 for name, p in data.get("profiles", {}).items()}
     routers = {name: RouterSpec(name, int(r["port"]), r.get("config", ""))
                for name, r in data.get("routers", {}).items()}

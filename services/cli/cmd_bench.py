@@ -14,6 +14,7 @@ BENCHES: dict[str, str] = {
     "bus": "services.router.bench:bench_bus",
     "gp": "services.jamming_detector.bench:bench_gp",
     "logger": "services.logger.bench:bench_logger",
+    "link": "services.space_link.bench:bench_link",
 }
 
 

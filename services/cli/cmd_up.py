@@ -13,6 +13,9 @@ def register(sub) -> None:
     p.add_argument("--registry", default=None, help="process registry (default deploy/processes.toml)")
     p.add_argument("--log-dir", default=None, help="write each process's output to DIR/NAME.log")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--credentials", default=None,
+                   help="user:password file for profiles with auth (default $GRAINS_CREDENTIALS, "
+                        "~/.config/grains/credentials; sim: a generated dev default)")
     p.set_defaults(func=run_up)
 
     s = sub.add_parser("service", help="run one service in the foreground (what the supervisor runs)")
@@ -39,7 +42,7 @@ def run_up(args) -> int:
         raise CliError(f"unknown profile {args.profile!r}; known: {', '.join(sorted(reg.profiles))}")
     ground = args.port + 1 if args.port else None
     return up(args.profile, registry_path=args.registry, rover_port=args.port, ground_port=ground,
-              connect=args.connect, log_dir=args.log_dir, quiet=args.quiet)
+              connect=args.connect, log_dir=args.log_dir, quiet=args.quiet, credentials_file=args.credentials)
 
 
 def run_service_cmd(args) -> int:

@@ -53,6 +53,14 @@ class Managed:
         return self.proc.pid if self.proc and self.proc.poll() is None else None
 
 
+def _fill(arg: str, placeholders: dict[str, str]) -> str:
+    """Registry args may name `{ground_endpoint}`, `{ground_credentials}`, `{run_dir}`, ... (no str.format:
+    other braces in an argument stay as they are)."""
+    for name, value in placeholders.items():
+        arg = arg.replace("{" + name + "}", value)
+    return arg
+
+
 def python_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "services.cli.main", *args]
 
@@ -68,7 +76,8 @@ def port_open(port: int, timeout_s: float = 0.2) -> bool:
 class Supervisor:
     def __init__(self, registry: Registry, profile: str, *, rover_port: int | None = None,
                  ground_port: int | None = None, connect: str | None = None,
-                 extra_args: dict[str, list[str]] | None = None, log_dir: str | None = None):
+                 extra_args: dict[str, list[str]] | None = None, log_dir: str | None = None,
+                 credentials: dict[str, str] | None = None, run_dir: str = ""):
         self.registry = registry
         self.profile = registry.profiles[profile]
         self.ports = {
@@ -80,17 +89,25 @@ class Supervisor:
         self.lock = threading.RLock()
         self.children: list[Managed] = []
         env_extra = extra_args or {}
+        # segment -> credentials file: its router gets it as the dictionary, its clients present it
+        self.credentials = {seg: path for seg, path in (credentials or {}).items() if path}
+        placeholders = {"rover_endpoint": self.endpoint_for("rover"), "ground_endpoint": self.endpoint_for("ground"),
+                        "rover_credentials": self.credentials.get("rover", ""),
+                        "ground_credentials": self.credentials.get("ground", ""), "run_dir": run_dir}
         for rname in self.profile.routers:
             if rname == "rover" and connect:
                 continue
             r: RouterSpec = registry.routers[rname]
+            auth = ["--dictionary-file", self.credentials[rname]] if rname in self.credentials else []
             self.children.append(Managed(None, f"router_{rname}", python_cmd(
-                "router", "--port", str(self.ports[rname]), "--name", rname), is_router=True,
+                "router", "--port", str(self.ports[rname]), "--name", rname, *auth), is_router=True,
                 port=self.ports[rname]))
         for spec in registry.for_profile(profile):
             ep = self.endpoint_for(spec.segment)
+            auth = ["--credentials", self.credentials[spec.segment]] if spec.segment in self.credentials else []
+            own_args = [_fill(a, placeholders) for a in spec.args_for(profile)]
             argv = python_cmd("service", "--registry", str(registry.path), spec.name, "--connect", ep, "--clock", self.profile.clock,
-                              "--profile", profile, *spec.args_for(profile), *env_extra.get(spec.name, []))
+                              "--profile", profile, *auth, *own_args, *env_extra.get(spec.name, []))
             self.children.append(Managed(spec, spec.name, argv))
 
     def endpoint_for(self, segment: str) -> str:

@@ -6,11 +6,14 @@ Publishes: rover/supervisor/status (1 Hz) and answers it as a query for `grains 
 from __future__ import annotations
 
 import logging
+import shutil
 import signal
 import sys
+import tempfile
 import threading
 import time
 
+from shared import credentials
 from shared import topics as T
 from shared.bus import ZenohBus
 from shared.messages import ProcessStatus, SupervisorStatus
@@ -21,12 +24,34 @@ from services.supervisor.core import Supervisor, render_table
 log = logging.getLogger("grains.supervisor")
 
 
+def _auth_files(prof, run_dir: str, connect, explicit) -> dict[str, str]:
+    """segment -> credentials file, for a profile with `auth = true` (shared/credentials.py).
+    An external rover router (--connect) gets credentials only if some are configured."""
+    if not prof.auth:
+        return {}
+    path = str(credentials.resolve_for_profile(prof.name, run_dir, explicit))
+    files = {seg: path for seg in prof.routers}
+    if connect and credentials.find(explicit) is None:
+        files.pop("rover", None)
+    return files
+
+
 def up(profile: str, *, registry_path=None, rover_port=None, ground_port=None, connect=None,
-       log_dir=None, extra_args=None, until=None, quiet=False) -> int:
+       log_dir=None, extra_args=None, until=None, quiet=False, credentials_file=None) -> int:
     """Run until SIGINT/SIGTERM (or until `until()` returns True). Returns the exit code."""
     registry = load_registry(registry_path) if registry_path else load_registry()
+    own_run_dir = None if log_dir else tempfile.mkdtemp(prefix="grains-run-")
+    run_dir = log_dir or own_run_dir
+    try:
+        auth = _auth_files(registry.profiles[profile], run_dir, connect, credentials_file)
+    except credentials.CredentialsError as exc:
+        print(f"grains up: error: {exc}", file=sys.stderr)
+        return 2
     sup = Supervisor(registry, profile, rover_port=rover_port, ground_port=ground_port, connect=connect,
-                     log_dir=log_dir, extra_args=extra_args)
+                     log_dir=log_dir, extra_args=extra_args, credentials=auth, run_dir=run_dir)
+    if auth and not quiet:
+        print(f"[supervisor] routers require credentials; other grains commands: "
+              f"export {credentials.ENV_VAR}={next(iter(auth.values()))}", flush=True)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -44,7 +69,8 @@ def up(profile: str, *, registry_path=None, rover_port=None, ground_port=None, c
                 continue
             if seg == "rover" and "rover" not in sup.profile.routers and not connect:
                 continue
-            bus = ZenohBus("supervisor", client_config(sup.endpoint_for(seg)))
+            creds = credentials.load(auth[seg]) if seg in auth else None
+            bus = ZenohBus("supervisor", client_config(sup.endpoint_for(seg), credentials=creds))
             bus.subscribe(hb_topic, lambda hb, _k: sup.on_heartbeat(hb.service))
             buses.append(bus)
     status_pub = None
@@ -84,5 +110,7 @@ def up(profile: str, *, registry_path=None, rover_port=None, ground_port=None, c
         for bus in buses:
             bus.close()
         took = sup.stop()
+        if own_run_dir:
+            shutil.rmtree(own_run_dir, ignore_errors=True)
         print(f"[supervisor] stopped every process in {took:.2f} s", flush=True)
     return 0

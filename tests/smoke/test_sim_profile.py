@@ -7,6 +7,7 @@ import time
 
 import pytest
 
+from shared import credentials
 from shared import topics as T
 from shared.bus import ZenohBus
 from shared.process_registry import load_registry
@@ -30,7 +31,11 @@ def test_sim_profile_up_kill_restart_and_stop(tmp_path, procs):
     up = procs.start(grains_cmd("up", "--profile", "sim", "--port", str(port), "--quiet",
                                 "--log-dir", str(tmp_path / "logs")),
                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    bus = ZenohBus("smoke-test", client_config(endpoint(port)), retry_s=20.0)
+    # the sim profile's routers require credentials: a dev default generated into the run (log) dir
+    creds_file = wait_until(lambda: (f := tmp_path / "logs" / "credentials").is_file() and f, 30,
+                            what="dev credentials written by grains up")
+    bus = ZenohBus("smoke-test", client_config(endpoint(port), credentials=credentials.load(creds_file)),
+                   retry_s=20.0)
     try:
         def all_alive():
             alive = {k.rsplit("/", 1)[-1] for pattern in (f"{T.LIVELINESS_PREFIX}/*", f"{T.GROUND_LIVELINESS_PREFIX}/*")

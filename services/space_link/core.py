@@ -1,0 +1,250 @@
+"""The space link's store-and-forward protocol (pure: no zenoh, no wall clock; time comes in as ns).
+
+Rover side: every DownlinkSummary offered by the summariser goes into a persistent `Outbox` first
+(sqlite3, see below) and gets the link's own dense sequence number `summary_seq` in the link's
+sequence space `link_epoch`. The summariser hears an intake acknowledgement and stops re-offering it.
+Then the summary is transmitted through the simulated downlink `Channel` (one-way light delay,
+bandwidth, random loss, outage windows) and retransmitted until the ground's `LinkAck` for that
+seq comes back through the uplink `Channel` (same delay, loss and outages). A retransmission is
+due `rto` after the previous copy finished leaving the transmitter; `rto` must exceed the round trip
+(2 x delay + serialisation), the default is 2.5 x delay + 1 s. During a scheduled outage the rover
+holds its queue (contact windows are known in advance, like DSN passes); frames that are already in
+flight keep flying. Anything put on the air during an outage (e.g. a ground ack) is lost.
+
+Ground side (services/ground_station/core.py `GroundLedger`): dedups by (link_epoch, summary_seq),
+delivers in order, holds back out-of-order summaries, and acks every copy it has stored.
+
+Why sqlite3 for the outbox: one transaction per intake/ack is atomic and durable (WAL,
+synchronous=FULL), so a SIGKILL at any instant leaves either the old or the new state, never a torn
+record; lookups by seq and by digest are indexed; it is in the stdlib. An append-only journal would
+need our own framing, torn-tail recovery, fsync discipline and compaction for the same guarantees.
+
+Why the epoch: if the outbox file is ever replaced (new rover disk, wiped state), its seqs restart at
+1; the ground must not take them for duplicates of the old queue's. The epoch is a random id created
+with the outbox and stamped on every summary and ack.
+
+What a restart of the link process loses: frames in flight on the simulated radio (as a real one
+would). Everything unacknowledged is still in the outbox and is transmitted again at start.
+"""
+from __future__ import annotations
+
+import hashlib
+import heapq
+import secrets
+import sqlite3
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shared.messages import DownlinkSummary, LinkAck
+
+NS = 1_000_000_000
+DELAY_PRESETS_S = {"moon": 1.3, "mars-min": 3 * 60.0, "mars-max": 22 * 60.0}
+
+
+def parse_delay(text: str) -> float:
+    """`moon`, `mars-min`, `mars-max` or a number of seconds."""
+    if text in DELAY_PRESETS_S:
+        return DELAY_PRESETS_S[text]
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"delay must be one of {sorted(DELAY_PRESETS_S)} or seconds, not {text!r}") from None
+    if value < 0:
+        raise ValueError("delay must be >= 0")
+    return value
+
+
+@dataclass(frozen=True)
+class LinkParams:
+    delay_s: float = DELAY_PRESETS_S["moon"]
+    bandwidth_bps: float | None = 1024.0          # bytes per second, None = unlimited
+    loss: float = 0.0                             # probability a frame is lost
+    outages: tuple[tuple[float, float], ...] = ()  # (start_s, duration_s) after the link's start
+    rto_s: float | None = None                    # retransmission timeout; None = 2.5 x delay + 1 s
+    seed: int = 0
+
+    @property
+    def rto(self) -> float:
+        return self.rto_s if self.rto_s is not None else 2.5 * self.delay_s + 1.0
+
+
+@dataclass
+class ChannelStats:
+    frames: int = 0
+    bytes: int = 0
+    lost_random: int = 0
+    lost_outage: int = 0
+    delivered: int = 0
+
+
+class Channel:
+    """One direction of the delayed link. Frames leave one after another at `bandwidth_bps`."""
+
+    def __init__(self, params: LinkParams, start_ns: int, rng: np.random.Generator):
+        self.params = params
+        self.start_ns = start_ns
+        self.rng = rng
+        self.free_at_ns = start_ns
+        self._in_flight: list[tuple[int, int, bytes]] = []   # (arrival_ns, order, payload)
+        self._order = 0
+        self.stats = ChannelStats()
+
+    def in_outage(self, t_ns: int) -> bool:
+        t = (t_ns - self.start_ns) / NS
+        return any(start <= t < start + dur for start, dur in self.params.outages)
+
+    def outage_end_ns(self, t_ns: int) -> int:
+        t = (t_ns - self.start_ns) / NS
+        ends = [start + dur for start, dur in self.params.outages if start <= t < start + dur]
+        return self.start_ns + int(max(ends) * NS) if ends else t_ns
+
+    def send(self, payload: bytes, now_ns: int) -> int:
+        """Put a frame on the air; returns when it has finished leaving (for retransmission timers)."""
+        tx_start = max(now_ns, self.free_at_ns)
+        bw = self.params.bandwidth_bps
+        tx_end = tx_start + (int(len(payload) / bw * NS) if bw else 0)
+        self.free_at_ns = tx_end
+        self.stats.frames += 1
+        self.stats.bytes += len(payload)
+        if self.in_outage(tx_start):
+            self.stats.lost_outage += 1
+        elif self.params.loss > 0 and self.rng.random() < self.params.loss:
+            self.stats.lost_random += 1
+        else:
+            heapq.heappush(self._in_flight, (tx_end + int(self.params.delay_s * NS), self._order, payload))
+            self._order += 1
+        return tx_end
+
+    def due(self, now_ns: int) -> list[bytes]:
+        out = []
+        while self._in_flight and self._in_flight[0][0] <= now_ns:
+            out.append(heapq.heappop(self._in_flight)[2])
+        self.stats.delivered += len(out)
+        return out
+
+    @property
+    def in_flight(self) -> int:
+        return len(self._in_flight)
+
+
+class Outbox:
+    """The rover's persistent queue of summaries not yet acknowledged by the ground."""
+
+    def __init__(self, path: str = ":memory:"):
+        self._db = sqlite3.connect(path, check_same_thread=False, isolation_level=None)
+        self._lock = threading.Lock()
+        with self._lock:
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=FULL")
+            self._db.execute("CREATE TABLE IF NOT EXISTS meta (k TEXT PRIMARY KEY, v TEXT)")
+            # payload is cleared once acked; the row (seq, digest) stays so a late re-offer is no new summary
+            self._db.execute("CREATE TABLE IF NOT EXISTS outbox (seq INTEGER PRIMARY KEY AUTOINCREMENT, "
+                             "digest TEXT UNIQUE NOT NULL, payload BLOB, acked INTEGER NOT NULL DEFAULT 0)")
+            self._db.execute("INSERT OR IGNORE INTO meta VALUES ('epoch', ?)", (secrets.token_hex(4),))
+            self.epoch: str = self._db.execute("SELECT v FROM meta WHERE k='epoch'").fetchone()[0]
+            # in-memory mirror of the unacked rows: the link scans it every step
+            self._pending: dict[int, bytes] = dict(
+                self._db.execute("SELECT seq, payload FROM outbox WHERE acked=0 ORDER BY seq"))
+
+    def intake(self, payload: bytes) -> tuple[int, bool]:
+        """Store an offered summary; returns (link seq, newly stored). Re-offers return the old seq."""
+        digest = hashlib.sha256(payload).hexdigest()
+        summary = DownlinkSummary.model_validate_json(payload)
+        with self._lock:
+            row = self._db.execute("SELECT seq FROM outbox WHERE digest=?", (digest,)).fetchone()
+            if row:
+                return row[0], False
+            self._db.execute("BEGIN IMMEDIATE")
+            seq = self._db.execute("INSERT INTO outbox (digest) VALUES (?)", (digest,)).lastrowid
+            stamped = summary.model_copy(update={"summary_seq": seq, "link_epoch": self.epoch})
+            encoded = stamped.model_dump_json().encode()
+            self._db.execute("UPDATE outbox SET payload=? WHERE seq=?", (encoded, seq))
+            self._db.execute("COMMIT")
+            self._pending[seq] = encoded
+        return seq, True
+
+    def pending(self) -> list[tuple[int, bytes]]:
+        with self._lock:
+            return list(self._pending.items())     # seqs only grow: insertion order is seq order
+
+    def ack(self, seq: int) -> bool:
+        """Mark acknowledged; True if it was pending."""
+        with self._lock:
+            if seq not in self._pending:
+                return False
+            self._db.execute("UPDATE outbox SET acked=1, payload=NULL WHERE seq=?", (seq,))
+            del self._pending[seq]
+            return True
+
+    def counts(self) -> dict[str, int]:
+        with self._lock:
+            total, acked = self._db.execute("SELECT COUNT(*), COALESCE(SUM(acked), 0) FROM outbox").fetchone()
+        return {"queued_total": total, "acked": acked, "pending": total - acked}
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+
+@dataclass
+class StepResult:
+    to_ground: list[bytes] = field(default_factory=list)      # summaries arriving on the ground now
+    acks_to_rover: list[LinkAck] = field(default_factory=list)  # ground acks arriving on the rover now
+
+
+class SpaceLink:
+    """Both ends of the link: outbox + downlink channel, and the uplink channel carrying acks back."""
+
+    def __init__(self, outbox: Outbox, params: LinkParams, start_ns: int):
+        self.outbox = outbox
+        self.params = params
+        rng = np.random.default_rng(params.seed)
+        self.down = Channel(params, start_ns, rng)
+        self.up = Channel(params, start_ns, rng)
+        self._last_tx_end: dict[int, int] = {}   # seq -> when its latest copy finished leaving
+        self.retransmissions = 0
+        self.foreign_acks = 0
+        self._lock = threading.Lock()
+
+    def offer(self, payload: bytes) -> tuple[int, bool]:
+        """A summary from the rover network: persist it (the caller then acks the intake)."""
+        return self.outbox.intake(payload)
+
+    def ground_ack(self, payload: bytes, now_ns: int) -> None:
+        """An ack published on the ground network: put it on the uplink."""
+        with self._lock:
+            self.up.send(payload, now_ns)
+
+    def step(self, now_ns: int) -> StepResult:
+        out = StepResult()
+        with self._lock:
+            out.to_ground = self.down.due(now_ns)
+            for raw in self.up.due(now_ns):
+                ack = LinkAck.model_validate_json(raw)
+                if ack.link_epoch != self.outbox.epoch:
+                    self.foreign_acks += 1
+                    continue
+                if self.outbox.ack(ack.summary_seq):
+                    self._last_tx_end.pop(ack.summary_seq, None)
+                out.acks_to_rover.append(ack)
+            if self.down.in_outage(now_ns):
+                return out     # scheduled outage: hold the queue
+            rto_ns = int(self.params.rto * NS)
+            for seq, payload in self.outbox.pending():
+                last = self._last_tx_end.get(seq)
+                if last is not None and now_ns < last + rto_ns:
+                    continue
+                if last is not None:
+                    self.retransmissions += 1
+                self._last_tx_end[seq] = self.down.send(payload, now_ns)
+        return out
+
+    def stats(self) -> dict[str, float]:
+        d = {f"down_{k}": v for k, v in vars(self.down.stats).items()}
+        d.update({f"up_{k}": v for k, v in vars(self.up.stats).items()})
+        d.update(self.outbox.counts())
+        d.update(retransmissions=self.retransmissions, foreign_acks=self.foreign_acks,
+                 in_flight=self.down.in_flight)
+        return d
