@@ -42,6 +42,9 @@ def test_round_trip_of_every_logged_type_with_valid_json_schemas(tmp_path):
             assert s.encoding == "jsonschema"
             schema = json.loads(s.data)
             jsonschema.Draft202012Validator.check_schema(schema)
+            # Foxglove: a top-level object schema; only internal $refs (#/$defs/...) are supported
+            assert schema["type"] == "object"
+            assert all(ref.startswith("#/$defs/") for ref in re.findall(r'"\$ref":\s*"([^"]*)"', s.data.decode()))
             validators[sid] = jsonschema.Draft202012Validator(schema)
         # one channel per key, json encoding, topic = the zenoh key
         assert {c.topic for c in summary.channels.values()} == {k for k, _ in records}
