@@ -137,10 +137,10 @@ class _Planner:
 
     def next_action(self) -> Action:
         if self.slides_done >= self.config.max_slides:
-            return Done("slide budget used")
-        if self.actions_done >= self.max_actions:
-            return Done("action budget used")
-        if self._pending is None:
+            self._pending = Done("slide budget used")
+        elif self.actions_done >= self.max_actions:
+            self._pending = Done("action budget used")
+        elif self._pending is None:
             self._pending = self._plan_first()
         return self._pending
 

@@ -1,0 +1,171 @@
+"""Workflow rules of the BPES explorer (paper fig. S4 / text S8), driven by scripted outcomes."""
+import math
+
+import numpy as np
+import pytest
+
+from services.explorer import Done, Explorer, ExplorerConfig, MapConfig, Rake, RakeOutcome, SafetyPolicy
+
+BOUNDS = ((0.05, 0.44), (0.05, 0.42))
+X_INIT = (0.06, 0.06)
+
+
+def make(max_slides=10, safety=None, **kw) -> Explorer:
+    cfg = ExplorerConfig(bounds=BOUNDS, x_init=X_INIT, max_slides=max_slides, seed=3,
+                         map=MapConfig(max_zero_obs=150), **kw)
+    return Explorer(cfg, safety)
+
+
+def samples(a, b, spacing=0.01):
+    n = max(1, int(math.dist(a, b) / spacing))
+    return [(a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n) for k in range(n + 1)]
+
+
+def reached(action: Rake) -> RakeOutcome:
+    return RakeOutcome(True, False, action.goal, samples(action.start, action.goal))
+
+
+def alarm_at(action: Rake, fraction: float) -> tuple[RakeOutcome, tuple]:
+    stop = tuple(np.add(action.start, fraction * np.subtract(action.goal, action.start)))
+    return RakeOutcome(True, True, stop, samples(action.start, stop)), stop
+
+
+def failed(action: Rake) -> RakeOutcome:
+    return RakeOutcome(False, False, action.penetrate_at)
+
+
+def along(p, a, b) -> float:
+    """Signed position of p on the line a->b (0 at a, 1 at b) and its distance off the line."""
+    d = np.subtract(b, a)
+    t = float(np.dot(np.subtract(p, a), d) / np.dot(d, d))
+    off = float(np.hypot(*(np.subtract(p, a) - t * d)))
+    return t, off
+
+
+def test_first_rake_penetrates_at_x_init_towards_a_random_goal():
+    ex = make()
+    a = ex.next_action()
+    assert isinstance(a, Rake) and a.kind == "spiral"
+    assert a.penetrate_at == X_INIT and a.start == X_INIT
+    assert math.dist(a.start, a.goal) >= ex.config.min_first_goal_m - 1e-9
+    assert ex.map.in_bounds(a.goal)
+    assert ex.next_action() == a   # pure: asking twice does not advance the machine
+
+
+def test_goal_reached_continues_from_current_position_without_penetration():
+    ex = make()
+    a = ex.next_action()
+    ex.report(reached(a))
+    b = ex.next_action()
+    assert isinstance(b, Rake) and b.penetrate_at is None
+    assert b.start == a.goal
+    assert ex.slides_done == 1
+
+
+def test_absence_every_cm_and_presence_at_alarm_stop():
+    ex = make()
+    a = ex.next_action()
+    outcome, stop = alarm_at(a, 0.6)
+    ex.report(outcome)
+    pts, y = ex.map.observations()
+    zeros, sevens = pts[y == 0], pts[y == 7]
+    assert np.allclose(sevens, [stop])
+    # one 0 per 1 cm cell of raking; nothing recorded as absent within 5 mm of the stop
+    expected = len({(math.floor(x / 0.01), math.floor(yy / 0.01)) for x, yy in outcome.path_xy_samples
+                    if math.dist((x, yy), stop) > 0.005})
+    assert len(zeros) == expected >= 0.6 * math.dist(a.start, a.goal) / 0.01 * 0.7
+    assert np.min(np.hypot(*(zeros - np.asarray(stop)).T)) > 0.005
+    assert ex.map.mean_at(stop)[0] > ex.map.mean_at(a.start)[0] + 2.0
+
+
+def test_alarm_swaps_start_and_goal_and_penetrates_beyond_the_shadow():
+    ex = make()
+    a = ex.next_action()
+    outcome, stop = alarm_at(a, 0.5)
+    ex.report(outcome)
+    b = ex.next_action()
+    assert isinstance(b, Rake) and b.penetrate_at == b.start
+    assert ex.x_p == pytest.approx(stop)
+    # x_e lies on the ray x_p -> previous goal, at least shadow+sensing beyond x_p (or at the area edge)
+    t, off = along(b.start, stop, a.goal)
+    assert off < 1e-6 and t >= 1.0 - 1e-6 or not ex.map.in_bounds(b.start, margin=-1e-6)
+    assert math.dist(b.start, stop) >= min(ex.safety.shadow_length, math.dist(stop, a.goal)) - 1e-6
+    # it rakes back towards the previous start, over the alarm point's side
+    t_goal, off_goal = along(b.goal, b.start, a.start)
+    assert off_goal < 1e-6 and 0 < t_goal <= 1.0 + 1e-9
+    assert ex.safety.check_penetration(b.start).ok
+
+
+def test_failed_penetration_steps_x_e_towards_the_goal_then_returns_to_x_init():
+    safety = SafetyPolicy(shadow_length=0.0)     # isolate the stepping rule from the shadow rule
+    ex = make(safety=safety, restart="init", step_m=0.02, xp_range_m=0.04)
+    ex.report(reached(ex.next_action()))         # leaves x_init area, no alarm yet
+    a = ex.next_action()
+    outcome, stop = alarm_at(a, 0.3)
+    ex.report(outcome)
+    b = ex.next_action()
+    x_e0 = b.penetrate_at
+    seen = [x_e0]
+    for _ in range(200):
+        ex.report(failed(b))
+        b = ex.next_action()
+        if b.penetrate_at is None or math.dist(b.penetrate_at, ex.config.x_init) < 1e-9:
+            break
+        step = math.dist(seen[-1], b.penetrate_at)
+        assert step == pytest.approx(0.02, abs=1e-9) or step % 0.02 == pytest.approx(0, abs=1e-9)
+        t_prev, _ = along(seen[-1], x_e0, a.start)
+        t_new, off = along(b.penetrate_at, x_e0, a.start)
+        assert t_new > t_prev and off < 1e-6    # moved towards the goal (old start), on the line
+        seen.append(b.penetrate_at)
+    assert b.penetrate_at == ex.config.x_init and b.reason.startswith("restart")
+    assert len(seen) >= 2
+    # every further step before x_p's range was skipped as unsafe (penetration or clipped rake)
+    p = ex._step_towards_goal(seen[-1])
+    while math.dist(p, stop) > 0.04:
+        assert not (ex.safety.check_penetration(p).ok and ex.safety.clip_rake(p, a.start) is not None)
+        p = ex._step_towards_goal(p)
+    assert ex.slides_done == 2                                      # failed penetrations are no slides
+
+
+def test_alarm_on_the_return_rake_restarts_from_a_safe_raked_point():
+    ex = make()
+    a = ex.next_action()
+    outcome, _ = alarm_at(a, 0.5)
+    ex.report(outcome)
+    b = ex.next_action()
+    outcome_b, _ = alarm_at(b, 0.3)
+    ex.report(outcome_b)
+    c = ex.next_action()
+    assert isinstance(c, Rake) and c.reason.startswith("restart")
+    assert c.penetrate_at == c.start and ex.safety.check_penetration(c.start).ok
+    raked = [X_INIT] + [p for path in ex.paths for p in path]
+    assert min(math.dist(c.start, p) for p in raked) < 1e-9       # a physically visited point
+    assert ex.phase == "explore"
+
+
+def test_slide_budget_counts_penetrated_rakes_only():
+    ex = make(max_slides=3)
+    for _ in range(3):
+        a = ex.next_action()
+        assert isinstance(a, Rake)
+        ex.report(reached(a))
+    assert isinstance(ex.next_action(), Done) and ex.slides_done == 3
+
+
+def test_action_budget_bounds_endless_penetration_failures():
+    ex = make(max_slides=2, max_actions_per_slide=3)
+    for _ in range(100):
+        a = ex.next_action()
+        if isinstance(a, Done):
+            break
+        ex.report(failed(a) if a.penetrate_at is not None else reached(a))
+    assert isinstance(ex.next_action(), Done)
+    assert ex.actions_done <= 6
+
+
+def test_report_without_pending_rake_is_an_error():
+    ex = make(max_slides=1)
+    ex.report(reached(ex.next_action()))
+    assert isinstance(ex.next_action(), Done)
+    with pytest.raises(RuntimeError):
+        ex.report(RakeOutcome(True, False, (0.1, 0.1)))
