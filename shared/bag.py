@@ -12,7 +12,7 @@ are those of services/logger: one channel per Zenoh key, JSON messages, JSON-Sch
   recover(path, out)              salvage every complete chunk of a file whose writer died
 
 `topics` filters accept registry names ("wrench", "heartbeat") or key expressions
-("rover/health/*"). A file whose writer died has no summary: info/iter raise BagError and say
+(`Topic.pattern`, or any zenoh wildcard expression). A file whose writer died has no summary: info/iter raise BagError and say
 to run `grains bag recover`.
 """
 from __future__ import annotations

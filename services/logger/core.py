@@ -4,7 +4,7 @@ No zenoh here: the service shell (services/logger/main.py) feeds `IngestQueue.of
 subscriber callbacks and runs `IngestQueue.drain_into(recorder)` in its writer loop.
 
 File layout (what Foxglove and shared/bag.py expect):
-  * one channel per concrete Zenoh key (topic = the key, e.g. "rover/health/detector"),
+  * one channel per concrete Zenoh key (topic = the key; a heartbeat key per service),
     message encoding "json", channel metadata {"topic_name", "schema_version"};
   * one schema per message type, encoding "jsonschema", the pydantic `model_json_schema()`;
   * log_time = receive wall time (ns), publish_time = header.wall_ns, sequence = header.seq;
