@@ -346,7 +346,7 @@ class TraceResult:
     alarm_t_s: float | None
     max_stat: float                # NaN if nothing was scored
     n_scored: int
-    predictions: list[Prediction] = field(default_factory=list)
+    predictions: list[Prediction] = field(default_factory=list)   # the ones that scored samples
     stats: dict = field(default_factory=dict)
 
 
@@ -362,11 +362,10 @@ def run_trace(t_s, x, config: DetectorConfig, engine: GPEngine | None = None) ->
     for i in range(len(x)):
         d = det.observe(x[i], t_s[i])
         z[i] = d.z
+        if d.trained and (not preds or preds[-1] is not det.prediction):
+            preds.append(det.prediction)
         if det.needs_refit():
-            p = det.refit(det.take_window())
-            det.install(p)
-            if p is not None and det.prediction is p:
-                preds.append(p)
+            det.install(det.refit(det.take_window()))
     stat = np.abs(z) if config.two_sided else z
     scored = np.isfinite(stat)
     fa = det.first_alarm

@@ -1,0 +1,112 @@
+"""Offline calibration (Table 2): per-MV RMSE of z-scores, MV* = argmin, threshold = max z at MV*."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from services.jamming_detector.calibration import Calibration, CalibrationRun, calibrate, format_table
+from services.jamming_detector.core import run_trace
+from services.jamming_detector.synthetic import synthetic_trace
+from shared.trajectory import period_prior_samples
+
+CR = AV = 0.005            # short periods (31..110 samples) so 300-sample windows hold several
+MVS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
+CLEAN_MV = 0.4
+N, M = 300, 150
+LENGTH = N // 4 + N + 4 * M
+
+
+def object_free_run(mv: float, seed: int, clean: bool) -> CalibrationRun:
+    tr = synthetic_trace(LENGTH, period_prior_samples(CR, AV, mv), seed=seed, noise=0.08)
+    f = tr.f_xy
+    if not clean:
+        # A drag pattern that keeps changing (fig. S3 randomness): the amplitude jumps every 130
+        # samples, so a window never quite predicts the next segment.
+        rng = np.random.default_rng(seed + 100)
+        gain = rng.uniform(0.5, 1.5, LENGTH // 130 + 1)[np.arange(LENGTH) // 130]
+        f = f + (gain - 1.0) * (tr.clean - 5.0)
+    return CalibrationRun(mv=mv, t_s=tr.t_s, f_xy=f, source=f"synthetic-{mv}")
+
+
+@pytest.fixture(scope="module")
+def runs():
+    return [object_free_run(mv, seed=i, clean=(mv == CLEAN_MV)) for i, mv in enumerate(MVS)]
+
+
+@pytest.fixture(scope="module")
+def cal(runs):
+    return calibrate(runs, CR, AV, train_window=N, horizon=M, material="synthetic sand")
+
+
+def test_calibration_picks_the_cleanest_mv(cal):
+    assert [r.mv for r in cal.rows] == list(MVS)
+    assert cal.mv_star == CLEAN_MV
+    best = min(cal.rows, key=lambda r: r.rmse)
+    assert best.mv == CLEAN_MV
+    others = [r.rmse for r in cal.rows if r.mv != CLEAN_MV]
+    assert best.rmse < 0.8 * min(others)
+
+
+def test_threshold_and_period_come_from_mv_star(cal):
+    row = next(r for r in cal.rows if r.mv == cal.mv_star)
+    assert cal.threshold == row.max_z_sustained
+    assert row.max_z_sustained <= row.max_z
+    assert cal.t_star == pytest.approx(period_prior_samples(CR, AV, CLEAN_MV))
+    assert abs(cal.t_star_fit / (0.99 * cal.t_star) - 1) < 0.05     # synthetic true period
+    assert all(r.n_segments == 4 and r.n_scored == 4 * M for r in cal.rows)
+    assert (cal.cr, cal.av, cal.train_window, cal.horizon, cal.refit_every) == (CR, AV, N, M, M)
+    assert cal.start_skip == N // 4 and cal.engine == "fast"
+
+
+def test_detector_with_calibrated_threshold_is_silent_on_calibration_data(cal, runs):
+    run = next(r for r in runs if r.mv == cal.mv_star)
+    cfg = cal.detector_config(CR, AV, cal.mv_star)
+    res = run_trace(run.t_s, run.f_xy, cfg)
+    assert res.alarm_index is None
+    # The same rake continued into a jamming ramp: silent on the calibrated part, alarm on the ramp.
+    ramp = synthetic_trace(LENGTH + 300, period_prior_samples(CR, AV, cal.mv_star), seed=MVS.index(CLEAN_MV),
+                           noise=0.08, ramp_start=LENGTH, ramp_gain=1.0)
+    assert np.allclose(ramp.f_xy[:LENGTH], run.f_xy)
+    assert run_trace(ramp.t_s, ramp.f_xy, cfg).alarm_index >= LENGTH
+
+
+def test_paper_rule_threshold_is_plain_max_z(runs):
+    cal1 = calibrate(runs[2:4], CR, AV, train_window=N, horizon=M, min_consecutive=1, threshold_margin=0.5)
+    row = next(r for r in cal1.rows if r.mv == cal1.mv_star)
+    assert row.max_z_sustained == row.max_z
+    assert cal1.threshold == pytest.approx(row.max_z + 0.5)
+
+
+def test_save_load_round_trip(cal, tmp_path):
+    path = tmp_path / "cal.json"
+    cal.save(path)
+    data = json.loads(path.read_text())
+    for key in ("material", "rows", "mv_star", "t_star", "threshold", "cr", "av", "fs", "train_window",
+                "horizon", "engine", "created"):
+        assert key in data
+    assert Calibration.load(path) == cal
+
+
+def test_table_lists_every_mv_and_marks_the_choice(cal):
+    text = format_table(cal)
+    lines = text.splitlines()
+    assert sum(line.startswith("* ") for line in lines) == 1
+    assert f"MV* = {CLEAN_MV:g}" in text
+    assert len(lines) == 2 + len(MVS) + 1
+
+
+def test_runs_too_short_or_missing_are_rejected():
+    with pytest.raises(ValueError, match="no calibration runs"):
+        calibrate([], CR, AV)
+    short = object_free_run(0.5, seed=0, clean=True)
+    short = CalibrationRun(0.5, short.t_s[:N], short.f_xy[:N], "short.csv")
+    with pytest.raises(ValueError, match="short.csv: 300 valid samples, need at least 376"):
+        calibrate([short], CR, AV, train_window=N, horizon=M)
+
+
+def test_repeated_mv_runs_are_pooled():
+    a, b = object_free_run(0.5, 1, True), object_free_run(0.5, 2, True)
+    cal = calibrate([a, b], CR, AV, train_window=N, horizon=M)
+    assert len(cal.rows) == 1 and cal.rows[0].n_segments == 8
