@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+from shared import topics as T
 from shared.bus import ZenohBus
 from shared.credentials import load
 from shared.process_registry import REPO_ROOT
@@ -102,7 +103,7 @@ class LinkRig:
             self.ground_bus = ZenohBus("rig", client_config(endpoint(self.ground_port), credentials=creds))
             self.start_ground()
             self.start_link()
-            self.wait_alive(["rover/alive/space_link", "ground/alive/ground_station"])
+            self.wait_alive([T.liveliness_key("space_link"), T.liveliness_key("ground_station", "ground")])
         except BaseException:
             self.__exit__()
             raise
@@ -111,7 +112,8 @@ class LinkRig:
     def wait_alive(self, keys: list[str], timeout_s: float = 30.0) -> None:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            have = set(self.rover_bus.liveliness_get("rover/alive/*")) | set(self.ground_bus.liveliness_get("ground/alive/*"))
+            have = (set(self.rover_bus.liveliness_get(f"{T.LIVELINESS_PREFIX}/*"))
+                    | set(self.ground_bus.liveliness_get(f"{T.GROUND_LIVELINESS_PREFIX}/*")))
             if all(k in have for k in keys):
                 return
             time.sleep(0.1)          # polling liveliness with a deadline

@@ -29,7 +29,7 @@ NS = 1_000_000_000
 FAIL_SAFE_OUTCOMES = {RakeOutcome.STALE_FORCE, RakeOutcome.DETECTOR_DEADMAN, RakeOutcome.DETECTOR_NOT_ARMED,
                       RakeOutcome.PENETRATION_FAILED, RakeOutcome.FORCE_LIMIT}
 # A stamped header at its largest plausible size, so the budget covers the envelope too.
-_HEADER_RESERVE = Header(schema_name=DownlinkSummary.SCHEMA, schema_version=99, stamp_ns=10**19, wall_ns=10**19,
+_HEADER_RESERVE = Header(schema_name=DownlinkSummary.SCHEMA, schema_version=DownlinkSummary.VERSION, stamp_ns=10**19, wall_ns=10**19,
                          seq=10**9, source="summariser_xxxxxxxx", valid=False)
 
 

@@ -43,27 +43,27 @@ class SummariserService(Service):
             self.intake.acked(seq)
 
     def run(self):
-        window_ns = int(self.args.window_s * 1e9)
-        next_window = self.clock.now_ns() + window_ns
         while not self.stop.is_set():
             if not self.clock.sleep(min(0.5, self.args.window_s), self.stop):
                 break
-            now = self.clock.now_ns()
+            self.tick(self.clock.now_ns())
+
+    def tick(self, now: int) -> None:
+        """Re-offer what the link has not taken; close the window when it is due."""
+        with self._lock:
+            reoffers = self.intake.due(now)
+            summary = None
+            if now >= self.core.window_start_ns + int(self.args.window_s * 1e9):
+                summary = self.core.close_window(now)
+        for payload in reoffers:
+            self.pub.put_raw(payload)
+        if summary is not None:
+            self.pub.put(summary, stamp_ns=now)
             with self._lock:
-                reoffers = self.intake.due(now)
-                summary = None
-                if now >= next_window:
-                    summary = self.core.close_window(now)
-                    next_window = now + window_ns
-            for payload in reoffers:
-                self.pub.put_raw(payload)
-            if summary is not None:
-                self.pub.put(summary)
-                with self._lock:
-                    self.intake.published(summary.summary_seq, summary.model_dump_json().encode(), now)
-            self.counters.update(summaries=self.core.seq, dropped_items=self.core.dropped_total,
-                                 superseded=self.core.superseded, unacked_intake=self.intake.unacked,
-                                 reoffers=self.intake.reoffers)
+                self.intake.published(summary.summary_seq, summary.model_dump_json().encode(), now)
+        self.counters.update(summaries=self.core.seq, dropped_items=self.core.dropped_total,
+                             superseded=self.core.superseded, unacked_intake=self.intake.unacked,
+                             reoffers=self.intake.reoffers)
 
 
 def main(argv=None) -> int:
