@@ -11,7 +11,7 @@ Explorer rules (text S8, with the choices this implementation makes explicit):
    GM; next start = current position, next goal = the EI suggestion of bayes_opt.
 3. Jamming alarm on a forward rake: the arm stops; a 7 at the stop x_p (samples within 5 mm of the
    stop are not recorded as 0). Start and goal are swapped: the penetration candidate x_e is the
-   previous goal, pushed along x_p->goal to at least shadow_length + sensing_radius beyond x_p
+   previous goal, pushed along x_p->goal to at least shadow_length + sensing_radius + 1 cm past x_p
    (the safety shadow; clipped to the search area) and the new goal is the previous start. The
    probe leaves the GM, moves overhead, penetrates at x_e and rakes back towards x_p's side.
 4. Penetration at x_e fails (or x_e fails the safety check): x_e moves `step_m` towards the goal;
@@ -319,7 +319,7 @@ class Explorer(_Planner):
         if n == 0:
             return _xy(goal)
         u = u / n
-        reach = max(n, self.safety.shadow_length + self.safety.sensing_radius)
+        reach = max(n, self.safety.shadow_length + self.safety.sensing_radius + 0.01)   # 1 cm clear of it
         (xmin, xmax), (ymin, ymax) = self.config.bounds
         t_max = np.inf
         for p, d, lo, hi in ((x_p[0], u[0], xmin, xmax), (x_p[1], u[1], ymin, ymax)):

@@ -1,0 +1,119 @@
+"""Safety rule: no penetration where an object is likely, rakes clipped before likely regions."""
+import math
+
+import numpy as np
+
+from services.explorer import Explorer, ExplorerConfig, MapConfig, PresenceMap, Rake, RakeOutcome, SafetyPolicy
+from services.explorer.oracle import OracleWorld, square
+
+BOUNDS = ((0.0, 0.40), (0.0, 0.40))
+
+
+def map_with_object(center=(0.2, 0.2), radius=0.03) -> PresenceMap:
+    """Zeros everywhere except near `center`; 7s on a ring of proximity points around it."""
+    m = PresenceMap(BOUNDS, MapConfig(max_zero_obs=300))
+    g = np.stack(np.meshgrid(np.arange(0.0, 0.41, 0.02), np.arange(0.0, 0.41, 0.02)), -1).reshape(-1, 2)
+    m.add_absence(g[np.hypot(*(g - center).T) > radius + 0.03])
+    for a in np.linspace(0, 2 * np.pi, 8, endpoint=False):
+        m.add_presence((center[0] + radius * np.cos(a), center[1] + radius * np.sin(a)))
+    m.update()
+    return m
+
+
+def policy(m: PresenceMap, **kw) -> SafetyPolicy:
+    s = SafetyPolicy(**kw)
+    s.refresh(m)
+    return s
+
+
+def test_penetration_denied_where_object_likely_and_allowed_far_away():
+    m = map_with_object()
+    s = policy(m)
+    assert m.mean_at((0.2, 0.2))[0] > s.likely_fraction * 7 or s.likely_mask[m.grid.index_of((0.2, 0.2))][0]
+    for p in [(0.2, 0.2), (0.23, 0.2), (0.2, 0.17), (0.25, 0.25)]:
+        v = s.check_penetration(p)
+        assert not v.ok and v.reason
+    assert s.check_penetration((0.05, 0.05)).ok
+    assert s.check_penetration((0.35, 0.2)).ok
+    assert not s.check_penetration((0.5, 0.2)).ok      # outside the search area
+
+
+def test_penetration_denied_within_sensing_radius_of_likely_cells():
+    m = map_with_object()
+    s = policy(m)
+    likely = s.likely_mask
+    pts = m.grid.points()[likely.ravel()]
+    edge_x = pts[:, 0].max()
+    just_outside = (edge_x + 0.5 * s.sensing_radius, 0.2)
+    assert not s.check_penetration(just_outside).ok
+    assert s.check_penetration((edge_x + s.sensing_radius + 2 * m.grid.dx, 0.2)).ok
+
+
+def test_shadow_denies_unexplored_points_ahead_of_an_alarm_only():
+    m = PresenceMap(BOUNDS, MapConfig())
+    m.add_presence((0.1, 0.2))
+    m.update()
+    s = policy(m, shadow_length=0.12)
+    s.add_shadow((0.1, 0.2), (1.0, 0.0))
+    assert not s.check_penetration((0.18, 0.2)).ok      # 8 cm ahead, unexplored
+    assert "shadow" in s.check_penetration((0.18, 0.21)).reason
+    assert s.check_penetration((0.3, 0.2)).ok          # beyond the shadow
+    assert s.check_penetration((0.02, 0.2)).ok         # behind the alarm
+    # once raked (zeros there), the shadow no longer applies
+    m.add_absence([(x, y) for x in np.arange(0.16, 0.21, 0.01) for y in np.arange(0.17, 0.24, 0.01)])
+    m.update()
+    s.refresh(m)
+    assert s.check_penetration((0.18, 0.2)).ok
+
+
+def test_rake_clipped_before_a_likely_region_and_denied_when_heading_into_it():
+    m = map_with_object()
+    s = policy(m)
+    goal = s.clip_rake((0.02, 0.2), (0.38, 0.2), "linear")
+    assert goal is not None and goal[0] < 0.2
+    axis, hit = s.swept_likely((0.02, 0.2), goal, "linear", 0.02)
+    assert not hit.any()
+    spiral_goal = s.clip_rake((0.02, 0.18), (0.38, 0.18), "spiral", 0.02)
+    assert spiral_goal is not None and spiral_goal[0] <= goal[0] + 1e-9
+    assert not s.swept_likely((0.02, 0.18), spiral_goal, "spiral", 0.02)[1].any()
+    # a clear path is untouched
+    assert s.clip_rake((0.02, 0.02), (0.38, 0.02), "linear") == (0.38, 0.02)
+    # starting at the likely edge: leaving is allowed, heading in is denied
+    likely_pts = m.grid.points()[s.likely_mask.ravel()]
+    edge = tuple(likely_pts[np.argmax(likely_pts[:, 0])])
+    assert s.clip_rake(edge, (0.38, edge[1]), "linear") is not None
+    assert s.clip_rake(edge, (0.02, edge[1]), "linear") is None
+
+
+def test_explorer_never_commands_an_unsafe_penetration_or_rake():
+    brick = square((0.2, 0.22), 0.10)
+    world = OracleWorld([brick])
+    ex = Explorer(ExplorerConfig(bounds=((0.03, 0.37), (0.03, 0.37)), x_init=(0.04, 0.04), max_slides=8, seed=1,
+                                 map=MapConfig(max_zero_obs=200)))
+    for _ in range(40):
+        a = ex.next_action()
+        if not isinstance(a, Rake):
+            break
+        if a.penetrate_at is not None and a.penetrate_at != ex.config.x_init:
+            assert ex.safety.check_penetration(a.penetrate_at).ok
+        safe_goal = ex.safety.clip_rake(a.start, a.goal, a.kind, ex.config.cr)
+        assert safe_goal is not None and math.dist(safe_goal, a.goal) < 0.01   # already within the safe part
+        if a.penetrate_at is not None and not world.penetrate(a.penetrate_at):
+            ex.report(RakeOutcome(False, False, a.penetrate_at))
+            continue
+        ex.report(world.rake(a.start, a.goal, a.kind))
+    assert world.collisions == 0 and ex.collisions == 0
+    assert len(ex.map.presence_points) >= 1
+
+
+def test_swap_candidate_inside_the_shadow_is_pushed_out_of_it():
+    ex = Explorer(ExplorerConfig(bounds=((0.0, 0.45), (0.0, 0.45)), x_init=(0.02, 0.02), max_slides=5, seed=0))
+    a = ex.next_action()
+    start = a.start
+    goal = (0.30, 0.02)
+    ex._pending = Rake(start, goal, "spiral", penetrate_at=start)
+    ex.report(RakeOutcome(True, True, (0.22, 0.02), [(x, 0.02) for x in np.arange(0.02, 0.215, 0.01)]))
+    b = ex.next_action()
+    assert isinstance(b, Rake)
+    assert math.dist(b.penetrate_at, (0.22, 0.02)) >= ex.safety.shadow_length
+    assert ex.safety.check_penetration(b.penetrate_at).ok
