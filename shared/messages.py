@@ -134,6 +134,7 @@ class RakeOutcome(str, Enum):
     REFUSED = "refused"                         # invalid command
     FORCE_LIMIT = "force_limit"                 # hard safety cap exceeded
     BUSY = "busy"
+    CONTROLLER_FAULT = "controller_fault"       # the arm controller faulted or did not finish the path
 
 
 class RakeResult(Message):

@@ -18,11 +18,13 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 COMMAND_MODULES = [
     "services.cli.cmd_trajectory",
+    "services.cli.cmd_sim_trace",
     "services.cli.cmd_up",
     "services.cli.cmd_topic",
     "services.cli.cmd_bench",
     "services.cli.cmd_detect",
     "services.cli.cmd_bag",
+    "services.cli.cmd_rake",
 ]
 
 

@@ -1,0 +1,324 @@
+"""The arm driver's pure core: validate rake commands, execute them on an ArmBackend, keep it safe.
+
+No bus, no zenoh: services/arm_driver/main.py wires the callbacks to the bus and gives the core
+two publish functions. Threads: bus callbacks call `on_rake_cmd`, `on_stop`, `on_wrench`,
+`on_detector_heartbeat`; the backend calls `_on_arm_status` for every controller state; one
+worker thread runs `run(stop)`, which executes queued rakes one at a time.
+
+A rake: validate -> (detector armed? force fresh?) -> PENETRATING (backend.penetrate) -> hold
+still for `tare_dwell_s` (ft_reader tares on those samples) -> RAKING (backend.move_path, the
+controller follows shared.trajectory waypoints at 500 Hz) -> RETRACTING -> IDLE, and one
+RakeResult. Any abort halts the backend at once, in the thread that detected it:
+  stop key          -> STOPPED_BY_DETECTOR (sent by jamming_detector) / STOPPED_BY_OPERATOR
+  |F_xy| > cap      -> FORCE_LIMIT (checked on every force sample)
+  no force sample for `force_deadline_s` on the service clock -> STALE_FORCE
+  no detector heartbeat for `detector_deadline_s`            -> DETECTOR_DEADMAN
+The watchdogs run at `watchdog_hz` (100 Hz) on the service clock; the stop key and the force cap
+do not wait for them. ProbeState goes out at most every 10 ms of controller time (the 500 Hz
+controller state decimated 5:1) and at once on every state transition.
+Halt latency (RakeResult.halt_latency_ns) is wall time from the abort to the controller's report
+that the halt took effect.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+from shared.arm_backend import ArmBackend, ArmStatus
+from shared.clock import Clock, Rate
+from shared.messages import (Heartbeat, ProbeState, RakeCommand, RakeOutcome, RakeResult, RakeState,
+                             StopCommand, WrenchSample)
+from shared.trajectory import TrajectorySpec, waypoints
+
+log = logging.getLogger("grains.arm_driver")
+
+DETECTOR_SERVICE = "jamming_detector"
+PROBE_STATE_PERIOD_NS = 10_000_000     # 100 Hz on the public key
+
+
+@dataclass(frozen=True)
+class Limits:
+    workspace: tuple[float, float, float, float] = (0.02, 0.47, 0.02, 0.45)   # x_min, x_max, y_min, y_max (m)
+    max_depth_m: float = 0.08
+    mv_range: tuple[float, float] = (0.01, 1.0)
+    cr_range: tuple[float, float] = (0.002, 0.05)
+    av_range: tuple[float, float] = (0.002, 0.05)
+    max_path_m: float = 20.0
+
+
+@dataclass(frozen=True)
+class DriverConfig:
+    require_detector: bool = True
+    force_deadline_s: float = 0.25
+    detector_deadline_s: float = 1.5      # 3 periods of the registry's 2 Hz heartbeat
+    force_limit_n: float = 15.0
+    tare_dwell_s: float = 0.4             # > tare samples / sensor rate (16 / 62.5 Hz = 0.26 s)
+    penetrate_speed_m_s: float | None = None   # None: the controller's default
+    watchdog_hz: float = 100.0
+    halt_confirm_s: float = 0.5
+
+
+def validate(cmd: RakeCommand, limits: Limits):
+    """(None, waypoints) if the command is acceptable, else (reason, None)."""
+    def in_range(name, v, lo_hi):
+        lo, hi = lo_hi
+        return None if lo <= v <= hi else f"{name}={v:g} outside [{lo:g}, {hi:g}]"
+
+    for why in (in_range("mv", cmd.mv, limits.mv_range),
+                in_range("cr", cmd.cr, limits.cr_range) if cmd.kind == "spiral" else None,
+                in_range("av", cmd.av, limits.av_range) if cmd.kind == "spiral" else None):
+        if why:
+            return why, None
+    if not 0 < cmd.depth <= limits.max_depth_m:
+        return f"depth={cmd.depth:g} m outside (0, {limits.max_depth_m:g}]", None
+    x0, x1, y0, y1 = limits.workspace
+    for name, (x, y) in (("start", cmd.start), ("goal", cmd.goal)):
+        if not (x0 <= x <= x1 and y0 <= y <= y1):
+            return f"{name} ({x:g}, {y:g}) outside the workspace x[{x0:g}, {x1:g}] y[{y0:g}, {y1:g}]", None
+    if math.dist(cmd.start, cmd.goal) < 1e-3:
+        return "start and goal coincide", None
+    try:
+        wp = waypoints(TrajectorySpec(cmd.kind, tuple(cmd.start), tuple(cmd.goal), cmd.mv, cmd.cr, cmd.av))
+    except ValueError as exc:
+        return f"bad trajectory: {exc}", None
+    # The spiral swings up to 2 CR sideways: the whole path must stay inside, not just its ends.
+    if wp.x_m.min() < x0 or wp.x_m.max() > x1 or wp.y_m.min() < y0 or wp.y_m.max() > y1:
+        return (f"the path leaves the workspace (x {wp.x_m.min():.3f}..{wp.x_m.max():.3f}, "
+                f"y {wp.y_m.min():.3f}..{wp.y_m.max():.3f})"), None
+    if wp.s_m[-1] > limits.max_path_m:
+        return f"path of {wp.s_m[-1]:.1f} m longer than {limits.max_path_m:g} m", None
+    return None, wp
+
+
+class ArmDriverCore:
+    def __init__(self, backend: ArmBackend, clock: Clock, publish_state: Callable[[ProbeState], None],
+                 publish_result: Callable[[RakeResult], None], limits: Limits = Limits(),
+                 config: DriverConfig = DriverConfig()):
+        self.backend, self.clock = backend, clock
+        self.limits, self.config = limits, config
+        self._publish_state, self._publish_result = publish_state, publish_result
+        self._queue: queue.Queue = queue.Queue()
+        self._lock = threading.Lock()
+        self.busy = False
+        self.phase = RakeState.IDLE
+        self.rake_id: int | None = None
+        self._abort: tuple[RakeOutcome, str, int, int] | None = None   # outcome, reason, halt id, mono ns
+        self._abort_event = threading.Event()
+        self.last_wrench_ns: int | None = None
+        self.detector_seen_ns: int | None = None
+        self.detector_ready = False
+        self._last_state_t_ns: int | None = None
+        self._state_lock = threading.Lock()
+        self.counters = {"rakes": 0, "refused": 0, "stops": 0, "aborts": 0, "halts": 0}
+        backend.on_status(self._on_arm_status)
+
+    # --- inputs (bus threads) ---------------------------------------------------------------------
+    def on_rake_cmd(self, cmd: RakeCommand) -> None:
+        with self._lock:
+            if self.busy:
+                self._result(cmd, RakeOutcome.BUSY, f"rake {self.rake_id} is running")
+                return
+            reason, wp = validate(cmd, self.limits)
+            if reason:
+                self.counters["refused"] += 1
+                self._result(cmd, RakeOutcome.REFUSED, reason)
+                return
+            if self.config.require_detector and not self._detector_alive():
+                self.counters["refused"] += 1
+                self._result(cmd, RakeOutcome.DETECTOR_NOT_ARMED, self._detector_why())
+                return
+            if self._force_stale():
+                self.counters["refused"] += 1
+                self._result(cmd, RakeOutcome.STALE_FORCE, "no fresh force samples: is ft_reader running?")
+                return
+            self.busy = True
+            self._queue.put((cmd, wp))
+
+    def on_stop(self, stop: StopCommand) -> None:
+        """Acts at once, in the caller's thread: halt first, bookkeeping after."""
+        self.counters["stops"] += 1
+        by_detector = stop.header.source == DETECTOR_SERVICE
+        outcome = RakeOutcome.STOPPED_BY_DETECTOR if by_detector else RakeOutcome.STOPPED_BY_OPERATOR
+        self._halt(outcome, f"stop from {stop.header.source or '?'}: {stop.reason}")
+
+    def on_wrench(self, w: WrenchSample) -> None:
+        self.last_wrench_ns = self.clock.now_ns()
+        if self.phase in (RakeState.PENETRATING, RakeState.RAKING) and w.f_xy > self.config.force_limit_n:
+            self._halt(RakeOutcome.FORCE_LIMIT,
+                       f"|F_xy| {w.f_xy:.2f} N > cap {self.config.force_limit_n:g} N (sample {w.sensor_seq})")
+
+    def on_detector_heartbeat(self, hb: Heartbeat) -> None:
+        if hb.service == DETECTOR_SERVICE:
+            self.detector_seen_ns = self.clock.now_ns()
+            self.detector_ready = hb.ready
+
+    # --- safety -----------------------------------------------------------------------------------------
+    def _detector_alive(self) -> bool:
+        return self.detector_ready and not self._detector_missing()
+
+    def _detector_missing(self) -> bool:
+        seen = self.detector_seen_ns
+        return seen is None or self.clock.now_ns() - seen > self.config.detector_deadline_s * 1e9
+
+    def _detector_why(self) -> str:
+        if self.detector_seen_ns is None:
+            return "no heartbeat from jamming_detector"
+        if self._detector_missing():
+            return f"jamming_detector heartbeat older than {self.config.detector_deadline_s:g} s"
+        return "jamming_detector is not armed (no calibration loaded?)"
+
+    def _force_stale(self) -> bool:
+        last = self.last_wrench_ns
+        return last is None or self.clock.now_ns() - last > self.config.force_deadline_s * 1e9
+
+    def _halt(self, outcome: RakeOutcome, reason: str) -> None:
+        """Halt the arm now; the first abort of a rake names its outcome."""
+        halt_id = self.backend.halt()
+        self.counters["halts"] += 1
+        t_mono = time.monotonic_ns()
+        with self._lock:
+            if self.busy and self._abort is None:
+                self._abort = (outcome, reason, halt_id, t_mono)
+                self.counters["aborts"] += 1
+                self._abort_event.set()
+                log.warning("rake %s halted: %s", self.rake_id, reason)
+
+    def _watchdogs(self) -> None:
+        if self._force_stale():
+            self._halt(RakeOutcome.STALE_FORCE,
+                       f"no force sample for > {self.config.force_deadline_s:g} s")
+        elif self.config.require_detector and self._detector_missing():
+            self._halt(RakeOutcome.DETECTOR_DEADMAN,
+                       f"jamming_detector heartbeat missing for > {self.config.detector_deadline_s:g} s")
+
+    # --- probe state ------------------------------------------------------------------------------------
+    def _on_arm_status(self, st: ArmStatus) -> None:
+        last = self._last_state_t_ns
+        if last is None or st.t_ns - last >= PROBE_STATE_PERIOD_NS or st.t_ns < last:
+            self._emit_state(st)
+
+    def _emit_state(self, st: ArmStatus | None = None) -> None:
+        st = st or self.backend.status()
+        if st is None:
+            return
+        with self._state_lock:
+            self._last_state_t_ns = st.t_ns
+            self._publish_state(ProbeState(x=st.x, y=st.y, z=st.z, vx=st.vx, vy=st.vy, state=self.phase,
+                                           rake_id=self.rake_id, progress=st.progress, path_s_m=st.path_s_m))
+
+    def _set_phase(self, phase: RakeState) -> None:
+        self.phase = phase
+        self._emit_state()      # every transition goes out at once
+
+    # --- execution (worker thread) ----------------------------------------------------------------
+    def run(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                cmd, wp = self._queue.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            try:
+                self._execute(cmd, wp, stop)
+            except Exception as exc:   # a fault of one rake must not kill the driver
+                log.exception("rake %s failed", cmd.rake_id)
+                self.backend.halt()
+                with self._lock:
+                    self.busy, self.rake_id = False, None
+                self._set_phase(RakeState.FAULT)
+                self._result(cmd, RakeOutcome.CONTROLLER_FAULT, f"driver fault: {exc}")
+
+    def _execute(self, cmd: RakeCommand, wp, stop: threading.Event) -> None:
+        self.counters["rakes"] += 1
+        t0 = self.clock.now_ns()
+        with self._lock:
+            self._abort = None
+            self._abort_event.clear()
+            self.rake_id = cmd.rake_id
+        abort_or_stop = _AnyEvent(self._abort_event, stop)
+        self._set_phase(RakeState.PENETRATING)
+        speed = self.config.penetrate_speed_m_s or 0.02
+        ok, why = self.backend.penetrate(cmd.start[0], cmd.start[1], cmd.depth, rake_id=cmd.rake_id,
+                                         timeout_s=cmd.depth / speed * 3 + 2.0, stop=abort_or_stop)
+        if not ok and self._abort is None:
+            self._finish(cmd, RakeOutcome.PENETRATION_FAILED, why, t0)
+            return
+        outcome = None
+        if self._abort is None:
+            outcome = self._hold_and_rake(cmd, wp, stop)
+        if self._abort is not None:
+            self._finish(cmd, *self._abort[:2], t0)
+        else:
+            self._finish(cmd, *outcome, t0)
+
+    def _hold_and_rake(self, cmd: RakeCommand, wp, stop: threading.Event):
+        rate = Rate(self.clock, self.config.watchdog_hz)
+        hold_until = self.clock.now_ns() + int(self.config.tare_dwell_s * 1e9)
+        while self.clock.now_ns() < hold_until:
+            if self._abort is not None:
+                return None
+            if not rate.sleep(stop):
+                return self._stopped_by_shutdown()
+            self._watchdogs()
+        if self._abort is not None:
+            return None
+        self._set_phase(RakeState.RAKING)           # before the motion: ft_reader tares before this stamp
+        move_id = self.backend.move_path(TrajectorySpec(cmd.kind, tuple(cmd.start), tuple(cmd.goal), cmd.mv,
+                                                        cmd.cr, cmd.av), rake_id=cmd.rake_id)
+        deadline = self.clock.now_ns() + int((wp.duration_s * 1.5 + 5.0) * 1e9)
+        while self._abort is None:
+            if self.backend.path_done(move_id):
+                return RakeOutcome.REACHED_GOAL, ""
+            st = self.backend.status()
+            if st is not None and st.last_cmd_id >= move_id and st.mode == "fault":
+                self.backend.halt()
+                return RakeOutcome.CONTROLLER_FAULT, st.fault
+            if self.clock.now_ns() > deadline:
+                self._halt(RakeOutcome.CONTROLLER_FAULT, "the controller did not finish the path in time")
+                break
+            if not rate.sleep(stop):
+                return self._stopped_by_shutdown()
+            self._watchdogs()
+        return None
+
+    def _stopped_by_shutdown(self):
+        self._halt(RakeOutcome.STOPPED_BY_OPERATOR, "arm_driver is shutting down")
+        return None
+
+    def _finish(self, cmd: RakeCommand, outcome: RakeOutcome, reason: str, t0_ns: int) -> None:
+        latency = None
+        if self._abort is not None:
+            _o, _r, halt_id, t_mono = self._abort
+            st = self.backend.wait_halted(halt_id, self.config.halt_confirm_s)
+            if st is not None:
+                latency = max(0, st.received_mono_ns - t_mono)
+            self._set_phase(RakeState.STOPPED)
+        end = self.backend.status()
+        self._set_phase(RakeState.RETRACTING)
+        if not self.backend.retract(timeout_s=5.0):
+            log.error("rake %s: retract did not finish", cmd.rake_id)
+        with self._lock:
+            self.busy = False
+            self.rake_id = None
+        self._set_phase(RakeState.IDLE)
+        self._result(cmd, outcome, reason, stop_xy=(end.x, end.y) if end else None,
+                     path_s_m=end.path_s_m if end else 0.0, duration_s=(self.clock.now_ns() - t0_ns) / 1e9,
+                     halt_latency_ns=latency)
+
+    def _result(self, cmd: RakeCommand, outcome: RakeOutcome, reason: str = "", **extra) -> None:
+        self._publish_result(RakeResult(rake_id=cmd.rake_id, outcome=outcome, reason=reason,
+                                        start=tuple(cmd.start), **extra))
+
+
+class _AnyEvent:
+    """`is_set()` of several events (what the backend's waits poll)."""
+
+    def __init__(self, *events: threading.Event):
+        self._events = events
+
+    def is_set(self) -> bool:
+        return any(e.is_set() for e in self._events)
