@@ -38,6 +38,7 @@ DEFAULT_FLUSH_S = 0.25
 _HEADER_OBJECT = re.compile(rb'^\{"header":(\{[^{}]*\})')
 _WALL_NS = re.compile(rb'"wall_ns":(-?\d+)')
 _SEQ = re.compile(rb'"seq":(\d+)')
+_INT_FIELD = "\"{}\":(-?\\d+)"
 
 
 def schema_bytes(topic: T.Topic) -> bytes:
@@ -78,6 +79,7 @@ class RecorderStats:
     bytes_closed: int = 0                    # size of the files already finished
     per_topic: dict[str, int] = field(default_factory=dict)
     last_seq: dict[str, int] = field(default_factory=dict)   # topic name -> header.seq last written
+    progress: dict[str, int] = field(default_factory=dict)   # topic name -> progress field last written
 
 
 class McapRecorder:
@@ -86,7 +88,9 @@ class McapRecorder:
     def __init__(self, out_dir: str | Path, topics: list[T.Topic] | None = None, *,
                  chunk_bytes: int = DEFAULT_CHUNK_BYTES, flush_s: float = DEFAULT_FLUSH_S,
                  rotate_bytes: int | None = None, rotate_s: float | None = None,
-                 run_stamp: str | None = None):
+                 run_stamp: str | None = None, progress_fields: dict[str, str] | None = None):
+        """`progress_fields` {topic name: integer field}: remember that field of the last message
+        written (e.g. the wrench `sensor_seq`, which the simulator's flow gate counts in)."""
         self.out_dir = Path(out_dir)
         self.topics = list(topics) if topics is not None else T.logged_topics()
         self.chunk_bytes = chunk_bytes
@@ -102,6 +106,8 @@ class McapRecorder:
         self._writer: Writer | None = None
         self._channels: dict[str, int] = {}      # key -> channel id in the open file
         self._schemas: dict[str, int] = {}       # topic name -> schema id in the open file
+        self._progress = {name: re.compile(_INT_FIELD.format(f).encode())
+                          for name, f in (progress_fields or {}).items()}
         self._file_start_ns = 0
         self._unflushed = 0
         self._last_flush_ns = 0
@@ -133,6 +139,11 @@ class McapRecorder:
         st.written += 1
         st.per_topic[topic.name] = st.per_topic.get(topic.name, 0) + 1
         st.last_seq[topic.name] = seq
+        progress = self._progress.get(topic.name)
+        if progress is not None:
+            m = progress.search(payload)
+            if m is not None:
+                st.progress[topic.name] = int(m.group(1))
         return True
 
     def tick(self, now_ns: int) -> bool:

@@ -4,8 +4,11 @@ Subscribes to: the pattern of every `logged` topic of its segment (shared/topics
   raw payloads, unchanged. The publishers of those keys use BLOCK congestion control (registry
   QoS), so the network never drops silently; inside this process the receive callback only
   enqueues into a bounded queue, and a full queue is a counted drop (heartbeat counter `dropped`).
-Publishes: `flow_ack` (rover/flow/logger: consumer "logger", stream "wrench", last_seq = the last
-  wrench header.seq written) so a faster-than-real-time simulator can wait for the logger, and its
+  (zenoh 1.x subscribers carry no QoS of their own: priority, reliability and congestion control
+  are the publishers', set from the registry by shared/bus.py.)
+Publishes: `flow_ack` (consumer "logger", stream "wrench", last_seq = the `sensor_seq` of the last
+  wrench sample written, the counter the simulator's flow gate and ft_reader's own ack use) so a
+  faster-than-real-time simulator can wait for the logger (list "logger" in its --flow-consumers), and its
   heartbeat with counters written / dropped / queue_depth / queue_high_water / rejected / files /
   bytes.
 Files: `--out DIR/grains_<start>_<NNN>.mcap` (see services/logger/core.py for the layout); on
@@ -26,6 +29,7 @@ from services.logger.core import DEFAULT_CHUNK_BYTES, DEFAULT_FLUSH_S, IngestQue
 log = logging.getLogger("grains.logger")
 
 ACK_STREAM = "wrench"
+ACK_FIELD = "sensor_seq"
 ACK_MIN_INTERVAL_S = 0.01     # under a flood, at most 100 acks/s; an idle queue acks at once
 
 
@@ -47,7 +51,7 @@ class Logger(Service):
         self.recorder = McapRecorder(
             a.out, T.logged_topics(self.segment), chunk_bytes=int(a.chunk_kib * 1024), flush_s=a.flush_s,
             rotate_bytes=int(a.rotate_mb * 1e6) if a.rotate_mb > 0 else None,
-            rotate_s=a.rotate_s if a.rotate_s > 0 else None)
+            rotate_s=a.rotate_s if a.rotate_s > 0 else None, progress_fields={ACK_STREAM: ACK_FIELD})
         self.ingest = IngestQueue(a.queue)
         self._subs = [self.bus.subscribe_raw(t.pattern, self.ingest.offer) for t in self.recorder.topics]
         self._ack = self.bus.publisher("flow_ack", consumer=self.name)
@@ -63,7 +67,7 @@ class Logger(Service):
             self._update_counters()
 
     def _maybe_ack(self, force: bool = False) -> None:
-        seq = self.recorder.stats.last_seq.get(ACK_STREAM, 0)
+        seq = self.recorder.stats.progress.get(ACK_STREAM, 0)
         if seq == self._acked_seq:
             return
         now = time.monotonic()

@@ -153,7 +153,8 @@ def test_service_records_logged_keys_acks_wrench_and_finishes(tmp_path):
             net.put(key, payload)
         net.put(T.topic("link_ack_rover").key(), b"{}")        # not logged: not recorded
         wrench = [m for m in net.messages("wrench")]
-        last_seq = wrench[-1].header.seq
+        last_seq = wrench[-1].sensor_seq             # the sim's flow gate counts sensor samples
+        assert last_seq != wrench[-1].header.seq
         wait_until(lambda: any(a.last_seq == last_seq for a in net.messages("flow_ack")), 5.0, what="flow ack")
     finally:
         stop.set()
