@@ -70,7 +70,7 @@ def simulate(params: LinkParams, n: int = 100, interval_s: float = 2.0, dt_s: fl
             ledger = GroundLedger(ledger_path)
         while res.offered < n and now >= res.offered * int(interval_s * NS):
             res.offered += 1
-            seq, _new = link.offer(make_summary(res.offered, now))
+            seq, _status = link.offer(make_summary(res.offered, now))
             offered_at[seq] = now
         out = link.step(now)
         for payload in out.to_ground:

@@ -148,22 +148,30 @@ class Outbox:
             self._pending: dict[int, bytes] = dict(
                 self._db.execute("SELECT seq, payload FROM outbox WHERE acked=0 ORDER BY seq"))
 
-    def intake(self, payload: bytes) -> tuple[int, bool]:
-        """Store an offered summary; returns (link seq, newly stored). Re-offers return the old seq."""
+    def intake(self, payload: bytes) -> tuple[int | None, str]:
+        """Store an offered summary. Returns (link seq, "new") or (old seq, "duplicate") for a re-offer,
+        or (None, "gap") when an earlier summary of the same publisher has not been taken yet: the
+        queue keeps each publisher's order (header.seq consecutive; seq 1 = the publisher restarted),
+        the publisher re-offers everything unacknowledged in order."""
         digest = hashlib.sha256(payload).hexdigest()
         summary = DownlinkSummary.model_validate_json(payload)
+        src, h = summary.header.source, summary.header.seq
         with self._lock:
             row = self._db.execute("SELECT seq FROM outbox WHERE digest=?", (digest,)).fetchone()
             if row:
-                return row[0], False
+                return row[0], "duplicate"
+            row = self._db.execute("SELECT v FROM meta WHERE k=?", ("next:" + src,)).fetchone()
+            if row is not None and h != 1 and h != int(row[0]):
+                return None, "gap" if h > int(row[0]) else "duplicate"
             self._db.execute("BEGIN IMMEDIATE")
+            self._db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", ("next:" + src, str(h + 1)))
             seq = self._db.execute("INSERT INTO outbox (digest) VALUES (?)", (digest,)).lastrowid
             stamped = summary.model_copy(update={"summary_seq": seq, "link_epoch": self.epoch})
             encoded = stamped.model_dump_json().encode()
             self._db.execute("UPDATE outbox SET payload=? WHERE seq=?", (encoded, seq))
             self._db.execute("COMMIT")
             self._pending[seq] = encoded
-        return seq, True
+        return seq, "new"
 
     def pending(self) -> list[tuple[int, bytes]]:
         with self._lock:
@@ -208,8 +216,8 @@ class SpaceLink:
         self.foreign_acks = 0
         self._lock = threading.Lock()
 
-    def offer(self, payload: bytes) -> tuple[int, bool]:
-        """A summary from the rover network: persist it (the caller then acks the intake)."""
+    def offer(self, payload: bytes) -> tuple[int | None, str]:
+        """A summary from the rover network: persist it (the caller acks the intake unless "gap")."""
         return self.outbox.intake(payload)
 
     def ground_ack(self, payload: bytes, now_ns: int) -> None:

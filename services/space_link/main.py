@@ -73,7 +73,9 @@ class SpaceLinkService(Service):
         self.detail = f"epoch {self.outbox.epoch}, delay {params.delay_s:g} s, rto {params.rto:g} s"
 
     def _on_summary(self, summary: DownlinkSummary, _key):
-        seq, _new = self.link.offer(summary.model_dump_json().encode())
+        _seq, status = self.link.offer(summary.model_dump_json().encode())
+        if status == "gap":
+            return      # an earlier one is missing: the summariser re-offers all in order
         self.intake_ack.put(LinkAck(summary_seq=summary.summary_seq, link_epoch=self.outbox.epoch))
 
     def run(self):

@@ -17,6 +17,7 @@ from pathlib import Path
 from shared import topics as T
 from shared.bus import ZenohBus
 from shared.credentials import load
+from shared.messages import DownlinkSummary
 from shared.process_registry import REPO_ROOT
 from shared.zenoh_config import client_config, endpoint
 
@@ -69,6 +70,7 @@ class LinkRig:
         self.routers: list[subprocess.Popen] = []
         self.link: subprocess.Popen | None = None
         self.ground: subprocess.Popen | None = None
+        self.summariser: subprocess.Popen | None = None
         self.rover_bus = self.ground_bus = None
 
     def _auth(self, flag: str) -> list[str]:
@@ -79,6 +81,11 @@ class LinkRig:
                                      *self._auth("--credentials"), "--ground-connect", endpoint(self.ground_port),
                                      *self._auth("--ground-credentials"), *self.link_args), self.tmp / "space_link.log")
         return self.link
+
+    def start_summariser(self, *args: str) -> subprocess.Popen:
+        self.summariser = spawn(grains_cmd("service", "summariser", "--connect", endpoint(self.rover_port),
+                                           *self._auth("--credentials"), *args), self.tmp / "summariser.log")
+        return self.summariser
 
     def start_ground(self) -> subprocess.Popen:
         self.ground = spawn(grains_cmd("service", "ground_station", "--connect", endpoint(self.ground_port),
@@ -119,23 +126,29 @@ class LinkRig:
             time.sleep(0.1)          # polling liveliness with a deadline
         raise RuntimeError(f"not alive within {timeout_s} s: {keys}; logs in {self.tmp}")
 
-    def ledger_seqs(self) -> list[int]:
-        """summary_seq of every summary the ground station has delivered, in delivery order."""
+    def ledger(self) -> list[DownlinkSummary]:
+        """Every summary the ground station has delivered, in delivery order (read from its ledger)."""
         path = self.archive / "ground_ledger.sqlite"
         if not path.exists():
             return []
         db = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
         try:
-            return [r[0] for r in db.execute("SELECT seq FROM delivered ORDER BY rowid")]
-        except sqlite3.OperationalError:
+            rows = list(db.execute("SELECT payload FROM delivered ORDER BY rowid"))
+        except sqlite3.OperationalError:    # the station has not created its tables yet
             return []
         finally:
             db.close()
+        return [DownlinkSummary.model_validate_json(r[0]) for r in rows]
+
+    def ledger_seqs(self) -> list[int]:
+        """summary_seq (the link's numbering) of every delivered summary, in delivery order."""
+        return [s.summary_seq for s in self.ledger()]
 
     def __exit__(self, *exc) -> None:
         for bus in (self.rover_bus, self.ground_bus):
             if bus is not None:
                 bus.close()
+        stop(self.summariser)
         stop(self.link)
         stop(self.ground)
         for r in self.routers:

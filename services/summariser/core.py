@@ -13,8 +13,9 @@ Events (alarms, stops, results, commands, faults) accumulate in the window; stat
 At the end of each window (service clock) the items are packed by (priority, rover time) until the
 encoded summary would exceed `budget_bytes`; what does not fit is counted in `dropped_items` and
 discarded (it is still in the rover's log). The summary is published on "downlink" and kept until
-the space link acknowledges its intake (`downlink_intake_ack`): an unacknowledged one is offered
-again, byte for byte, so a restarting link loses nothing and its digest dedup sees a re-offer.
+the space link acknowledges its intake (`downlink_intake_ack`): unacknowledged ones are offered
+again, byte for byte and oldest first, so a restarting link loses nothing, its digest dedup sees a
+re-offer, and it takes them in the summariser's order.
 """
 from __future__ import annotations
 
@@ -205,12 +206,12 @@ class IntakeTracker:
         self._unacked.pop(seq, None)
 
     def due(self, now_ns: int) -> list[bytes]:
-        out = []
-        for seq, (payload, last) in list(self._unacked.items()):
-            if now_ns - last >= self.retry_ns:
-                out.append(payload)
-                self._unacked[seq] = (payload, now_ns)
-                self.reoffers += 1
+        """When the oldest is due, all unacknowledged ones, oldest first (the link takes them in order)."""
+        if not self._unacked or now_ns - min(last for _p, last in self._unacked.values()) < self.retry_ns:
+            return []
+        out = [payload for payload, _last in self._unacked.values()]
+        self._unacked = {seq: (payload, now_ns) for seq, (payload, _l) in self._unacked.items()}
+        self.reoffers += len(out)
         return out
 
     @property

@@ -30,8 +30,7 @@ def test_channel_delay_bandwidth_and_outage():
 def test_delivery_waits_for_the_delay_on_a_manual_clock():
     clock = ManualClock(0)
     link = SpaceLink(Outbox(), LinkParams(delay_s=1.3, bandwidth_bps=None), start_ns=clock.now_ns())
-    seq, new = link.offer(make_summary(1, 0))
-    assert (seq, new) == (1, True)
+    assert link.offer(make_summary(1, 0)) == (1, "new")
     arrived = []
     while not arrived:
         arrived = link.step(clock.now_ns()).to_ground
@@ -45,9 +44,11 @@ def test_delivery_waits_for_the_delay_on_a_manual_clock():
 def test_reoffer_is_deduplicated_by_content():
     box = Outbox()
     payload = make_summary(7, 123)
-    assert box.intake(payload) == (1, True)
-    assert box.intake(payload) == (1, False)
-    assert box.intake(make_summary(8, 456)) == (2, True)
+    assert box.intake(payload) == (1, "new")
+    assert box.intake(payload) == (1, "duplicate")
+    assert box.intake(make_summary(9, 456)) == (None, "gap")     # 8 first: the publisher's order
+    assert box.intake(make_summary(8, 400)) == (2, "new")
+    assert box.intake(make_summary(1, 999)) == (3, "new")        # seq 1: the publisher restarted
 
 
 def test_retransmits_until_acked_and_stops_after():
@@ -126,7 +127,7 @@ def test_outbox_survives_reopen(tmp_path):
     box.close()
     again = Outbox(path)
     assert again.epoch == epoch and [s for s, _p in again.pending()] == [2]
-    assert again.intake(make_summary(3, 3)) == (3, True)
+    assert again.intake(make_summary(3, 3)) == (3, "new")
 
 
 def test_malformed_summaries_are_rejected():
