@@ -79,11 +79,16 @@ class SimClock:
     def stalled_for_s(self) -> float:
         return time.monotonic() - self._last_tick_wall
 
-    def sleep_until(self, t_ns: int, stop: threading.Event | None = None) -> bool:
+    def sleep_until(self, t_ns: int, stop: threading.Event | None = None,
+                    wall_timeout_s: float | None = None) -> bool:
+        """Wait until sim time reaches t_ns (or `stop`, or `wall_timeout_s` of wall time passed)."""
+        give_up = None if wall_timeout_s is None else time.monotonic() + wall_timeout_s
         with self._cond:
             while self._t_ns < t_ns:
                 if stop is not None and stop.is_set():
                     return False
+                if give_up is not None and time.monotonic() >= give_up:
+                    break
                 self._cond.wait(self._max_wait_s)
         return not (stop and stop.is_set())
 

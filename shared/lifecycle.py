@@ -104,8 +104,11 @@ def _heartbeat_loop(svc: Service, stop: threading.Event) -> None:
                 log.exception("%s: heartbeat failed", svc.name)
             next_due = now_ns + period_ns
             last_wall = time.monotonic()
-        # Wake on the service clock, but at least every 0.2 s of wall time.
-        svc.clock.sleep_until(next_due, stop) if svc.clock.is_sim else stop.wait(min(0.2, period_ns / 1e9))
+        # Wake on the service clock, but at least once a wall second (a paused sim is not a dead service).
+        if svc.clock.is_sim:
+            svc.clock.sleep_until(next_due, stop, wall_timeout_s=max(0.0, 1.0 - (time.monotonic() - last_wall)))
+        else:
+            stop.wait(min(0.2, period_ns / 1e9))
 
 
 def watch_parent(stop: threading.Event, period_s: float = 0.5) -> None:

@@ -74,3 +74,9 @@ def test_wall_clock_is_monotonic():
 def test_liveliness_keys_per_segment():
     assert T.liveliness_key("x").startswith(T.LIVELINESS_PREFIX)
     assert T.liveliness_key("x", "ground").startswith(T.GROUND_LIVELINESS_PREFIX)
+
+
+def test_sim_clock_sleep_gives_up_after_wall_timeout():
+    clock = SimClock(max_wait_s=0.01)
+    assert clock.sleep_until(10**18, None, wall_timeout_s=0.05) is True
+    assert clock.now_ns() == 0
