@@ -1,0 +1,121 @@
+"""Presence map (GP + bayes_opt), outlines, IoU, serialisable map update and the Fig. 5 plot."""
+import json
+
+import numpy as np
+import pytest
+
+from services.explorer import (
+    Explorer, ExplorerConfig, GridSpec, MapConfig, PresenceMap, Rake, RakeOutcome, components, decode_grid,
+    iou, mask_polygon, object_mask, outlines, rasterize,
+)
+from services.explorer.oracle import Circle, square
+from services.explorer.plotting import plot_map
+
+BOUNDS = ((0.0, 0.30), (0.0, 0.25))
+
+
+def test_grid_spec_covers_the_area_at_5_mm():
+    g = GridSpec.over(BOUNDS, 0.005)
+    assert (g.nx, g.ny) == (61, 51)
+    assert g.points().shape == (61 * 51, 2)
+    j, i = g.index_of([(0.0, 0.0), (0.30, 0.25), (0.1001, 0.0499)])
+    assert list(i) == [0, 60, 20] and list(j) == [0, 50, 10]
+
+
+def test_zeros_kept_one_per_cm_and_thinned_to_the_cap():
+    m = PresenceMap(BOUNDS, MapConfig(max_zero_obs=100))
+    m.add_absence([(0.101, 0.101), (0.104, 0.108), (0.111, 0.101)])   # two share a 1 cm cell
+    pts, y = m.observations()
+    assert len(pts) == 2 and (y == 0).all()
+    m.add_absence(np.random.default_rng(0).uniform(0, 0.25, (3000, 2)))
+    m.add_presence((0.1, 0.1))
+    pts, y = m.observations()
+    assert (y == 0).sum() <= 100 and (y == 7).sum() == 1       # presence never thinned
+    assert m.zero_cell_m > 0.01
+
+
+def test_gp_mean_high_at_presence_low_at_absence_and_variance_falls_where_observed():
+    m = PresenceMap(BOUNDS, MapConfig())
+    assert m.mean.shape == (m.grid.ny, m.grid.nx)
+    m.add_absence([(x, 0.05) for x in np.arange(0.02, 0.28, 0.01)])
+    m.add_presence((0.2, 0.18))
+    m.update()
+    assert m.mean_at((0.2, 0.18))[0] > 4.0
+    assert abs(m.mean_at((0.1, 0.05))[0]) < 0.5
+    assert m.var_at((0.1, 0.05))[0] < 0.2 * m.prior_var
+    assert m.var_at((0.05, 0.22))[0] > 0.8 * m.prior_var
+    assert m.suggestion is not None and m.in_bounds(m.suggestion)
+    assert m.max_mean_within((0.22, 0.18), 0.03) >= m.mean_at((0.2, 0.18))[0] - 1e-9
+
+
+def test_update_is_deterministic_for_a_seed():
+    def run():
+        m = PresenceMap(BOUNDS, MapConfig(), seed=4)
+        m.add_absence([(x, 0.1) for x in np.arange(0.02, 0.2, 0.01)])
+        m.add_presence((0.22, 0.1))
+        m.update()
+        return m.suggestion, m.mean.copy()
+    (s1, m1), (s2, m2) = run(), run()
+    assert s1 == s2 and np.array_equal(m1, m2)
+
+
+def test_outline_of_a_disc_matches_it_and_iou_behaves():
+    g = GridSpec.over(BOUNDS, 0.005)
+    truth = rasterize([Circle((0.15, 0.12), 0.05)], g)
+    mean = np.where(truth, 7.0, 0.0)
+    mask = object_mask(mean)
+    assert iou(mask, truth) == 1.0
+    polys = outlines(mean, g)
+    assert len(polys) == 1
+    r = np.hypot(polys[0][:, 0] - 0.15, polys[0][:, 1] - 0.12)
+    assert np.all(np.abs(r - 0.05) < 0.006)
+    assert iou(np.zeros_like(truth), truth) == 0.0
+    assert iou(np.zeros_like(truth), np.zeros_like(truth)) == 1.0
+    half = truth.copy()
+    half[:, : g.nx // 2] = False
+    assert 0.3 < iou(half, truth) < 0.7
+    with pytest.raises(ValueError):
+        iou(truth, truth[:-1])
+
+
+def test_mask_fills_enclosed_holes_and_splits_components():
+    g = GridSpec.over(BOUNDS, 0.005)
+    ring = rasterize([Circle((0.08, 0.1), 0.04)], g) & ~rasterize([Circle((0.08, 0.1), 0.025)], g)
+    other = rasterize([square((0.23, 0.15), 0.04)], g)
+    mean = np.where(ring | other, 7.0, 0.0)
+    mask = object_mask(mean)
+    assert mask[g.index_of((0.08, 0.1))][0]                  # the hole inside the ring is filled
+    parts = components(mask)
+    assert len(parts) == 2 and parts[0].sum() > parts[1].sum()
+    poly = mask_polygon(parts[1], g)
+    assert np.allclose(poly.mean(axis=0), (0.23, 0.15), atol=0.005)
+
+
+def _explorer_with_data() -> Explorer:
+    ex = Explorer(ExplorerConfig(bounds=BOUNDS, x_init=(0.02, 0.02), max_slides=4, seed=0))
+    a = ex.next_action()
+    ex.report(RakeOutcome(True, True, (0.15, 0.1), [(0.02 + k * 0.01, 0.02 + k * 0.0062) for k in range(12)]))
+    assert isinstance(a, Rake)
+    return ex
+
+
+def test_map_update_is_a_plain_json_dict_in_both_encodings():
+    ex = _explorer_with_data()
+    msg = ex.map_update()
+    text = json.dumps(msg)
+    back = json.loads(text)
+    assert back["grid"] == ex.map.grid.to_dict()
+    assert back["slides_done"] == 1 and back["observations"] == len(ex.map.observations()[1])
+    assert np.allclose(decode_grid(back, "mean"), ex.map.mean, atol=1e-3)
+    assert back["presence_points"] == [[0.15, 0.1]]
+    compact = json.loads(json.dumps(ex.map_update(encoding="f16")))
+    assert np.allclose(decode_grid(compact, "var"), ex.map.var, rtol=2e-3, atol=2e-3)
+    assert len(json.dumps(compact)) < len(text)
+    for poly in back["outlines"]:
+        assert all(len(p) == 2 for p in poly)
+
+
+def test_plot_map_returns_a_png():
+    ex = _explorer_with_data()
+    png = plot_map(ex.map_update(), [square((0.18, 0.11), 0.05)], ex.paths)
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
