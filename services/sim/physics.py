@@ -52,11 +52,13 @@ STATIC_DECAY_S = 1.8           # static-friction transient: ~500 samples at 62.5
 ELASTIC_LOAD_M = 4e-4          # force builds over this travel when the rod starts from rest
 PILE_GAIN = 0.025              # initial pile height per metre of straight travel
 PILE_FEEDBACK_M = 0.0008       # pile height at which its capture rate has doubled
-PILE_MAX_M = 0.030             # the mound spills sideways beyond this height
+PILE_MAX_M = 0.022             # the mound spills sideways beyond this height
 PILE_TURN_RAD = 0.6            # turning by this angle sheds ~63 % of the pile
 LATERAL_WEDGE_M = 0.006        # off-axis decay of the failure wedge (Fig. 2G: ~0.5 cm lateral reach)
 JAM_RAY_OFFSETS = (-0.018, -0.012, -0.007, -0.0035, 0.0, 0.0035, 0.007, 0.012, 0.018)
 SENSOR_FORCE_CAP_N = 300.0
+# 3D-printed ABS breaks between layers at ~18 MPa: M = F * 0.127 m, sigma = M (d/2) / I -> ~14 N
+ROD_BREAK_FORCE_N = 18e6 * (math.pi * ROD_DIAMETER_M ** 4 / 64) / (ROD_DIAMETER_M / 2) / 0.127
 
 
 class PenetrationError(ValueError):
@@ -69,6 +71,7 @@ class ProbeTruth:
     contact: bool                    # the rod touches an object
     nearest_object: str | None
     jam_intensity: float = 0.0       # 0..1, how loaded the failure wedge is by an obstacle
+    broken: bool = False             # the rod snapped against an obstacle (paper Fig. 4E)
     wall_gap_m: float = math.inf     # rod surface to the container wall
     x_m: float = 0.0                 # where the rod actually is (it stops at obstacles)
     y_m: float = 0.0
@@ -88,21 +91,26 @@ class GranularBed:
         self.material = self.scene.material
         self.g = gravity(planet)
         self.packing = float(packing if packing is not None else self.scene.packing_fraction)
-        self._rng = np.random.default_rng(seed)
+        # independent streams, so that adding an object or a rake never reshuffles the others
+        bed_ss, noise_ss, rake_ss, obj_ss = np.random.SeedSequence(seed).spawn(4)
+        bed_rng = np.random.default_rng(bed_ss)
+        self._rng = np.random.default_rng(rake_ss)
         bed = self.scene.bed
         self._nx = int(math.ceil((bed.x_max - bed.x_min) / GRID_CELL_M)) + 1
         self._ny = int(math.ceil((bed.y_max - bed.y_min) / GRID_CELL_M)) + 1
         self.loose = np.zeros((self._nx, self._ny))
         self.surcharge = np.zeros((self._nx, self._ny))
         # hand-prepared beds: a global packing offset plus centimetre-scale patches
-        field_ = gaussian_filter(self._rng.normal(size=(self._nx, self._ny)), sigma=0.01 / GRID_CELL_M)
+        field_ = gaussian_filter(bed_rng.normal(size=(self._nx, self._ny)), sigma=0.01 / GRID_CELL_M)
         field_ /= field_.std() or 1.0
         het = self.material.heterogeneity_phi
-        self.phi_offset = field_ * het + self._rng.normal(0.0, 0.5 * het)
-        self._noise = GrainNoise(self.material, np.random.default_rng(self._rng.integers(2 ** 63)))
+        self.phi_offset = field_ * het + bed_rng.normal(0.0, 0.5 * het)
+        self._noise = GrainNoise(self.material, np.random.default_rng(noise_ss))
         # each object jams a little differently: per-object length and strength factors
-        self._jam_var = {o.name: (float(self._rng.lognormal(0.0, 0.15)), float(self._rng.lognormal(0.0, 0.08)))
-                         for o in self.scene.objects}
+        self._jam_var = {}
+        for o in self.scene.objects:
+            obj_rng = np.random.default_rng([int(obj_ss.generate_state(1)[0]), *o.name.encode()])
+            self._jam_var[o.name] = (float(obj_rng.lognormal(0.0, 0.15)), float(obj_rng.lognormal(0.0, 0.08)))
         r_loose = ROD_RADIUS_M + min(max(6 * self.material.grain_d_m, 0.004), 0.012)
         k = int(math.ceil(r_loose / GRID_CELL_M))
         ii, jj = np.mgrid[-k:k + 1, -k:k + 1]
@@ -217,6 +225,7 @@ class GranularBed:
         self._heading: tuple[float, float] | None = None
         self._stopped_for = 0.0
         self._blocked = False
+        self.broken = False
         self._last_stamp = (math.inf, math.inf)
         self._last_drag = 0.0
         lam, reach = self._jam_scales()
@@ -297,6 +306,12 @@ class GranularBed:
         if not self._raking:
             raise RuntimeError("step() outside a rake: call begin_rake() first")
         m = self.material
+        if self.broken:
+            # what is left of the rod hangs in the air: the sensor sees nothing but itself
+            gap, name = self.nearest(x, y)
+            return np.zeros(6), ProbeTruth(gap_m=gap, contact=True, nearest_object=name, broken=True,
+                                           wall_gap_m=self.scene.bed.wall_distance(x, y) - ROD_RADIUS_M,
+                                           x_m=x, y_m=y)
         px, py = self._rod
         ax, ay, over = self._resolve_position(x, y)
         self._rod = (ax, ay)
@@ -388,8 +403,11 @@ class GranularBed:
         wrench = np.array([fx, fy, fz, tx, ty, tz])
         if over > 0.0:
             gap = -over
+        if (over > 0.0 or contact_obj) and math.hypot(fx, fy) > ROD_BREAK_FORCE_N:
+            self.broken = True
         truth = ProbeTruth(gap_m=gap, contact=bool(contact_obj or (over > 0.0 and wall_gap > 1e-4)),
-                           nearest_object=name, jam_intensity=jam_i, wall_gap_m=wall_gap, x_m=ax, y_m=ay)
+                           nearest_object=name, jam_intensity=jam_i, broken=self.broken, wall_gap_m=wall_gap,
+                           x_m=ax, y_m=ay)
         return wrench, truth
 
 
@@ -417,6 +435,7 @@ class Trace:
     gap_m: np.ndarray
     contact: np.ndarray
     stopped_index: int | None = None
+    broken_index: int | None = None             # first sample after the rod snapped (None: intact)
     true_wrench: np.ndarray | None = None       # (n, 6) wrench before the sensor model
     jam_intensity: np.ndarray | None = None
     nearest_object: list = field(default_factory=list)
@@ -465,7 +484,7 @@ def simulate_trace(scene: Scene | str, kind: str, start, goal, mv: float, cr: fl
     contact = np.zeros(n, dtype=bool)
     jam = np.zeros(n)
     names: list = []
-    stopped = None
+    stopped = broken = None
     dt = 1.0 / fs
     px, py = float(xs[0]), float(ys[0])
     for i in range(n):
@@ -486,6 +505,8 @@ def simulate_trace(scene: Scene | str, kind: str, start, goal, mv: float, cr: fl
         pos[i] = (tr.x_m, tr.y_m)
         gap[i], contact[i], jam[i] = tr.gap_m, tr.contact, tr.jam_intensity
         names.append(tr.nearest_object)
+        if tr.broken and broken is None:
+            broken = i
         if stop_when is not None and stop_when(i, float(t[i]), meas[i]):
             stopped = i
             break
@@ -498,5 +519,5 @@ def simulate_trace(scene: Scene | str, kind: str, start, goal, mv: float, cr: fl
         meta["period_prior_samples"] = period_prior_samples(cr, av, mv, fs)
     return Trace(t_s=t[:k], x_m=pos[:k, 0], y_m=pos[:k, 1], fx_N=meas[:k, 0], fy_N=meas[:k, 1],
                  fz_N=meas[:k, 2], tx=meas[:k, 3], ty=meas[:k, 4], tz=meas[:k, 5], gap_m=gap[:k],
-                 contact=contact[:k], stopped_index=stopped, true_wrench=true[:k], jam_intensity=jam[:k],
+                 contact=contact[:k], stopped_index=stopped, broken_index=broken, true_wrench=true[:k], jam_intensity=jam[:k],
                  nearest_object=names[:k], meta=meta)
