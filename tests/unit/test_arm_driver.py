@@ -1,0 +1,250 @@
+"""arm_driver core against the simulator's arm controller, in-process over a FakeNetwork.
+
+A small world thread plays the sim: it advances a ManualClock by 2 ms control ticks (paced at
+~5x real time so the driver's threads keep up), ticks the real SimArmController, publishes its
+ArmHwState, feeds force samples and a detector heartbeat on request. The driver talks to it
+through the real SimArmBackend, exactly as in the sim profile, only without zenoh.
+"""
+import threading
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from services.arm_driver.core import ArmDriverCore, DriverConfig, Limits, validate
+from services.sim.hardware import SimArmController
+from shared.arm_backend import SimArmBackend
+from shared.bus import FakeNetwork
+from shared.clock import ManualClock
+from shared.messages import (ArmHwState, Heartbeat, RakeCommand, RakeOutcome, RakeState, StopCommand,
+                             WrenchSample)
+
+DEADLINE_S = 20.0
+
+
+class StubBed:
+    def __init__(self, can_penetrate=True):
+        self.can_penetrate = can_penetrate
+        self.raking = False
+
+    def penetrate(self, x, y, depth_m):
+        return self.can_penetrate
+
+    def begin_rake(self, x, y, depth_m):
+        self.raking = True
+
+    def end_rake(self):
+        self.raking = False
+
+    def step(self, x, y, vx, vy, dt):
+        return np.zeros(6), SimpleNamespace(gap_m=1.0, contact=False, nearest_object=None, x_m=x, y_m=y)
+
+
+class World:
+    """The sim stand-in: clock, arm controller, force feed, detector heartbeat."""
+
+    def __init__(self, net, bed, speedup=5.0):
+        self.clock = ManualClock(1_000_000_000)
+        self.arm = SimArmController(bed, penetrate_speed_m_s=0.2, retract_speed_m_s=0.5, start_xy=(0.1, 0.1))
+        self.bus = net.bus("sim", self.clock)
+        self.det_bus = net.bus("jamming_detector", self.clock)
+        self.bus.subscribe("arm_hw_cmd", lambda cmd, _k: self.arm.command(cmd))
+        self.pub_state = self.bus.publisher("arm_hw_state")
+        self.pub_wrench = net.bus("ft_reader", self.clock).publisher("wrench")
+        self.pub_hb = self.det_bus.publisher("heartbeat", service="jamming_detector")
+        self.feed_force, self.detector_alive, self.detector_ready = True, True, True
+        self.force_n = 0.5
+        self.speedup = speedup
+        self.stop = threading.Event()
+        self.seq = 0
+        self.thread = threading.Thread(target=self._loop, daemon=True)
+
+    def _loop(self):
+        tick, wall0 = 0, time.monotonic()
+        while not self.stop.is_set():
+            tick += 1
+            self.clock.tick(0.002)
+            self.arm.tick(self.clock.now_ns())
+            self.pub_state.put(ArmHwState(**self.arm.state_fields()))
+            if tick % 8 == 0 and self.feed_force:
+                self.seq += 1
+                self.pub_wrench.put(WrenchSample(fx=self.force_n, fy=0, fz=0, tx=0, ty=0, tz=0, f_xy=self.force_n,
+                                                 sample_ns=self.clock.now_ns(), sensor_seq=self.seq, tared=True))
+            if tick % 100 == 0 and self.detector_alive:
+                self.pub_hb.put(Heartbeat(service="jamming_detector", pid=1, uptime_s=1.0, ready=self.detector_ready))
+            lag = wall0 + tick * 0.002 / self.speedup - time.monotonic()
+            if lag > 0:
+                self.stop.wait(lag)     # pacing the simulated world, not waiting for a condition
+
+
+@pytest.fixture
+def rig():
+    net = FakeNetwork()
+    bed = StubBed()
+    world = World(net, bed)
+    drv_bus = net.bus("arm_driver", world.clock)
+    backend = SimArmBackend(drv_bus)
+    states, results = [], []
+    pub_state, pub_result = drv_bus.publisher("probe_state"), drv_bus.publisher("rake_result")
+
+    def on_state(msg):
+        pub_state.put(msg)
+        states.append(msg)
+
+    def on_result(msg):
+        pub_result.put(msg)
+        results.append(msg)
+    core = ArmDriverCore(backend, world.clock, on_state, on_result,
+                         Limits(workspace=(0.0, 0.5, 0.0, 0.5)),
+                         DriverConfig(tare_dwell_s=0.1, penetrate_speed_m_s=0.2))
+    drv_bus.subscribe("stop", lambda m, _k: core.on_stop(m))
+    drv_bus.subscribe("wrench", lambda m, _k: core.on_wrench(m))
+    drv_bus.subscribe("heartbeat", lambda m, _k: core.on_detector_heartbeat(m), service="jamming_detector")
+    drv_bus.subscribe("rake_cmd", lambda m, _k: core.on_rake_cmd(m))
+    world.thread.start()
+    backend.connect(timeout_s=5.0)
+    stop = threading.Event()
+    worker = threading.Thread(target=core.run, args=(stop,), daemon=True)
+    worker.start()
+    rig = SimpleNamespace(net=net, world=world, bed=bed, core=core, states=states, results=results,
+                          cmd=net.bus("operator", world.clock).publisher("rake_cmd"),
+                          stop_pub=net.bus("operator", world.clock).publisher("stop"))
+    _wait(lambda: core.detector_seen_ns is not None and core.last_wrench_ns is not None, "first inputs")
+    yield rig
+    stop.set()
+    worker.join(5.0)
+    world.stop.set()
+    world.thread.join(5.0)
+
+
+def _wait(pred, what, timeout_s=DEADLINE_S):
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.002)   # polling a condition against a deadline
+
+
+def _rake(rig, rake_id, **kw):
+    fields = dict(start=(0.1, 0.1), goal=(0.3, 0.1), kind="linear", mv=0.2, depth=0.02)
+    fields.update(kw)
+    rig.cmd.put(RakeCommand(rake_id=rake_id, **fields))
+
+
+def _result(rig, rake_id):
+    _wait(lambda: any(r.rake_id == rake_id for r in rig.results), f"result of rake {rake_id}")
+    return next(r for r in rig.results if r.rake_id == rake_id)
+
+
+def _wait_raking(rig, rake_id):
+    _wait(lambda: rig.core.phase == RakeState.RAKING and rig.core.rake_id == rake_id
+          and rig.world.arm.mode == "moving", "the rake to move")
+
+
+def test_short_rake_reaches_goal(rig):
+    _rake(rig, 1, goal=(0.12, 0.1), mv=1.0)
+    res = _result(rig, 1)
+    assert res.outcome == RakeOutcome.REACHED_GOAL, res.reason
+    assert res.stop_xy == pytest.approx((0.12, 0.1), abs=1e-6)
+    seen = [s.state for s in rig.states]
+    for phase in (RakeState.PENETRATING, RakeState.RAKING, RakeState.RETRACTING, RakeState.IDLE):
+        assert phase in seen
+    assert rig.world.arm.z > 0 and not rig.bed.raking       # retracted
+
+
+def test_stop_mid_rake_halts_the_arm(rig):
+    _rake(rig, 2)
+    _wait_raking(rig, 2)
+    rig.stop_pub.put(StopCommand(reason="operator test", rake_id=2))
+    # The stop acted in the subscriber's thread: the controller has already frozen.
+    assert rig.world.arm.mode == "halted"
+    assert rig.world.arm.vx == 0 and rig.world.arm.vy == 0
+    res = _result(rig, 2)
+    assert res.outcome == RakeOutcome.STOPPED_BY_OPERATOR
+    assert res.halt_latency_ns is not None
+    assert res.stop_xy[0] < 0.3
+
+
+def test_stop_from_detector_is_named(rig):
+    _rake(rig, 3)
+    _wait_raking(rig, 3)
+    rig.net.bus("jamming_detector").publisher("stop").put(StopCommand(reason="jamming", rake_id=3))
+    assert _result(rig, 3).outcome == RakeOutcome.STOPPED_BY_DETECTOR
+
+
+def test_stale_force_halts(rig):
+    _rake(rig, 4)
+    _wait_raking(rig, 4)
+    rig.world.feed_force = False
+    res = _result(rig, 4)
+    assert res.outcome == RakeOutcome.STALE_FORCE
+    assert rig.world.arm.halt_cmd_id is not None
+
+
+def test_missing_detector_heartbeat_halts(rig):
+    _rake(rig, 5)
+    _wait_raking(rig, 5)
+    rig.world.detector_alive = False
+    assert _result(rig, 5).outcome == RakeOutcome.DETECTOR_DEADMAN
+
+
+def test_force_cap_halts(rig):
+    _rake(rig, 6)
+    _wait_raking(rig, 6)
+    rig.world.force_n = 20.0
+    res = _result(rig, 6)
+    assert res.outcome == RakeOutcome.FORCE_LIMIT and "cap" in res.reason
+
+
+def test_unarmed_detector_refuses(rig):
+    rig.world.detector_ready = False
+    _wait(lambda: not rig.core.detector_ready, "an unarmed heartbeat")
+    _rake(rig, 7)
+    assert _result(rig, 7).outcome == RakeOutcome.DETECTOR_NOT_ARMED
+    assert rig.world.arm.mode == "idle" and rig.world.arm.z > 0     # never moved
+
+
+def test_penetration_failure(rig):
+    rig.bed.can_penetrate = False
+    _rake(rig, 8)
+    res = _result(rig, 8)
+    assert res.outcome == RakeOutcome.PENETRATION_FAILED and "object" in res.reason
+
+
+def test_busy(rig):
+    _rake(rig, 9)
+    _wait_raking(rig, 9)
+    _rake(rig, 10)
+    assert _result(rig, 10).outcome == RakeOutcome.BUSY
+    rig.stop_pub.put(StopCommand(reason="end"))
+    _result(rig, 9)
+
+
+@pytest.mark.parametrize("fields, words", [
+    (dict(goal=(0.9, 0.1)), "workspace"),
+    (dict(depth=0.2), "depth"),
+    (dict(mv=1.5), "mv"),
+    (dict(kind="spiral", cr=0.2), "cr"),
+    (dict(kind="spiral", av=0.0), "av"),
+    (dict(goal=(0.1, 0.1)), "coincide"),
+    (dict(kind="spiral", start=(0.01, 0.25), goal=(0.2, 0.25), cr=0.02), "leaves the workspace"),
+])
+def test_bad_commands_are_refused(fields, words):
+    base = dict(rake_id=1, start=(0.1, 0.1), goal=(0.3, 0.1), kind="linear", mv=0.2, depth=0.02)
+    base.update(fields)
+    reason, wp = validate(RakeCommand(**base), Limits(workspace=(0.0, 0.5, 0.0, 0.5)))
+    assert wp is None and words in reason
+
+
+def test_refusal_is_published(rig):
+    _rake(rig, 11, depth=0.5)
+    res = _result(rig, 11)
+    assert res.outcome == RakeOutcome.REFUSED and "depth" in res.reason
+
+
+def test_ur_rtde_backend_constructs_without_connecting():
+    pytest.importorskip("rtde_control")
+    from services.arm_driver.ur_rtde_backend import UrRtdeBackend
+    b = UrRtdeBackend("127.0.0.1", origin=(0.1, 0.2, 0.3))
+    assert b.status() is None and b._ctrl is None
+    assert b._to_base(0.0, 0.0, 0.0)[:3] == [0.1, 0.2, 0.3]
