@@ -1,0 +1,133 @@
+"""ft_reader: frame decoding, gap and staleness detection, tare; and the service on a virtual CAN bus."""
+import argparse
+import threading
+import time
+
+import can
+import numpy as np
+import pytest
+
+from services.ft_reader.core import FrameDecoder, SensorTimeMap, StaleMonitor, Tare, unwrap
+from services.ft_reader.main import FtReader
+from services.sim.hardware import FtCanEncoder
+from shared.bus import FakeNetwork
+from shared.clock import ManualClock
+from shared.messages import ProbeState, RakeState
+
+DEADLINE_S = 10.0
+
+
+def _feed(dec, enc, seq, w=(0, 0, 0, 0, 0, 0), t_us=0, drop=()):
+    out = None
+    for i, frame in enumerate(enc.frames(seq, t_us, w)):
+        if i not in drop:
+            out = dec.feed(frame.arbitration_id, frame.data) or out
+    return out
+
+
+def test_unwrap_counters():
+    assert unwrap(None, 5, 1 << 16) == 5
+    assert unwrap(65535, 0, 1 << 16) == 65536
+    assert unwrap(65536 * 3 + 10, 12, 1 << 16) == 65536 * 3 + 12
+
+
+def test_sequence_gaps_are_counted_across_the_wrap():
+    dec, enc = FrameDecoder(), FtCanEncoder()
+    for seq in (65533, 65534, 65535, 65536, 65540):   # 65537..65539 lost
+        _feed(dec, enc, seq)
+    assert dec.stats.samples == 5 and dec.stats.gaps == 1 and dec.stats.lost == 3
+
+
+def test_a_sample_missing_a_frame_is_dropped_not_misread():
+    dec, enc = FrameDecoder(), FtCanEncoder()
+    assert _feed(dec, enc, 1, drop=(1,)) is None       # torque frame lost
+    assert dec.stats.incomplete == 1
+    assert _feed(dec, enc, 2) is not None
+    assert dec.feed(0x7FF, b"\0" * 8) is None and dec.stats.bad_frames == 1
+
+
+def test_stale_monitor():
+    st = StaleMonitor(stale_after_s=0.1)
+    assert st.is_stale(0)
+    st.sample(1_000_000_000)
+    assert not st.is_stale(1_050_000_000)
+    assert st.is_stale(1_200_000_000) and st.stale_events == 1
+    assert st.is_stale(1_300_000_000) and st.stale_events == 1   # one event per outage
+
+
+def test_tare_uses_samples_before_motion():
+    tare = Tare(n_samples=4)
+    for i in range(10):
+        tare.record(i * 10, np.full(6, 1.0 if i < 8 else 50.0))   # motion from t=80
+    assert tare.begin(before_ns=80)
+    assert np.allclose(tare.bias, 1.0) and tare.short_tares == 0
+    assert np.allclose(tare.apply(np.full(6, 3.0)), 2.0)
+
+
+def test_time_map_resyncs_on_a_jump():
+    tm = SensorTimeMap(resync_s=0.5)
+    assert tm.to_bus_ns(1_000, 5_000_000_000) == 5_000_000_000
+    assert tm.to_bus_ns(17_001_000, 5_017_000_000) == 5_017_000_000
+    tm.to_bus_ns(0, 9_000_000_000)          # the sensor restarted
+    assert tm.resyncs == 1
+
+
+@pytest.fixture
+def reader():
+    net = FakeNetwork()
+    clock = ManualClock(1_000_000_000)
+    bus = net.bus("ft_reader", clock)
+    stop = threading.Event()
+    args = argparse.Namespace(can_interface="virtual", can_channel=f"ft{id(net)}", stale_after_s=0.1,
+                              tare_samples=4, flow_ack=True, ack_every=2)
+    svc = FtReader(bus, stop, args)
+    svc.setup()
+    sensor = can.Bus(interface="virtual", channel=args.can_channel)
+    thread = threading.Thread(target=svc.run, daemon=True)
+    thread.start()
+    yield net, clock, svc, sensor
+    stop.set()
+    thread.join(5.0)
+    svc.close()
+    sensor.shutdown()
+
+
+def _wait(pred, what):
+    deadline = time.monotonic() + DEADLINE_S
+    while not pred():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.002)   # polling a condition against a deadline
+
+
+def _send(sensor, clock, seq, w):
+    clock.tick(0.016)
+    for frame in FtCanEncoder().frames(seq, clock.now_ns() // 1000, w):
+        sensor.send(frame)
+
+
+def test_service_publishes_tares_and_acks(reader):
+    net, clock, svc, sensor = reader
+    for seq in range(1, 7):
+        _send(sensor, clock, seq, [1.0, 2.0, 0, 0, 0, 0])
+    _wait(lambda: len(net.messages("wrench")) == 6, "six samples")
+    w = net.messages("wrench")[-1]
+    assert not w.tared and w.f_xy == pytest.approx(5 ** 0.5, abs=0.02) and w.sensor_seq == 6
+    assert [a.last_seq for a in net.messages("flow_ack")] == [2, 4, 6]
+    net.bus("arm_driver", clock).publisher("probe_state").put(
+        ProbeState(x=0, y=0, z=-0.04, state=RakeState.RAKING, rake_id=42))
+    _send(sensor, clock, 7, [4.0, 2.0, 0, 0, 0, 0])
+    _wait(lambda: len(net.messages("wrench")) == 7, "a tared sample")
+    w = net.messages("wrench")[-1]
+    assert w.tared and w.rake_id == 42 and w.fx == pytest.approx(3.0, abs=0.02) and w.fy == pytest.approx(0, abs=0.02)
+    assert svc.tare.tares == 1
+
+
+def test_service_gap_and_stale(reader):
+    net, clock, svc, sensor = reader
+    for seq in (1, 2, 5):
+        _send(sensor, clock, seq, [0] * 6)
+    _wait(lambda: svc.counters.get("samples") == 3 and svc.ready, "three samples")
+    assert svc.counters["lost"] == 2 and svc.counters["gaps"] == 1
+    clock.tick(0.5)
+    _wait(lambda: not svc.ready, "stale")
+    assert svc.counters["stale_events"] == 1 and "no sample" in svc.detail
