@@ -26,6 +26,8 @@ def register(sub) -> None:
     p.add_argument("--min-consecutive", type=int, default=None,
                    help="samples in a row above threshold for an alarm (default 2; 1 = paper)")
     p.add_argument("--two-sided", action="store_true", help="score |z| instead of z")
+    p.add_argument("--no-trend", dest="trend", action="store_false",
+                   help="the paper's periodic + white kernel, without the linear drift term")
     p.add_argument("--margin", type=float, default=0.0, help="added to the calibrated threshold (default 0)")
     p.add_argument("--out", default=None, help="calibration JSON to write")
     p.add_argument("--json", action="store_true", help="print the calibration as JSON instead of the table")
@@ -130,7 +132,7 @@ def _calibrate_csv(args):
         return calibrate(runs, args.cr, args.av, fs=args.fs, train_window=args.train_window, horizon=args.horizon,
                          refit_every=args.refit_every,
                          min_consecutive=args.min_consecutive or DEFAULT_MIN_CONSECUTIVE,
-                         two_sided=args.two_sided, threshold_margin=args.margin,
+                         two_sided=args.two_sided, threshold_margin=args.margin, trend=args.trend,
                          material=args.material or "unknown", engine=args.engine, progress=_progress)
     except ValueError as exc:
         raise CliError(str(exc)) from None

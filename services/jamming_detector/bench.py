@@ -6,7 +6,7 @@ at CR 0.02, AV 0.01, MV 0.5 (176 samples). Figures:
     engine's optimum on that window), max |d mu| and max |d sigma| (absolute N and relative);
   * full hyperparameter optimisation: fast engine at the online window (default 2000), cold start
     (period scan + L-BFGS-B) and warm start (previous window's hyper), vs sklearn's own optimiser at
-    a smaller window (default 500; its O(n^3) fit at 2000 takes tens of seconds);
+    a smaller window (default 1000; its O(n^3) fit at 2000 takes tens of seconds);
   * the detector's hot path (observe) per sample.
 Progress lines on stderr.
 """
@@ -22,7 +22,7 @@ def bench_gp_arguments(parser) -> None:
     parser.add_argument("--n", type=int, default=3, help="windows per size (median times reported)")
     parser.add_argument("--horizon", type=int, default=1000, help="prediction points")
     parser.add_argument("--fast-window", type=int, default=2000, help="window of the fast full optimisation")
-    parser.add_argument("--sklearn-window", type=int, default=500, help="window of the sklearn full optimisation")
+    parser.add_argument("--sklearn-window", type=int, default=1000, help="window of the sklearn full optimisation")
     parser.add_argument("--seed", type=int, default=0)
 
 

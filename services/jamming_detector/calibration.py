@@ -76,6 +76,7 @@ class Calibration:
     created: str
     version: int = CALIBRATION_VERSION
     sources: list[str] = field(default_factory=list)
+    trend: bool = True
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -110,14 +111,15 @@ class Calibration:
             self.threshold, cr, av, mv, fs or self.fs, train_window=window, horizon=horizon,
             refit_every=refit_every or min(self.refit_every, horizon),
             start_skip=self.start_skip if window == self.train_window else None,
-            min_consecutive=self.min_consecutive, two_sided=self.two_sided, engine=engine or self.engine)
+            min_consecutive=self.min_consecutive, two_sided=self.two_sided, trend=self.trend,
+            engine=engine or self.engine)
 
 
 def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 62.5,
               train_window: int = DEFAULT_TRAIN_WINDOW, horizon: int = DEFAULT_HORIZON,
               refit_every: int | None = None, start_skip: int | None = None,
               min_consecutive: int = DEFAULT_MIN_CONSECUTIVE, two_sided: bool = False,
-              threshold_margin: float = 0.0, material: str = "unknown", engine: str = "fast",
+              threshold_margin: float = 0.0, trend: bool = True, material: str = "unknown", engine: str = "fast",
               progress: Callable[[str], None] | None = None) -> Calibration:
     """Table 2 for one material. Raises ValueError for unusable input (no runs, a run too short)."""
     from shared.trajectory import period_prior_samples
@@ -134,7 +136,7 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
         t_prior = period_prior_samples(cr, av, mv, fs)
         cfg = DetectorConfig(threshold=math.inf, period_prior_s=t_prior / fs, fs=fs, train_window=train_window,
                              horizon=horizon, refit_every=refit_every, start_skip=start_skip,
-                             min_consecutive=min_consecutive, two_sided=two_sided, engine=engine)
+                             min_consecutive=min_consecutive, two_sided=two_sided, trend=trend, engine=engine)
         skip = cfg.skip
         stats, periods, n_segments = [], [], 0
         sustained = -math.inf
@@ -166,7 +168,7 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
                        train_window=train_window, horizon=horizon, refit_every=refit_every, start_skip=skip,
                        min_consecutive=min_consecutive, two_sided=two_sided, threshold_margin=threshold_margin,
                        engine=engine, created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                       sources=[r.source for r in runs])
+                       sources=[r.source for r in runs], trend=trend)
 
 
 def format_table(cal: Calibration) -> str:
@@ -174,7 +176,8 @@ def format_table(cal: Calibration) -> str:
     score = "|z|" if cal.two_sided else "z"
     held = f"max {score} x{cal.min_consecutive}"
     lines = [f"GM {cal.material}: CR {cal.cr:g} m, AV {cal.av:g} m, fs {cal.fs:g} Hz, window {cal.train_window}, "
-             f"horizon {cal.horizon}, segments of {cal.refit_every}, engine {cal.engine}",
+             f"horizon {cal.horizon}, segments of {cal.refit_every}, engine {cal.engine}"
+             f"{', trend' if cal.trend else ''}",
              f"{'':2}{'MV':>5} {'T_prior':>8} {'T_fit':>8} {'RMSE':>8} {'max ' + score:>8} {held:>12} {'segments':>9}"]
     for r in cal.rows:
         mark = "*" if r.mv == cal.mv_star else " "

@@ -23,6 +23,11 @@ over the next `horizon` samples (paper: 1000) at fit time. Choices where the pap
   at the real sample time (exact on uniform sampling), so jitter and dropped samples are harmless.
 * NaN/inf samples and non-increasing timestamps are skipped and counted; they neither train nor
   score nor break a run of consecutive exceedances.
+* Drift: the GP gets a linear trend term by default (prior slope std = one window std per half
+  window; `trend=False` is the paper's periodic + white kernel). Without it a drift of 0.005 N/s
+  already shifts the mean z by ~1 at a 2000-sample window (the prediction is centred on the window
+  mean, ~16 s old); with it z stays N(0, 1), and a jamming ramp is caught ~5 samples later (measured
+  on synthetic ramps), since the ramp is scored before any refit has seen enough of it to tilt the trend.
 * Refit cadence: a new window is fitted every `refit_every` valid samples (default 250, see
   `grains bench gp`); each prediction is valid for `horizon` samples after its window ends, so
   refit_every <= horizon. A failed optimisation keeps the previous hyperparameters.
@@ -68,7 +73,8 @@ class DetectorConfig:
     period_tolerance: float = 0.3         # fitted period within +-30 % of the prior
     optimize: bool = True                 # False: use init_hyper as is (tests, engine comparisons)
     init_hyper: Hyper | None = None       # cold-start hyper (None: estimated from the first window)
-    despike_k: float | None = 6.0         # Hampel threshold for training windows, None: off
+    despike_k: float | None = 6.0         # glitch threshold for training windows (noise sigmas), None: off
+    trend: bool = True                    # linear-trend term for slow drift of the force level
     engine: str = "fast"
 
     def __post_init__(self):
@@ -292,6 +298,10 @@ class Detector:
             init = cfg.init_hyper
         else:
             init = initial_hyper(y, cfg.period_prior_s, bounds)
+        if cfg.trend:
+            # Prior slope: one window std over half a window (a drift the data can confirm or not).
+            half = max(0.5 * float(window.t[-1] - window.t[0]), 1e-6)
+            init = replace(init, trend_var=max(float(np.var(y)), 1e-12) / half ** 2)
         optimized = cfg.optimize
         try:
             hyper = self.engine.fit(window.t, y, init, bounds=bounds, optimize=cfg.optimize, scan_period=cold)

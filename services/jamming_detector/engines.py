@@ -19,6 +19,9 @@ an absolute error <= tail_tol * s2 at every lag, far below what a 1e-6 posterior
 costs O(n D^2) (D = 2K+1) instead of O(n^3); the log marginal likelihood and its analytic gradient
 over log(s2, l, T, sn2, c2) are maximised with L-BFGS-B, warm-started from the previous window.
 
+Optional linear trend (drift of the force level): one more feature, t itself, with a fixed prior
+slope variance trend_var (sklearn: ConstantKernel(trend_var) * DotProduct(sigma_0=0)); 0 = off.
+
 Units: t in seconds, period_s in seconds, variances in N^2.
 """
 from __future__ import annotations
@@ -52,21 +55,24 @@ class Hyper:
     period_s: float       # T, seconds
     noise_var: float      # sn2, N^2
     const_var: float      # c2, N^2 (prior variance of the mean level)
+    trend_var: float = 0.0  # N^2/s^2, prior variance of a linear-trend slope; 0 = no trend; never optimised
 
     def to_log(self) -> np.ndarray:
+        """The five optimised parameters (trend_var is held fixed)."""
         return np.log([self.signal_var, self.length_scale, self.period_s, self.noise_var, self.const_var])
 
     @classmethod
-    def from_log(cls, theta) -> "Hyper":
+    def from_log(cls, theta, trend_var: float = 0.0) -> "Hyper":
         v = np.exp(np.asarray(theta, dtype=float))
-        return cls(*(float(x) for x in v))
+        return cls(*(float(x) for x in v), trend_var=float(trend_var))
 
     def as_dict(self) -> dict:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> "Hyper":
-        return cls(**{k: float(d[k]) for k in ("signal_var", "length_scale", "period_s", "noise_var", "const_var")})
+        return cls(**{k: float(d[k]) for k in ("signal_var", "length_scale", "period_s", "noise_var", "const_var")},
+                   trend_var=float(d.get("trend_var", 0.0)))
 
 
 @dataclass(frozen=True)
@@ -107,7 +113,7 @@ class HyperBounds:
     def clip(self, h: Hyper) -> Hyper:
         vals = h.to_log()
         out = [min(max(x, lo), hi) for x, (lo, hi) in zip(vals, self.log_list())]
-        return Hyper.from_log(out)
+        return Hyper.from_log(out, h.trend_var)
 
 
 def initial_hyper(y: np.ndarray, period_prior_s: float, bounds: HyperBounds) -> Hyper:
@@ -169,20 +175,23 @@ class FourierPeriodicEngine:
     def _features(self, t: np.ndarray, h: Hyper):
         w, dw, _ = fourier_weights(h.length_scale, self.tail_tol)
         big_k = len(w) - 1
-        lam = np.concatenate([[h.signal_var * w[0] + h.const_var], h.signal_var * w[1:], h.signal_var * w[1:]])
+        trend = [h.trend_var] if h.trend_var > 0 else []
+        lam = np.concatenate([[h.signal_var * w[0] + h.const_var], h.signal_var * w[1:], h.signal_var * w[1:], trend])
         ang = np.outer(t, (2.0 * math.pi / h.period_s) * np.arange(1, big_k + 1))
         cos, sin = np.cos(ang), np.sin(ang)
         sq = np.sqrt(lam)
-        phi = np.empty((len(t), 2 * big_k + 1))
+        phi = np.empty((len(t), len(lam)))
         phi[:, 0] = sq[0]
         phi[:, 1: big_k + 1] = cos * sq[1: big_k + 1]
-        phi[:, big_k + 1:] = sin * sq[big_k + 1:]
+        phi[:, big_k + 1: 2 * big_k + 1] = sin * sq[big_k + 1: 2 * big_k + 1]
+        if trend:                  # linear trend feature t (window-centred seconds), last column
+            phi[:, -1] = t * sq[-1]
         return phi, lam, w, dw, ang, cos, sin
 
     def log_marginal_likelihood(self, theta: np.ndarray, t: np.ndarray, y: np.ndarray,
-                                grad: bool = True):
+                                grad: bool = True, trend_var: float = 0.0):
         """LML of centred (t, y) at log-hyper theta, and its gradient w.r.t. theta (if grad)."""
-        return self._lml(Hyper.from_log(theta), t, y, grad)
+        return self._lml(Hyper.from_log(theta, trend_var), t, y, grad)
 
     def _lml(self, h: Hyper, t: np.ndarray, y: np.ndarray, grad: bool):
         from scipy.linalg import cho_solve, cholesky
@@ -206,12 +215,12 @@ class FourierPeriodicEngine:
         ainv = cho_solve((chol, True), np.eye(d), check_finite=False)
         # For a parameter entering only the prior variances lam: dLML = 1/2 sum rho_d (beta_d^2 - 1 + Ainv_dd)
         q = beta * beta - 1.0 + np.diag(ainv)
-        lam_per = lam.copy()
-        lam_per[0] = h.signal_var * w[0]
+        n_trend = d - (2 * big_k + 1)      # the fixed trend feature has no derivative
+        lam_per = np.concatenate([[h.signal_var * w[0]], lam[1: 2 * big_k + 1], np.zeros(n_trend)])
         g_s2 = 0.5 * float(np.sum(q * lam_per / lam))
         g_c2 = 0.5 * float(q[0] * h.const_var / lam[0])
         a = 1.0 / (h.length_scale ** 2)
-        dlam_l = h.signal_var * (-2.0 * a) * np.concatenate([[dw[0]], dw[1:], dw[1:]])
+        dlam_l = h.signal_var * (-2.0 * a) * np.concatenate([[dw[0]], dw[1:], dw[1:], np.zeros(n_trend)])
         g_l = 0.5 * float(np.sum(q * dlam_l / lam))
         resid = y - phi @ beta
         g_sn2 = 0.5 * (float(resid @ resid) / sn2 - (n - d + float(np.trace(ainv))))
@@ -219,7 +228,7 @@ class FourierPeriodicEngine:
         sq = np.sqrt(lam)
         dphi = np.zeros_like(phi)
         dphi[:, 1: big_k + 1] = sin * ang * sq[1: big_k + 1]
-        dphi[:, big_k + 1:] = -cos * ang * sq[big_k + 1:]
+        dphi[:, big_k + 1: 2 * big_k + 1] = -cos * ang * sq[big_k + 1: 2 * big_k + 1]
         alpha = resid / sn2
         g_t = float((dphi.T @ alpha) @ beta) - float(np.sum((phi @ ainv) * dphi)) / sn2
         return lml, np.array([g_s2, g_l, g_t, g_sn2, g_c2])
@@ -247,13 +256,14 @@ class FourierPeriodicEngine:
                 raise ValueError("optimize=True needs bounds")
             log_bounds = bounds.log_list()
             theta0 = np.array([min(max(x, lo), hi) for x, (lo, hi) in zip(theta0, log_bounds)])
+            trend_var = init_hyper.trend_var
             if scan_period:
-                theta0 = self._scan_period(theta0, log_bounds[2], tc, yc)
+                theta0 = self._scan_period(theta0, log_bounds[2], tc, yc, trend_var)
 
             def objective(theta):
                 self.n_evals_ += 1
                 try:
-                    val, g = self.log_marginal_likelihood(theta, tc, yc, grad=True)
+                    val, g = self.log_marginal_likelihood(theta, tc, yc, grad=True, trend_var=trend_var)
                 except (np.linalg.LinAlgError, ValueError, FloatingPointError):
                     return 1e25, np.zeros_like(theta)
                 if not (math.isfinite(val) and np.all(np.isfinite(g))):
@@ -265,16 +275,16 @@ class FourierPeriodicEngine:
                                options={"maxiter": self.maxiter})
                 f0, _ = objective(theta0)
                 if np.all(np.isfinite(res.x)) and res.fun <= f0 and res.fun < 1e24:
-                    h = Hyper.from_log(res.x)
+                    h = Hyper.from_log(res.x, trend_var)
                 else:
-                    h, self.optimizer_ok_ = Hyper.from_log(theta0), False
+                    h, self.optimizer_ok_ = Hyper.from_log(theta0, trend_var), False
             except Exception:            # keep the warm start: a failed fit must never stop the rake
-                h, self.optimizer_ok_ = Hyper.from_log(theta0), False
+                h, self.optimizer_ok_ = Hyper.from_log(theta0, trend_var), False
         self.lml_, self._state = self._lml(h, tc, yc, grad=False)
         self.hyper_ = h
         return h
 
-    def _scan_period(self, theta0, period_log_bounds, tc, yc) -> np.ndarray:
+    def _scan_period(self, theta0, period_log_bounds, tc, yc, trend_var: float) -> np.ndarray:
         """Cold start only: the LML is multimodal in T (side lobes every ~T/cycles); take the best
         of a grid over the allowed band before the local optimiser runs."""
         lo, hi = period_log_bounds
@@ -283,7 +293,7 @@ class FourierPeriodicEngine:
             theta = theta0.copy()
             theta[2] = log_t
             try:
-                val, _ = self.log_marginal_likelihood(theta, tc, yc, grad=False)
+                val, _ = self.log_marginal_likelihood(theta, tc, yc, grad=False, trend_var=trend_var)
             except (np.linalg.LinAlgError, ValueError):
                 continue
             if val > best:
@@ -305,7 +315,8 @@ class FourierPeriodicEngine:
 
 
 class SklearnEngine:
-    """Reference: sklearn GaussianProcessRegressor with C*ExpSineSquared + C + White (alpha = 0)."""
+    """Reference: sklearn GaussianProcessRegressor with C*ExpSineSquared + C + White (alpha = 0),
+    plus C*DotProduct(sigma_0=0) (fixed) when the hyper carries a trend."""
     name = "sklearn"
 
     def __init__(self, n_restarts_optimizer: int = 0):
@@ -316,13 +327,16 @@ class SklearnEngine:
 
     @staticmethod
     def _kernel(h: Hyper, bounds: HyperBounds | None):
-        from sklearn.gaussian_process.kernels import ConstantKernel, ExpSineSquared, WhiteKernel
+        from sklearn.gaussian_process.kernels import ConstantKernel, DotProduct, ExpSineSquared, WhiteKernel
 
         b = bounds.as_list() if bounds is not None else ["fixed"] * 5
-        return (ConstantKernel(h.signal_var, b[0])
-                * ExpSineSquared(h.length_scale, h.period_s, length_scale_bounds=b[1], periodicity_bounds=b[2])
-                + ConstantKernel(h.const_var, b[4])
-                + WhiteKernel(h.noise_var, b[3]))
+        kernel = (ConstantKernel(h.signal_var, b[0])
+                  * ExpSineSquared(h.length_scale, h.period_s, length_scale_bounds=b[1], periodicity_bounds=b[2])
+                  + ConstantKernel(h.const_var, b[4])
+                  + WhiteKernel(h.noise_var, b[3]))
+        if h.trend_var > 0:
+            kernel = kernel + ConstantKernel(h.trend_var, "fixed") * DotProduct(sigma_0=0.0, sigma_0_bounds="fixed")
+        return kernel
 
     def fit(self, t, y, init_hyper: Hyper, *, bounds: HyperBounds | None = None, optimize: bool = True,
             scan_period: bool = False) -> Hyper:
@@ -342,10 +356,10 @@ class SklearnEngine:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")       # bound hits (c2) are expected, not news
             gpr.fit((t - self._t_ref)[:, None], y - self._y_mean)
-        k = gpr.kernel_
+        k = gpr.kernel_.k1 if init_hyper.trend_var > 0 else gpr.kernel_
         self.hyper_ = Hyper(signal_var=float(k.k1.k1.k1.constant_value), length_scale=float(k.k1.k1.k2.length_scale),
                             period_s=float(k.k1.k1.k2.periodicity), noise_var=float(k.k2.noise_level),
-                            const_var=float(k.k1.k2.constant_value))
+                            const_var=float(k.k1.k2.constant_value), trend_var=init_hyper.trend_var)
         self.lml_ = float(gpr.log_marginal_likelihood_value_)
         self._gpr = gpr
         return self.hyper_

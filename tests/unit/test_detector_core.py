@@ -96,6 +96,16 @@ def test_jittered_and_dropped_samples_use_time_not_index():
     assert clean.alarm_index is None
 
 
+def test_drift_is_absorbed_by_the_trend_term():
+    tr = synthetic_trace(1800, PERIOD, FS, seed=23, drift_n_per_s=0.03)
+    with_trend = run_trace(tr.t_s, tr.f_xy, config())
+    without = run_trace(tr.t_s, tr.f_xy, config(trend=False))
+    z_with = with_trend.z[np.isfinite(with_trend.z)]
+    z_without = without.z[np.isfinite(without.z)]
+    assert abs(np.mean(z_with)) < 0.2 < np.mean(z_without)
+    assert with_trend.alarm_index is None
+
+
 def test_out_of_order_timestamps_are_skipped():
     det = Detector(config())
     det.observe(5.0, 1.0)

@@ -35,6 +35,7 @@ HYPERS = [
     Hyper(0.8, 0.7, PERIOD / FS * 1.01, 0.02, 0.5),
     Hyper(2.0, 0.15, PERIOD / FS * 0.97, 0.005, 1.0),     # sharp kernel: ~60 harmonics
     Hyper(0.3, 5.0, PERIOD / FS, 0.2, 1e-4),              # nearly sinusoidal, noisy
+    Hyper(0.8, 0.7, PERIOD / FS, 0.02, 0.5, trend_var=0.05),   # with the linear drift term
 ]
 
 
@@ -53,17 +54,18 @@ def test_posteriors_match_sklearn(hyper, jitter):
     assert fast.lml_ == pytest.approx(skl.lml_, rel=1e-8)
 
 
-def test_lml_gradient_matches_finite_differences():
+@pytest.mark.parametrize("trend_var", [0.0, 0.05])
+def test_lml_gradient_matches_finite_differences(trend_var):
     t, y = _window(300, seed=3)
     tc, yc = t - t.mean(), y - y.mean()
     eng = FourierPeriodicEngine()
     theta = HYPERS[0].to_log()
-    _, grad = eng.log_marginal_likelihood(theta, tc, yc)
+    _, grad = eng.log_marginal_likelihood(theta, tc, yc, trend_var=trend_var)
     for i in range(5):
         e = np.zeros(5)
         e[i] = 1e-6
-        up = eng.log_marginal_likelihood(theta + e, tc, yc, grad=False)[0]
-        down = eng.log_marginal_likelihood(theta - e, tc, yc, grad=False)[0]
+        up = eng.log_marginal_likelihood(theta + e, tc, yc, grad=False, trend_var=trend_var)[0]
+        down = eng.log_marginal_likelihood(theta - e, tc, yc, grad=False, trend_var=trend_var)[0]
         assert grad[i] == pytest.approx((up - down) / 2e-6, rel=1e-4, abs=1e-4)
 
 
@@ -108,6 +110,7 @@ def test_both_engines_give_the_same_alarms():
     fast = run_trace(tr.t_s, tr.f_xy, cfg, FourierPeriodicEngine())
     skl = run_trace(tr.t_s, tr.f_xy, cfg, SklearnEngine())
     assert fast.alarm_index is not None and fast.alarm_index >= 1000
+    assert fast.predictions[0].hyper.trend_var > 0           # the default drift term, in both engines
     assert fast.alarm_index == skl.alarm_index
     scored = np.isfinite(fast.z)
     assert np.array_equal(scored, np.isfinite(skl.z))
