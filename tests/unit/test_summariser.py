@@ -119,3 +119,34 @@ def test_service_on_fake_network_publishes_and_reoffers_until_intake_ack():
     svc.tick(clock.now_ns())
     assert len([k for k, _p in net.log if T.topic("downlink").matches(k)]) == 2
     assert isinstance(sent[0], DownlinkSummary)
+
+
+def test_summaries_to_archive_to_html_report(tmp_path):
+    """Summariser digests -> the ground's MCAP archive (logger recorder core) -> `grains ground --report`."""
+    from services.ground_station.report import load_archive, write_report
+    from services.logger.core import McapRecorder
+
+    s = Summariser(4096)
+    rec = McapRecorder(tmp_path / "ground", topics=[T.topic("ground_summary")])
+    key = T.topic("ground_summary").key()
+    for w in range(1, 6):
+        for i in range(20):
+            s.on_message("wrench", _wrench(1.0 + w + 0.1 * i, i))
+        s.on_message("heartbeat", Heartbeat(service="detector", pid=1, uptime_s=w * 10.0))
+        if w == 3:
+            s.on_message("alarm", _alarm(w))
+            s.on_message("map", _map(16))
+        out = s.close_window(w * 10 * NS)
+        out.header = Header(schema_name=out.SCHEMA, schema_version=out.VERSION, stamp_ns=w * 10 * NS,
+                            wall_ns=w, seq=w, source="summariser")
+        out.link_epoch = "feedbeef"
+        rec.write(key, out.model_dump_json().encode(), w)
+        if w == 2:
+            rec.write(key, out.model_dump_json().encode(), w)     # a copy archived twice: shown once
+    rec.finish()
+    assert [x.summary_seq for x in load_archive(tmp_path / "ground")] == [1, 2, 3, 4, 5]
+    out_html = tmp_path / "report.html"
+    assert write_report(tmp_path / "ground", out_html) == 5
+    text = out_html.read_text()
+    assert text.count("data:image/png;base64,") == 2           # map + force statistics
+    assert "alarm" in text and "detector" in text and "<script" not in text
