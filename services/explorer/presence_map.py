@@ -103,6 +103,7 @@ class PresenceMap:
         self.mean = np.zeros((self.grid.ny, self.grid.nx))
         self.var = np.full((self.grid.ny, self.grid.nx), config.signal_var + config.noise_var)
         self.suggestion: tuple[float, float] | None = None
+        self.y_max = ABSENCE   # best target so far: the y+ of expected improvement (eq. S10)
         self.zero_cell_m = ZERO_CELLS_M[0]
 
     # -- observations -------------------------------------------------------------------------
@@ -154,6 +155,7 @@ class PresenceMap:
         """Fit once (via suggest), then predict mean/variance on the grid without refitting."""
         self.updates += 1
         pts, y = self.observations()
+        self.y_max = float(y.max()) if len(y) else ABSENCE
         bo = self._optimizer()
         if len(y) == 0:
             s = bo.suggest()   # empty space: bayes_opt returns a random point

@@ -18,9 +18,12 @@ Explorer rules (text S8, with the choices this implementation makes explicit):
    once x_e is within `xp_range_m` of x_p the swap is abandoned and the explorer restarts (rule 6).
 5. Alarm on the swapped (return) rake: the object is bracketed on that line; a 7 is recorded and
    the explorer restarts (rule 6) instead of ping-ponging on the same line.
-6. Restart: leave the GM and penetrate at x_init (restart="init", the paper's choice) or at the
-   safe, already raked point nearest to the probe (restart="nearest", default: a raked point is
-   physically known free, and staying local saves travel), then rake towards an EI goal.
+6. Restart: leave the GM and penetrate at x_init (restart="init", the paper's choice) or at one
+   of the `restart_pool` safe, already raked points nearest to the probe (restart="nearest",
+   default: a raked point is physically known free), the one whose rake scores best (below).
+Goals: the EI suggestion of bayes_opt, clipped by the safety rule, if at least `keep_fraction` of
+the rake survives the clip; otherwise the candidate goal (random grid cells) whose clipped rake has
+the largest EI summed along its swept axis - a slide, not travel, is the budget.
 Every goal and penetration point passes `SafetyPolicy` (services/explorer/safety.py): a goal is
 clipped so the swept band stops at the edge of a likely-object region (the detector is armed, so
 exploring towards it is allowed, traversing it is not); an unsafe penetration is never commanded.
@@ -234,10 +237,8 @@ class Explorer(_Planner):
     # -- goals --------------------------------------------------------------------------------
     def ei_grid(self) -> np.ndarray:
         """Eq. S10 on the cached grids (same formula bayes_opt maximises), for fallback goals."""
-        pts, y = self.map.observations()
-        y_max = float(y.max()) if len(y) else 0.0
         std = np.sqrt(np.maximum(self.map.var, 1e-12))
-        a = self.map.mean - y_max - self.config.map.xi
+        a = self.map.mean - self.map.y_max - self.config.map.xi
         z = a / std
         return a * norm.cdf(z) + std * norm.pdf(z)
 
@@ -275,15 +276,12 @@ class Explorer(_Planner):
     def _plan_first(self) -> Action:
         c = self.config
         (xmin, xmax), (ymin, ymax) = c.bounds
-        goal = None
         for _ in range(100):
             g = _xy(self.rng.uniform([xmin, ymin], [xmax, ymax]))
-            if _dist(g, c.x_init) >= c.min_first_goal_m:
-                goal = g
-                break
-        goal = goal if goal is not None else _xy(((xmin + xmax) / 2, (ymin + ymax) / 2))
-        clipped = self.safety.clip_rake(c.x_init, goal, c.kind, c.cr) or goal
-        return Rake(_xy(c.x_init), clipped, c.kind, penetrate_at=_xy(c.x_init), reason="first goal at random")
+            clipped = self.safety.clip_rake(c.x_init, g, c.kind, c.cr)
+            if _dist(g, c.x_init) >= c.min_first_goal_m and clipped is not None:
+                return Rake(_xy(c.x_init), clipped, c.kind, penetrate_at=_xy(c.x_init), reason="first goal at random")
+        return Done("no admissible first goal from x_init")
 
     # -- transitions --------------------------------------------------------------------------
     def _after_rake(self, action: Rake, outcome: RakeOutcome) -> Action:
@@ -361,6 +359,7 @@ class Explorer(_Planner):
             order = [c.x_init] + self.penetrations[:1]
         else:
             here = self.paths[-1][-1] if self.paths else c.x_init
+            # every 3rd raked sample (~3 cm apart) is enough candidates and keeps the sort cheap
             order = sorted(visited[::3], key=lambda p: _dist(p, here))
         return [_xy(p) for p in order]
 
