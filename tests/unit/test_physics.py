@@ -8,7 +8,7 @@ import pytest
 
 from services.sim import (MATERIALS, PLANETS, Box, Cylinder, FTSensorModel, GranularBed, PenetrationError,
                           Prism, list_scenes, load_scene, simulate_trace)
-from services.sim.scene import Bed, Scene
+from services.sim.scene import Scene
 from shared.trajectory import period_prior_samples
 
 EMPTY = "sample_container"
