@@ -86,6 +86,9 @@ class Bus:
         self.stats = BusStats()
         self._reject_logged: dict[str, float] = {}
         self._closed = False
+        # Set by run_service: the bus of a service that is not one of topics.GROUND_TRUTH_READERS
+        # refuses sim/ subscriptions (tools and tests keep the default, unrestricted).
+        self.enforce_ground_truth_rule = False
 
     # --- subclass hooks ---------------------------------------------------------------------
     def _declare_publisher(self, key: str, qos: T.QoS) -> tuple[Callable[[bytes], None], object]:
@@ -105,11 +108,18 @@ class Bus:
         """Subscribe to a topic (all instances of a templated key unless `parts` pin them)."""
         t = _as_topic(topic)
         pattern = t.key(**parts) if parts else t.pattern
+        self._check_ground_truth(pattern)
         return self._declare_subscriber(pattern, lambda key, payload: self._deliver(t, key, payload, callback))
 
     def subscribe_raw(self, pattern: str, callback: RawCallback) -> object:
         """Undecoded payloads (logger, `grains topic echo`)."""
+        self._check_ground_truth(pattern)
         return self._declare_subscriber(pattern, callback)
+
+    def _check_ground_truth(self, pattern: str) -> None:
+        if self.enforce_ground_truth_rule and T.may_match_ground_truth(pattern):
+            raise PermissionError(f"{self.source} may not subscribe to {pattern!r}: sim/ ground truth is "
+                                  f"only for {sorted(T.GROUND_TRUTH_READERS)}")
 
     def decode(self, topic: T.Topic, payload: bytes) -> Message | None:
         try:

@@ -1,6 +1,6 @@
 """A python-can interface that carries CAN frames between processes over loopback TCP.
 
-Kernel CAN (socketcan, vcan) is not available on the development machines and `udp_multicast` is
+Kernel CAN (socketcan, vcan) is not available on the development machines and UDP multicast is
 forbidden, so the simulator's F/T sensor and ft_reader meet on a tiny frame hub instead:
 
     can.Bus(interface="grains_loopback", channel="tcp/127.0.0.1:17600")

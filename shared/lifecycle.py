@@ -144,6 +144,7 @@ def run_service(service_cls: type[Service], argv: list[str] | None = None) -> in
     clock: Clock = SimClock() if args.clock == "sim" else WallClock()
     cfg = client_config(args.connect, credentials=read_credentials(args.credentials))
     bus = ZenohBus(name, cfg, clock=clock)
+    bus.enforce_ground_truth_rule = service_cls.name not in T.GROUND_TRUTH_READERS   # no sim/ keys onboard
     try:
         if isinstance(clock, SimClock):
             bus.subscribe("clock", lambda tick, _key: clock.on_tick(tick))

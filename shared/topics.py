@@ -155,6 +155,18 @@ _TOPICS: list[Topic] = [
 ]
 
 TOPICS: dict[str, Topic] = {t.name: t for t in _TOPICS}
+# The only services allowed to subscribe to sim/... keys (enforced by shared/bus.py for every bus a
+# service opens through run_service): the simulator itself and the flight recorder, which records
+# ground truth next to the rover's data in the sim profile. Onboard services must decide from what
+# a rover could measure.
+GROUND_TRUTH_READERS = frozenset({"sim", "logger"})
+
+
+def may_match_ground_truth(pattern: str) -> bool:
+    """True if a key expression could match a sim/... key."""
+    return pattern.split("/", 1)[0] in ("sim", "*", "**")
+
+
 LIVELINESS_PREFIX = "rover/alive"   # liveliness tokens: rover/alive/<service>
 GROUND_LIVELINESS_PREFIX = "ground/alive"
 
