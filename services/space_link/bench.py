@@ -123,7 +123,9 @@ def bench_link(args) -> dict:
     params = LinkParams(delay_s=args.delay_s, bandwidth_bps=args.bandwidth_bps or None, loss=args.loss,
                         outages=((args.outage_at, args.outage_s),), seed=args.seed)
     t0 = time.perf_counter()
-    res = simulate(params, n=args.n, interval_s=2.0)
+    # long enough for everything to get through: the offers, the outage and many retransmissions
+    horizon_s = args.n * 2.0 + args.outage_s + 20 * params.rto
+    res = simulate(params, n=args.n, interval_s=2.0, max_sim_s=horizon_s)
     sim = _figures(res, args.n)
     sim["wall_s"] = round(time.perf_counter() - t0, 2)
     sim["params"] = {"delay_s": args.delay_s, "loss": args.loss, "outage": [args.outage_at, args.outage_s],
