@@ -29,7 +29,10 @@ def register(sub) -> None:
     p.add_argument("--no-trend", dest="trend", action="store_false",
                    help="the paper's periodic + white kernel, without the linear drift term")
     p.add_argument("--margin", type=float, default=0.0, help="added to the calibrated threshold (default 0)")
-    p.add_argument("--out", default=None, help="calibration JSON to write")
+    p.add_argument("--out", default=None,
+                   help="calibration JSON to write (simulator: default deploy/calibration/MATERIAL.json)")
+    p.add_argument("--planet", default="earth", help="simulator gravity preset (without --csv)")
+    p.add_argument("--seed", type=int, default=0, help="simulator seed (without --csv)")
     p.add_argument("--json", action="store_true", help="print the calibration as JSON instead of the table")
     p.set_defaults(func=run_calibrate)
 
@@ -97,7 +100,15 @@ def run_calibrate(args) -> int:
         except ImportError:
             raise CliError("sim calibration not available (services.jamming_detector.sim_calibration missing); "
                            "use --csv PATH:MV") from None
-        cal = calibrate_in_sim(args)
+        try:
+            cal = calibrate_in_sim(args.material, planet=args.planet, seed=args.seed, train_window=args.train_window,
+                                   horizon=args.horizon, refit_every=args.refit_every,
+                                   min_consecutive=args.min_consecutive or 2, two_sided=args.two_sided,
+                                   threshold_margin=args.margin, trend=args.trend, engine=args.engine,
+                                   fs=args.fs, progress=_progress)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+        args.out = args.out or f"deploy/calibration/{args.material}.json"
     else:
         cal = _calibrate_csv(args)
     if args.out:
