@@ -193,6 +193,23 @@ def open_session(cfg: dict, retry_s: float = 10.0):
             delay = min(delay * 2, 0.5)
 
 
+def open_cli_bus(name: str, connect: str, credentials_file: str | None = None, retry_s: float = 1.0) -> "ZenohBus":
+    """A bus for a command-line tool: presents the configured credentials (shared/credentials.py),
+    and if the router refuses them (a router without auth refuses credentials too), tries without."""
+    from shared import credentials
+    from shared.zenoh_config import client_config
+
+    creds = credentials.for_client(credentials_file)
+    attempts = [creds, None] if creds is not None and not credentials_file else [creds]
+    error: Exception | None = None
+    for attempt in attempts:
+        try:
+            return ZenohBus(name, client_config(connect, credentials=attempt), retry_s=retry_s)
+        except ConnectionError as exc:
+            error = exc
+    raise ConnectionError(f"no router at {connect} would take this session: {error}")
+
+
 class ZenohBus(Bus):
     """Bus over a zenoh session. Keeps every declared entity so close() undeclares them all."""
 

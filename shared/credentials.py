@@ -8,8 +8,9 @@ Where it is looked up, first hit wins:
   1. an explicit path (`grains up --credentials FILE`),
   2. $GRAINS_CREDENTIALS,
   3. ~/.config/grains/credentials,
-  4. sim profile only: a development default generated at `grains up` time into the run directory
-     (a fresh random password per run, never in the repo).
+  4. sim profile only: a development default, generated once per user at `grains up` time into
+     ~/.local/state/grains/sim-credentials (random password, mode 0600, never in the repo), so that
+     `grains rake`, `grains status` and friends in another terminal find it without being told.
 The onboard and ground profiles never fall back to a generated default: a missing file is an error.
 
 Measured with eclipse-zenoh 1.10.2 (tests/integration/test_auth.py): a router with
@@ -28,6 +29,8 @@ from shared.zenoh_config import Credentials
 ENV_VAR = "GRAINS_CREDENTIALS"
 USER_FILE = Path.home() / ".config" / "grains" / "credentials"
 DEV_USER = "grains-dev"
+STATE_DIR = Path(os.environ.get("GRAINS_STATE_DIR", Path.home() / ".local" / "state" / "grains"))
+SIM_DEV_FILE = STATE_DIR / "sim-credentials"
 
 
 class CredentialsError(Exception):
@@ -60,6 +63,17 @@ def create_dev_default(run_dir: str | Path) -> Path:
     return write(Path(run_dir) / "credentials", Credentials(DEV_USER, secrets.token_urlsafe(18)))
 
 
+def ensure_sim_dev_file() -> Path:
+    """The sim profile's development credentials, created on first use and then reused."""
+    if SIM_DEV_FILE.is_file():
+        try:
+            load(SIM_DEV_FILE)
+            return SIM_DEV_FILE
+        except CredentialsError:
+            pass
+    return write(SIM_DEV_FILE, Credentials(DEV_USER, secrets.token_urlsafe(18)))
+
+
 def find(explicit: str | Path | None = None) -> Path | None:
     """The configured credentials file (explicit, $GRAINS_CREDENTIALS, ~/.config), or None."""
     for candidate in (explicit, os.environ.get(ENV_VAR)):
@@ -77,12 +91,15 @@ def resolve_for_profile(profile: str, run_dir: str | Path, explicit: str | Path 
         load(found)   # fail early on a malformed file
         return found
     if profile == "sim":
-        return create_dev_default(run_dir)
+        return ensure_sim_dev_file()
     raise CredentialsError(f"profile {profile!r} requires credentials: set ${ENV_VAR} or create {USER_FILE} "
                            f"(one line 'user:password', mode 0600)")
 
 
 def for_client(explicit: str | Path | None = None) -> Credentials | None:
-    """What a CLI client presents: the configured credentials, or None (router without auth)."""
+    """What a CLI client presents: the configured credentials, else the sim dev default if one
+    exists, else None (router without auth)."""
     found = find(explicit)
+    if found is None and SIM_DEV_FILE.is_file():
+        found = SIM_DEV_FILE
     return load(found) if found is not None else None

@@ -41,14 +41,13 @@ def register(sub) -> None:
 
 def _bus(args, name: str):
     from services.cli.main import CliError
-    from shared.bus import ZenohBus
-    from shared.lifecycle import read_credentials
+    from shared.bus import open_cli_bus
     from shared.process_registry import load_registry
-    from shared.zenoh_config import client_config, endpoint
+    from shared.zenoh_config import endpoint
 
     ep = args.connect or endpoint(load_registry().routers["rover"].port)
     try:
-        return ZenohBus(name, client_config(ep, credentials=read_credentials(args.credentials)), retry_s=1.0)
+        return open_cli_bus(name, ep, args.credentials)
     except ConnectionError as exc:
         raise CliError(f"no router at {ep}: is the graph running? ({exc})") from None
 
