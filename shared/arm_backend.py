@@ -109,6 +109,7 @@ class SimArmBackend(ArmBackend):
         self.bus = bus
         self.clock = clock or bus.clock
         self._status: ArmStatus | None = None
+        self._first_halted: ArmStatus | None = None
         self._cond = threading.Condition()
         self._ids = itertools.count(int(time.time() * 1000) % 1_000_000_000)   # distinct per driver run
         self._id_lock = threading.Lock()
@@ -134,6 +135,9 @@ class SimArmBackend(ArmBackend):
         st = status_from_state(msg)
         with self._cond:
             self._status = st
+            if st.halt_cmd_id is not None and (self._first_halted is None
+                                               or st.halt_cmd_id != self._first_halted.halt_cmd_id):
+                self._first_halted = st     # the report that first carried this halt (latency figures)
             self._cond.notify_all()
         for cb in list(self._status_callbacks):
             cb(st)
@@ -188,7 +192,9 @@ class SimArmBackend(ArmBackend):
         return self._send("halt")
 
     def wait_halted(self, halt_id: int, timeout_s: float) -> ArmStatus | None:
-        return self._wait(lambda s: s.halt_cmd_id is not None and s.halt_cmd_id >= halt_id, timeout_s)
+        if self._wait(lambda s: s.halt_cmd_id is not None and s.halt_cmd_id >= halt_id, timeout_s) is None:
+            return None
+        return self._first_halted
 
     def retract(self, *, timeout_s, stop=None, speed_m_s: float | None = None) -> bool:
         cmd_id = self._send("retract", speed_m_s=speed_m_s)

@@ -11,6 +11,8 @@ import importlib
 import json
 
 BENCHES: dict[str, str] = {
+    "sensor": "services.ft_reader.bench:bench_sensor",
+    "stop": "services.arm_driver.bench:bench_stop",
     "bus": "services.router.bench:bench_bus",
     "gp": "services.jamming_detector.bench:bench_gp",
     "logger": "services.logger.bench:bench_logger",
