@@ -6,8 +6,9 @@ service clock. Pieces:
                  with the same 16-bit counter into one RawSample; unwraps the counter and the
                  sensor's 32-bit microsecond clock; counts lost samples (counter gaps), orphan and
                  undecodable frames.
-  SensorTimeMap  sensor clock -> bus clock: a fixed offset taken at the first sample and re-taken
-                 only when the mapping is off by more than `resync_s` (sensor reset, sim restart).
+  SensorTimeMap  sensor clock -> bus clock: the offset is the smallest (bus now - sensor time) seen,
+                 i.e. the least delayed sample; re-taken when a sample is off by more than
+                 `resync_s` (sensor reset, sim restart).
   StaleMonitor   no sample for longer than `stale_after_s` on the service clock -> stale.
   Tare           the bias is the mean of the last N samples taken before the rake's motion began
                  (the arm driver holds the probe still at depth before raking for that purpose).
@@ -118,10 +119,13 @@ class SensorTimeMap:
     resyncs: int = 0
 
     def to_bus_ns(self, sensor_ns: int, bus_now_ns: int) -> int:
-        if self.offset_ns is None or abs(sensor_ns + self.offset_ns - bus_now_ns) > self.resync_s * 1e9:
+        observed = bus_now_ns - sensor_ns           # true offset + this sample's transport latency
+        if self.offset_ns is None or abs(observed - self.offset_ns) > self.resync_s * 1e9:
             if self.offset_ns is not None:
                 self.resyncs += 1
-            self.offset_ns = bus_now_ns - sensor_ns
+            self.offset_ns = observed
+        else:
+            self.offset_ns = min(self.offset_ns, observed)   # the least delayed sample is the best estimate
         return sensor_ns + self.offset_ns
 
 

@@ -5,8 +5,8 @@ Reads:      a python-can bus (`--can-interface/--can-channel`: grains_loopback f
 Subscribes: rover/arm/state (ProbeState): the transition into RAKING tares the bias (mean of the
             `--tare-samples` samples taken before that instant, while the probe was held still)
 Publishes:  rover/ft/wrench (WrenchSample) per sensor sample, in the sensor's rate;
-            rover/flow/ft_reader (FlowAck, with `--flow-ack`) every `--ack-every` samples, so a
-            faster-than-real-time simulator waits for it;
+            rover/flow/ft_reader (FlowAck, with `--flow-ack`) every `--ack-every` samples and at
+            least every 0.1 s, so a faster-than-real-time simulator waits for it;
             heartbeat counters: samples, lost (counter gaps), gaps, bad_frames, incomplete,
             stale_events, tares, time_resyncs; ready=False while no sample came for
             `--stale-after-s` on the service clock.
@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import math
 import sys
+import time
 
 import can
 
@@ -26,6 +27,7 @@ from shared.lifecycle import Service, run_service
 from shared.messages import FlowAck, RakeState, WrenchSample
 
 log = logging.getLogger("grains.ft_reader")
+ACK_IDLE_S = 0.1    # FlowAck at least this often (wall), even without new samples
 
 
 class FtReader(Service):
@@ -38,7 +40,7 @@ class FtReader(Service):
         p.add_argument("--stale-after-s", type=float, default=0.1, help="no sample for this long -> not ready")
         p.add_argument("--tare-samples", type=int, default=16)
         p.add_argument("--flow-ack", action="store_true", help="publish FlowAck (sim profile back-pressure)")
-        p.add_argument("--ack-every", type=int, default=8)
+        p.add_argument("--ack-every", type=int, default=4, help="must stay below the sim's --flow-lag")
 
     def setup(self):
         a = self.args
@@ -48,6 +50,8 @@ class FtReader(Service):
         self.tare = Tare(a.tare_samples)
         self.rake_id: int | None = None
         self._raking = False
+        self.last_seq = 0
+        self._last_ack_wall = 0.0
         self.pub_wrench = self.bus.publisher("wrench")
         self.pub_ack = self.bus.publisher("flow_ack", consumer=self.name) if a.flow_ack else None
         self.bus.subscribe("probe_state", self._on_probe_state)
@@ -73,8 +77,13 @@ class FtReader(Service):
         self.pub_wrench.put(WrenchSample(fx=fx, fy=fy, fz=fz, tx=tx, ty=ty, tz=tz, f_xy=math.hypot(fx, fy),
                                          sample_ns=sample_ns, sensor_seq=raw.seq, tared=self.tare.tared,
                                          rake_id=self.rake_id), valid=not raw.overload)
+        self.last_seq = raw.seq
         if self.pub_ack is not None and raw.seq % self.args.ack_every == 0:
-            self.pub_ack.put(FlowAck(consumer=self.name, stream="wrench", last_seq=raw.seq))
+            self._ack()
+
+    def _ack(self) -> None:
+        self.pub_ack.put(FlowAck(consumer=self.name, stream="wrench", last_seq=self.last_seq))
+        self._last_ack_wall = time.monotonic()
 
     def _update_health(self) -> None:
         stale = self.stale.is_stale(self.clock.now_ns())
@@ -99,6 +108,8 @@ class FtReader(Service):
                 if raw is not None:
                     self._publish(raw)
             self._update_health()
+            if self.pub_ack is not None and time.monotonic() - self._last_ack_wall > ACK_IDLE_S:
+                self._ack()     # also when idle: the sim learns we are here (and where we are)
 
     def close(self) -> None:
         self.canbus.shutdown()

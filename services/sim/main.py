@@ -12,7 +12,8 @@ It stands in for hardware and speaks as the hardware does:
   ground truth    sim/truth/probe (TruthSample) per sensor sample while the probe is in the bed,
                   sim/truth/scene (SceneTruth) at start and every 5 s of wall time
 Flow control: subscribes rover/flow/* (FlowAck). With `--flow-consumers a,b` the sim never emits
-sensor sample n while some listed consumer has acknowledged less than n - `--flow-lag`; so
+sensor sample n while some listed consumer has acknowledged less than n - `--flow-lag` (a consumer
+that joins or restarts counts as caught up at that moment; consumers ack at least every 0.1 s); so
 `--speed 0` (as fast as possible) runs exactly as fast as the slowest consumer, and no sample is
 dropped for being too fast. `--speed N` paces sim time at N x wall time (it never bursts to catch
 up after an overload: it slips instead).
@@ -50,6 +51,9 @@ class FlowGate:
         self.consumers = consumers
         self.lag = lag
         self.acks = {c: 0 for c in consumers}
+        self._joined: set[str] = set()
+        self._last_raw = {c: 0 for c in consumers}
+        self.sent = 0                   # the last sample the sim has emitted
         self._cond = threading.Condition()
         self.waits = 0
 
@@ -57,14 +61,21 @@ class FlowGate:
         if consumer not in self.acks:
             return
         with self._cond:
-            if last_seq > self.acks[consumer]:
-                self.acks[consumer] = last_seq
-                self._cond.notify_all()
+            if consumer not in self._joined or last_seq < self._last_raw[consumer]:
+                # A consumer that (re)appears cannot have seen what was sent before: count it as
+                # caught up at this moment, or it would wait for samples the sim never sends.
+                self._joined.add(consumer)
+                self.acks[consumer] = max(last_seq, self.sent)
+            else:
+                self.acks[consumer] = max(self.acks[consumer], last_seq)
+            self._last_raw[consumer] = last_seq
+            self._cond.notify_all()
 
     def wait_for(self, seq: int, stop: threading.Event) -> bool:
         if not self.consumers:
             return True
         with self._cond:
+            self.sent = seq - 1
             waited_since = None
             while min(self.acks.values()) < seq - self.lag:
                 if stop.is_set():
@@ -91,7 +102,8 @@ class Sim(Service):
         p.add_argument("--packing", type=float, default=None)
         p.add_argument("--speed", type=float, default=1.0, help="sim time / wall time; 0 = as fast as consumers allow")
         p.add_argument("--flow-consumers", default="", help="comma list of consumers whose FlowAck holds the sim")
-        p.add_argument("--flow-lag", type=int, default=64, help="samples the sim may run ahead of a consumer")
+        p.add_argument("--flow-lag", type=int, default=12,
+                       help="samples the sim may run ahead of a consumer (12 at 62.5 Hz = 0.19 s, under the driver's 0.25 s force deadline)")
         p.add_argument("--can-interface", default="grains_loopback")
         p.add_argument("--can-channel", default="tcp/127.0.0.1:7460")
         p.add_argument("--sensor-rate", type=float, default=62.5, help="F/T sample rate, Hz (<= 500)")

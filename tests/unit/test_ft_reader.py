@@ -107,12 +107,13 @@ def _send(sensor, clock, seq, w):
 
 def test_service_publishes_tares_and_acks(reader):
     net, clock, svc, sensor = reader
-    for seq in range(1, 7):
+    for seq in range(1, 7):     # paced like a sensor: each sample is read before the next
         _send(sensor, clock, seq, [1.0, 2.0, 0, 0, 0, 0])
-    _wait(lambda: len(net.messages("wrench")) == 6, "six samples")
+        _wait(lambda: len(net.messages("wrench")) == seq, f"sample {seq}")
     w = net.messages("wrench")[-1]
     assert not w.tared and w.f_xy == pytest.approx(5 ** 0.5, abs=0.02) and w.sensor_seq == 6
-    assert [a.last_seq for a in net.messages("flow_ack")] == [2, 4, 6]
+    acks = [a.last_seq for a in net.messages("flow_ack")]    # every 2nd sample, plus idle acks
+    assert {2, 4, 6} <= set(acks) and acks == sorted(acks)
     net.bus("arm_driver", clock).publisher("probe_state").put(
         ProbeState(x=0, y=0, z=-0.04, state=RakeState.RAKING, rake_id=42))
     _send(sensor, clock, 7, [4.0, 2.0, 0, 0, 0, 0])
