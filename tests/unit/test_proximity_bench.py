@@ -1,0 +1,28 @@
+"""`grains bench proximity` at its tiniest (2 trials, sand): it completes and reports every figure.
+Behaviour only: the bench reports figures, it never asserts them."""
+from __future__ import annotations
+
+import argparse
+
+from services.jamming_detector.proximity_bench import METHODS, bench_proximity
+from tests.helpers import REPO
+
+
+def test_tiny_proximity_bench_completes_with_all_fields(tmp_path):
+    args = argparse.Namespace(trials=2, materials=["sand"], quick=False, plots=str(tmp_path),
+                              calibration_dir=str(REPO / "deploy" / "calibration"), seed=1000, workers=2)
+    out = bench_proximity(args)
+    per = out["per_material"]["sand"]
+    for method in METHODS:
+        s = per[method]
+        assert s["object_rakes"] == 2 and s["object_free_rakes"] == 2
+        for key in ("stop_before_contact", "collisions", "rod_broken", "stops_without_precursor", "range_cm_median",
+                    "range_cm_iqr", "false_alarm_rate", "mv", "threshold"):
+            assert key in s
+    for method in ("grains", "grains_nonopt", "grains_linear"):
+        assert per[method]["observe_us_per_sample"] > 0 and per[method]["refit_ms_median"] > 0
+    assert per["adaptive_ratio"] > 1.0
+    assert (tmp_path / "proximity_sand.png").stat().st_size > 0
+    assert set(out["targets"]["sand"]) == {"grains_stop_before_contact_ge_95pct", "grains_false_alarms_le_5pct",
+                                          "fixed_collides_where_grains_does_not",
+                                          "grains_warns_earlier_than_adaptive"}
