@@ -40,11 +40,10 @@ def register(sub) -> None:
 def run(args) -> int:
     from services.cli.main import CliError
     from shared import topics as T
-    from shared.bus import ZenohBus
-    from shared.lifecycle import read_credentials
+    from shared.bus import open_cli_bus
     from shared.messages import RakeCommand
     from shared.trajectory import TrajectorySpec, waypoints
-    from shared.zenoh_config import DEFAULT_ROVER_PORT, client_config, endpoint
+    from shared.zenoh_config import DEFAULT_ROVER_PORT, endpoint
 
     ep = args.connect or endpoint(DEFAULT_ROVER_PORT)
     try:
@@ -54,7 +53,7 @@ def run(args) -> int:
     timeout = args.timeout if args.timeout is not None else 3 * duration + 30.0
     rake_id = int(time.time() * 1000) % 2_000_000_000
     try:
-        bus = ZenohBus("grains_rake", client_config(ep, credentials=read_credentials(args.credentials)), retry_s=2.0)
+        bus = open_cli_bus("grains_rake", ep, args.credentials, retry_s=2.0)
     except ConnectionError:
         raise CliError(f"no router at {ep}: is the graph up (grains up)?") from None
     with bus:
