@@ -15,6 +15,8 @@ def _connect_arg(p) -> None:
 def register(sub) -> None:
     s = sub.add_parser("status", help="alive services, their publish rates, restarts and rejected messages")
     _connect_arg(s)
+    s.add_argument("--ground-connect", default=None,
+                   help="ground router endpoint (default: the registry's; skipped if none answers)")
     s.add_argument("--window", type=float, default=2.0, help="seconds of heartbeats to measure rates over")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=run_status)
@@ -151,6 +153,10 @@ def run_status(args) -> int:
     from shared import topics as T
     from shared.messages import SupervisorStatus
 
+    from shared.bus import open_cli_bus
+    from shared.process_registry import load_registry
+    from shared.zenoh_config import endpoint
+
     bus = _bus(args, "grains-status")
     beats: dict[str, list] = {}
     lock = threading.Lock()
@@ -164,8 +170,20 @@ def run_status(args) -> int:
     if replies:
         sup = bus.decode(T.topic("supervisor_status"), replies[0][1])
     alive = {k.rsplit("/", 1)[-1] for k in bus.liveliness_get(f"{T.LIVELINESS_PREFIX}/*")}
+    # The ground segment's services live behind the other router: look there too, if it answers.
+    ground_ep = args.ground_connect or (None if args.connect else endpoint(load_registry().routers["ground"].port))
+    ground = None
+    if ground_ep:
+        try:
+            ground = open_cli_bus("grains-status", ground_ep, args.credentials, retry_s=0.3)
+            ground.subscribe("ground_heartbeat", on_hb)
+            alive |= {k.rsplit("/", 1)[-1] for k in ground.liveliness_get(f"{T.GROUND_LIVELINESS_PREFIX}/*")}
+        except ConnectionError:
+            ground = None
     time.sleep(args.window)   # measuring window
     bus.close()
+    if ground is not None:
+        ground.close()
     procs = {p.name: p for p in sup.processes} if isinstance(sup, SupervisorStatus) else {}
     rows = []
     for name in sorted(set(beats) | alive | {n for n in procs if not n.startswith("router_")}):
