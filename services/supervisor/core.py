@@ -29,6 +29,7 @@ log = logging.getLogger("grains.supervisor")
 
 STOP_SERVICES_S = 3.0   # SIGINT -> SIGKILL for services
 STOP_ROUTERS_S = 1.0    # then the same for routers
+SIM_CAN_PORT_OFFSET = 13  # rover router 7447 -> sim CAN hub 7460
 
 
 @dataclass
@@ -93,7 +94,10 @@ class Supervisor:
         self.credentials = {seg: path for seg, path in (credentials or {}).items() if path}
         placeholders = {"rover_endpoint": self.endpoint_for("rover"), "ground_endpoint": self.endpoint_for("ground"),
                         "rover_credentials": self.credentials.get("rover", ""),
-                        "ground_credentials": self.credentials.get("ground", ""), "run_dir": run_dir}
+                        "ground_credentials": self.credentials.get("ground", ""), "run_dir": run_dir,
+                        # the simulated F/T sensor's CAN hub sits beside the rover router's port, so
+                        # two graphs on different --port never share a sensor bus
+                        "sim_can_channel": endpoint(self.ports["rover"] + SIM_CAN_PORT_OFFSET)}
         for rname in self.profile.routers:
             if rname == "rover" and connect:
                 continue
