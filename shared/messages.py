@@ -359,7 +359,18 @@ class SceneTruth(Message):
     objects: list[dict]
 
 
+class SimWorldCommand(Message):
+    """Test/demo harness -> sim: replace the world (like resetting a Gazebo world). Sim-only key."""
+    SCHEMA: ClassVar[str] = "grains.SimWorldCommand"
+    scene: str
+    material: str | None = None     # refill the scene's bed with this material
+    planet: str | None = None
+    seed: int | None = None
+    packing: float | None = None
+
+
 ALL_MESSAGES: tuple[type[Message], ...] = (
+    SimWorldCommand,
     ClockTick, FlowAck, WrenchSample, ProbeState, RakeCommand, RakeResult, StopCommand,
     JammingAlarm, CalibrationInfo, DetectorStatus, ExplorationObservation, MapSummary, Heartbeat,
     DownlinkSummary, LinkAck, TruthSample, SceneTruth, SupervisorStatus, ArmHwCommand, ArmHwState,

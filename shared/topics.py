@@ -152,6 +152,8 @@ _TOPICS: list[Topic] = [
           "gap to the nearest object and contact flag (ground truth)"),
     Topic("scene", "sim/truth/scene", m.SceneTruth, COMMAND, None, True, False,
           "buried objects of the running scene (ground truth)"),
+    Topic("sim_world", "sim/control/world", m.SimWorldCommand, COMMAND, None, True, False,
+          "harness -> sim: load another scene/material (the arm must be idle)"),
 ]
 
 TOPICS: dict[str, Topic] = {t.name: t for t in _TOPICS}

@@ -31,7 +31,7 @@ import numpy as np
 
 from shared.clock import ManualClock, SimClock
 from shared.lifecycle import Service, run_service
-from shared.messages import ArmHwState, ClockTick, SceneTruth, TruthSample
+from shared.messages import ArmHwState, ClockTick, SceneTruth, SimWorldCommand, TruthSample
 
 log = logging.getLogger("grains.sim")
 
@@ -97,6 +97,7 @@ class Sim(Service):
     @classmethod
     def add_arguments(cls, p):
         p.add_argument("--scene", default="sandbox_square", help="scene name or JSON path")
+        p.add_argument("--material", default=None, help="refill the scene's bed with this material")
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--planet", default="earth")
         p.add_argument("--packing", type=float, default=None)
@@ -113,8 +114,6 @@ class Sim(Service):
     def setup(self):
         from services.sim.ft_model import FTSensorModel
         from services.sim.hardware import FtCanEncoder, SimArmController
-        from services.sim.physics import GranularBed
-
         a = self.args
         if a.speed < 0:
             raise ValueError("--speed must be >= 0")
@@ -124,12 +123,14 @@ class Sim(Service):
             # Run standalone on a wall-clock bus: the sim still owns sim time and stamps with it.
             self.clock = ManualClock(0)
             self.bus.clock = self.clock
-        self.bed = GranularBed(a.scene, seed=a.seed, planet=a.planet, packing=a.packing)
+        self.planet = a.planet
+        self.bed = self._build_bed(a.scene, a.material, a.seed, a.planet, a.packing)
         self.scene = self.bed.scene
         bed_box = self.scene.bed
         home = ((bed_box.x_min + bed_box.x_max) / 2, (bed_box.y_min + bed_box.y_max) / 2)
         self.arm = SimArmController(self.bed, penetrate_speed_m_s=a.penetrate_speed,
                                     retract_speed_m_s=a.retract_speed, start_xy=home)
+        self._world_requests: list[SimWorldCommand] = []
         self.sensor = FTSensorModel(rate_hz=a.sensor_rate, seed=a.seed + 7919)
         self.encoder = FtCanEncoder()
         self.canbus = can.Bus(interface=a.can_interface, channel=a.can_channel)
@@ -141,10 +142,41 @@ class Sim(Service):
         self.pub_scene = self.bus.publisher("scene")
         self._state_lock = threading.Lock()
         self.bus.subscribe("arm_hw_cmd", self._on_cmd)
+        self.bus.subscribe("sim_world", lambda cmd, _k: self._world_requests.append(cmd))
         self.bus.subscribe("flow_ack", lambda ack, _k: self.gate.on_ack(ack.consumer, ack.last_seq))
         self.sensor_seq = 0
         self._phys_xy: tuple[float, float] | None = None
         self.counters.update(sensor_samples=0, can_errors=0, flow_waits=0, halts=0, slips=0)
+
+    @staticmethod
+    def _build_bed(scene_name, material, seed, planet, packing):
+        from services.sim.physics import GranularBed
+        from services.sim.scene import load_scene
+
+        scene = load_scene(scene_name)
+        if material:
+            scene = scene.with_material(material, packing)
+        return GranularBed(scene, seed=seed, planet=planet, packing=packing)
+
+    def _switch_world(self) -> None:
+        """Apply a pending SimWorldCommand between control ticks, only while the arm is idle."""
+        cmd = self._world_requests[0]
+        if self.arm.buried or self.arm.mode not in ("idle", "halted", "fault"):
+            return   # wait for the current motion to end
+        self._world_requests.pop(0)
+        a = self.args
+        try:
+            bed = self._build_bed(cmd.scene, cmd.material, a.seed if cmd.seed is None else cmd.seed,
+                                  cmd.planet or self.planet, cmd.packing)
+        except (KeyError, ValueError, FileNotFoundError) as exc:
+            log.error("cannot load world %s: %s", cmd.scene, exc)
+            return
+        self.planet = cmd.planet or self.planet
+        self.bed, self.scene = bed, bed.scene
+        self.arm.bed = bed
+        self._phys_xy = None
+        log.info("world is now %s (%s, %s)", self.scene.name, self.scene.material.name, self.planet)
+        self._publish_scene()
 
     # --- arm link -------------------------------------------------------------------------------
     def _on_cmd(self, cmd, _key) -> None:
@@ -193,7 +225,7 @@ class Sim(Service):
 
     def _publish_scene(self) -> None:
         self.pub_scene.put(SceneTruth(scene=self.scene.name, material=self.scene.material.name,
-                                      planet=str(self.args.planet), objects=[o.to_dict() for o in self.scene.objects]))
+                                      planet=str(self.planet), objects=[o.to_dict() for o in self.scene.objects]))
 
     # --- the world loop ---------------------------------------------------------------------------
     def run(self) -> None:
@@ -220,6 +252,8 @@ class Sim(Service):
                 if not self.gate.wait_for(self.sensor_seq + 1, self.stop):
                     break
                 self.counters["flow_waits"] = self.gate.waits
+            if self._world_requests:
+                self._switch_world()
             self.clock.advance_to(t, speed)
             self.arm.tick(t)
             if t >= next_sensor:

@@ -1,0 +1,47 @@
+"""The sim replaces its world on a SimWorldCommand, only while the arm is idle."""
+import argparse
+import threading
+
+from shared.bus import FakeNetwork
+from shared.clock import ManualClock
+from shared.messages import SimWorldCommand
+from services.sim.main import Sim
+
+
+def _sim(net):
+    bus = net.bus("sim", ManualClock())
+    args = argparse.Namespace(scene="sample_container", material=None, seed=0, planet="earth", packing=None,
+                              speed=0.0, flow_consumers="", flow_lag=12, can_interface="virtual",
+                              can_channel="world-switch-test", sensor_rate=62.5, penetrate_speed=0.02,
+                              retract_speed=0.05, instance="sim")
+    sim = Sim(bus, threading.Event(), args)
+    sim.setup()
+    return sim
+
+
+def test_world_switch_loads_scene_and_material_and_announces_it():
+    net = FakeNetwork()
+    sim = _sim(net)
+    try:
+        net.bus("harness").publisher("sim_world").put(SimWorldCommand(scene="four_cylinders_sand", material="soybean"))
+        assert sim._world_requests
+        sim._switch_world()
+        assert not sim._world_requests
+        assert sim.scene.material.name == "soybean" and sim.scene.objects
+        announced = net.messages("scene")[-1]
+        assert announced.material == "soybean" and len(announced.objects) == len(sim.scene.objects)
+        assert sim.arm.bed is sim.bed
+    finally:
+        sim.close()
+
+
+def test_world_switch_waits_while_the_probe_is_buried():
+    net = FakeNetwork()
+    sim = _sim(net)
+    try:
+        sim.arm.buried = True
+        sim._world_requests.append(SimWorldCommand(scene="sandbox_square"))
+        sim._switch_world()
+        assert sim._world_requests and sim.scene.name == "sample_container"
+    finally:
+        sim.close()
