@@ -121,6 +121,11 @@ class RakeCommand(Message):
     mv: float = 0.2
     depth: float = 0.04             # m below the surface
     requester: str = ""
+    # "calibration": a rake in the object-free sample container, accepted without an armed
+    # detector (there is nothing to hit, and the detector cannot be armed before it is calibrated),
+    # but only inside the arm driver's configured calibration area; force cap and stale-force
+    # fail-safes still apply.
+    purpose: Literal["survey", "calibration"] = "survey"
 
 
 class RakeOutcome(str, Enum):

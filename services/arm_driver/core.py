@@ -49,6 +49,7 @@ class Limits:
     cr_range: tuple[float, float] = (0.002, 0.05)
     av_range: tuple[float, float] = (0.002, 0.05)
     max_path_m: float = 20.0
+    calibration_area: tuple[float, float, float, float] | None = None   # the sample container, if any
 
 
 @dataclass(frozen=True)
@@ -112,6 +113,7 @@ class ArmDriverCore:
         self.last_wrench_ns: int | None = None
         self.detector_seen_ns: int | None = None
         self.detector_ready = False
+        self.calibration_rake = False   # the running rake is a calibration rake (no detector needed)
         self._last_state_t_ns: int | None = None
         self._state_lock = threading.Lock()
         self.counters = {"rakes": 0, "refused": 0, "stops": 0, "aborts": 0, "halts": 0}
@@ -128,7 +130,13 @@ class ArmDriverCore:
                 self.counters["refused"] += 1
                 self._result(cmd, RakeOutcome.REFUSED, reason)
                 return
-            if self.config.require_detector and not self._detector_alive():
+            if cmd.purpose == "calibration":
+                why = self._calibration_refusal(wp)
+                if why:
+                    self.counters["refused"] += 1
+                    self._result(cmd, RakeOutcome.REFUSED, why)
+                    return
+            elif self.config.require_detector and not self._detector_alive():
                 self.counters["refused"] += 1
                 self._result(cmd, RakeOutcome.DETECTOR_NOT_ARMED, self._detector_why())
                 return
@@ -137,7 +145,18 @@ class ArmDriverCore:
                 self._result(cmd, RakeOutcome.STALE_FORCE, "no fresh force samples: is ft_reader running?")
                 return
             self.busy = True
+            self.calibration_rake = cmd.purpose == "calibration"
             self._queue.put((cmd, wp))
+
+    def _calibration_refusal(self, wp) -> str | None:
+        area = self.limits.calibration_area
+        if area is None:
+            return "calibration rakes need a sample container (--calibration-area); none is configured"
+        x0, x1, y0, y1 = area
+        if wp.x_m.min() < x0 or wp.x_m.max() > x1 or wp.y_m.min() < y0 or wp.y_m.max() > y1:
+            return (f"calibration rake leaves the sample container x[{x0:g}, {x1:g}] y[{y0:g}, {y1:g}]: "
+                    f"only object-free ground may be raked without an armed detector")
+        return None
 
     def on_stop(self, stop: StopCommand) -> None:
         """Acts at once, in the caller's thread: halt first, bookkeeping after."""
@@ -192,7 +211,7 @@ class ArmDriverCore:
         if self._force_stale():
             self._halt(RakeOutcome.STALE_FORCE,
                        f"no force sample for > {self.config.force_deadline_s:g} s")
-        elif self.config.require_detector and self._detector_missing():
+        elif self.config.require_detector and not self.calibration_rake and self._detector_missing():
             self._halt(RakeOutcome.DETECTOR_DEADMAN,
                        f"jamming_detector heartbeat missing for > {self.config.detector_deadline_s:g} s")
 

@@ -53,6 +53,9 @@ class ArmDriver(Service):
                        help="bed frame origin (surface) in the UR base frame, x,y,z m")
         p.add_argument("--workspace", type=_floats(4), default=lim.workspace, help="x_min,x_max,y_min,y_max (m)")
         p.add_argument("--max-depth", type=float, default=lim.max_depth_m)
+        p.add_argument("--calibration-area", type=_floats(4), default=None,
+                       help="x_min,x_max,y_min,y_max of the object-free sample container: calibration rakes "
+                            "are accepted there without an armed detector")
         p.add_argument("--require-detector", type=_bool, default=d.require_detector,
                        help="refuse rakes unless jamming_detector is armed; halt if its heartbeat stops")
         p.add_argument("--force-deadline-s", type=float, default=d.force_deadline_s)
@@ -68,7 +71,8 @@ class ArmDriver(Service):
             self.backend = UrRtdeBackend(a.ur_host, origin=a.ur_origin)
         else:
             self.backend = SimArmBackend(self.bus)
-        limits = Limits(workspace=tuple(a.workspace), max_depth_m=a.max_depth)
+        limits = Limits(workspace=tuple(a.workspace), max_depth_m=a.max_depth,
+                        calibration_area=tuple(a.calibration_area) if a.calibration_area else None)
         config = DriverConfig(require_detector=a.require_detector, force_deadline_s=a.force_deadline_s,
                               detector_deadline_s=a.detector_deadline_s, force_limit_n=a.force_limit_n,
                               tare_dwell_s=a.tare_dwell_s, penetrate_speed_m_s=a.penetrate_speed)

@@ -248,3 +248,20 @@ def test_ur_rtde_backend_constructs_without_connecting():
     b = UrRtdeBackend("127.0.0.1", origin=(0.1, 0.2, 0.3))
     assert b.status() is None and b._ctrl is None
     assert b._to_base(0.0, 0.0, 0.0)[:3] == [0.1, 0.2, 0.3]
+
+
+def test_calibration_rake_needs_no_armed_detector_inside_the_container(rig):
+    from dataclasses import replace
+    rig.world.detector_ready = False
+    _wait(lambda: not rig.core.detector_ready, "an unarmed heartbeat")
+    _rake(rig, 20, goal=(0.12, 0.1), mv=1.0, purpose="calibration")
+    res = _result(rig, 20)
+    assert res.outcome == RakeOutcome.REFUSED and "calibration-area" in res.reason   # no container configured
+    rig.core.limits = replace(rig.core.limits, calibration_area=(0.05, 0.2, 0.05, 0.2))
+    _rake(rig, 21, goal=(0.3, 0.1), purpose="calibration")
+    res = _result(rig, 21)
+    assert res.outcome == RakeOutcome.REFUSED and "sample container" in res.reason    # leaves the container
+    _rake(rig, 22, goal=(0.12, 0.1), mv=1.0, purpose="calibration")
+    assert _result(rig, 22).outcome == RakeOutcome.REACHED_GOAL
+    _rake(rig, 23, goal=(0.12, 0.1), mv=1.0)          # a survey rake still needs the detector
+    assert _result(rig, 23).outcome == RakeOutcome.DETECTOR_NOT_ARMED
