@@ -16,6 +16,13 @@ Rule (onboard autonomy must never hit what it looks for):
   CR beside the axis, or the line itself) is still below the likely threshold. A rake starting in
   a likely region (right after an alarm) is allowed only if it leaves it within sensing_radius of
   travel. Rakes shorter than `min_rake_m` after clipping are denied.
+- Blind stretch: the GRAINS detector scores nothing before its first training window is full
+  (start skip + window samples: 40 s, i.e. `blind_m` of axis advance, 8.6 cm for a CR 2 cm,
+  AV 1 cm spiral at MV 0.3). A rake may therefore only begin on ground already known free: the
+  band its first `blind_m` sweeps must be explored (GP variance below `explored_var_fraction` of
+  the prior) and not near a likely object, and the rake must reach `min_rake_m` past the blind
+  stretch. The explorer's first rake from x_init is exempt (the paper's assumption that x_init
+  is free, extended to its blind stretch); `blind_m` = 0 turns the rule off (an oracle detector).
 """
 from __future__ import annotations
 
@@ -50,6 +57,7 @@ class SafetyPolicy:
     explored_var_fraction: float = 0.5
     min_rake_m: float = 0.02
     axis_step_m: float = 0.005
+    blind_m: float = 0.0
     shadows: list[Shadow] = field(default_factory=list)
 
     # -- per-update precomputation --------------------------------------------------------------
@@ -59,6 +67,7 @@ class SafetyPolicy:
         likely = ndimage.binary_fill_holes(pmap.mean > self.likely_fraction * PRESENCE)
         self._likely = likely
         self._near_likely = ndimage.binary_dilation(likely, structure=_disc(self.sensing_radius, pmap.grid.dx))
+        self._known_free = (pmap.var < self.explored_var_fraction * pmap.prior_var) & ~self._near_likely
 
     @property
     def likely_mask(self) -> np.ndarray:
@@ -113,8 +122,25 @@ class SafetyPolicy:
             hit |= self._likely[j, i]
         return axis, hit
 
-    def clip_rake(self, start, goal, kind: str = "spiral", cr: float = 0.02) -> tuple[float, float] | None:
-        """The goal clipped to the safe part of start->goal, or None if the rake is denied."""
+    def blind_stretch_free(self, start, goal, kind: str, cr: float) -> bool:
+        """True if the band swept by the first blind_m of start->goal is explored and free."""
+        s, g = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
+        length = float(np.hypot(*(g - s)))
+        if self.blind_m <= 0 or length == 0:
+            return True
+        end = s + (g - s) * min(1.0, self.blind_m / length)
+        known = self._known_free
+        saved, self._likely = self._likely, ~known     # reuse the swept-band geometry on "not known free"
+        try:
+            _axis, hit = self.swept_likely(s, end, kind, cr)
+        finally:
+            self._likely = saved
+        return not hit.any()
+
+    def clip_rake(self, start, goal, kind: str = "spiral", cr: float = 0.02,
+                  blind_rule: bool = True) -> tuple[float, float] | None:
+        """The goal clipped to the safe part of start->goal, or None if the rake is denied.
+        `blind_rule=False` skips the blind-stretch rule (the first rake from x_init only)."""
         axis, hit = self.swept_likely(start, goal, kind, cr)
         k = 0
         if hit[0]:
@@ -127,9 +153,22 @@ class SafetyPolicy:
         if last < 0:
             return None
         end = axis[last]
-        if float(np.hypot(*(end - axis[0]))) < self.min_rake_m:
+        length = float(np.hypot(*(end - axis[0])))
+        if length < self.min_rake_m:
+            return None
+        if blind_rule and self.blind_m > 0 and (length < self.blind_m + self.min_rake_m
+                                                or not self.blind_stretch_free(axis[0], end, kind, cr)):
             return None
         return (float(end[0]), float(end[1]))
+
+
+def blind_advance_m(unscored_samples: int, kind: str, cr: float, av: float, mv: float, fs: float) -> float:
+    """Axis advance of a rake before the detector scores its first sample (start skip + window)."""
+    from shared.trajectory import period_prior_samples, speed_m_s
+
+    if kind == "spiral":
+        return unscored_samples / period_prior_samples(cr, av, mv, fs) * av
+    return unscored_samples / fs * speed_m_s(mv)
 
 
 def _disc(radius: float, dx: float) -> np.ndarray:

@@ -44,6 +44,7 @@ from .presence_map import PRESENCE, MapConfig, PresenceMap
 from .safety import SafetyPolicy
 
 XY = tuple[float, float]
+MIN_PATH_EI = 1e-3     # EI summed along a rake (target units x m) below which it explores nothing new
 
 
 @dataclass(frozen=True)
@@ -71,12 +72,14 @@ class RakeOutcome:
     penetrated: False if the penetration at penetrate_at failed (nothing was raked then).
     alarm: jamming detected (the arm stopped at stop_xy). path_xy_samples: positions every ~1 cm
     of raking, start to stop. collided: the probe touched an object (must never happen).
+    heading: unit direction of the probe's motion at the stop (the jamming wedge faces it), if known.
     """
     penetrated: bool
     alarm: bool
     stop_xy: XY
     path_xy_samples: list[XY] = field(default_factory=list)
     collided: bool = False
+    heading: XY | None = None
 
 
 class RakeWorld(Protocol):
@@ -102,6 +105,10 @@ class ExplorerConfig:
     keep_fraction: float = 0.5       # BO goal kept if the safety clip leaves this much of it
     restart_pool: int = 8            # safe restart points scored (nearest first)
     max_actions_per_slide: int = 4
+    # Where a 7 goes: the stop point advanced by this much along the heading at the stop (the
+    # expected sensing range: rod centre to object surface, see PRESENCE_OFFSET_M), so presence
+    # marks the object, not the probe's stop several cm before it. 0 = at the stop (the paper).
+    presence_offset_m: float = 0.0
     seed: int = 0
     map: MapConfig = MapConfig()
 
@@ -156,17 +163,30 @@ class _Planner:
         self.paths.append([_xy(p) for p in outcome.path_xy_samples] + [_xy(outcome.stop_xy)])
         self.map.add_absence(samples if samples else np.zeros((0, 2)))
         if outcome.alarm:
-            self.map.add_presence(outcome.stop_xy)
+            self.map.add_presence(self.presence_point(action, outcome))
             self.safety.add_shadow(outcome.stop_xy, np.subtract(action.goal, action.start))
         self._refresh()
+
+    def presence_point(self, action: Rake, outcome: RakeOutcome) -> XY:
+        """Where an alarm's 7 is recorded: the stop advanced by presence_offset_m along the heading
+        at the stop (the rake axis if unknown), kept inside the search area."""
+        off = self.config.presence_offset_m
+        u = outcome.heading if outcome.heading is not None else np.subtract(action.goal, action.start)
+        n = float(np.hypot(*u))
+        if off <= 0 or n == 0:
+            return _xy(outcome.stop_xy)
+        (xmin, xmax), (ymin, ymax) = self.config.bounds
+        p = np.asarray(outcome.stop_xy, dtype=float) + off * np.asarray(u, dtype=float) / n
+        return (float(np.clip(p[0], xmin, xmax)), float(np.clip(p[1], ymin, ymax)))
 
     def report(self, outcome: RakeOutcome) -> None:
         action = self._pending
         if not isinstance(action, Rake):
             raise RuntimeError("report() without a pending Rake from next_action()")
         self.actions_done += 1
-        if action.penetrate_at is not None and not outcome.penetrated:
-            self.failed_penetrations.append(_xy(action.penetrate_at))
+        if not outcome.penetrated:   # a continuation re-penetrates at its start on an arm that retracts
+            self.failed_penetrations.append(_xy(action.penetrate_at if action.penetrate_at is not None
+                                                else action.start))
             self._pending = self._after_failed_penetration(action)
             return
         self._record(action, outcome)
@@ -242,7 +262,7 @@ class Explorer(_Planner):
         z = a / std
         return a * norm.cdf(z) + std * norm.pdf(z)
 
-    def _goal_from(self, start: XY) -> tuple[XY | None, float]:
+    def _goal_from(self, start: XY, blind_rule: bool = True) -> tuple[XY | None, float]:
         """(goal, score) for a rake from start: the BO suggestion if the safety clip keeps at least
         `keep_fraction` of it, else the candidate rake with the largest EI summed along its clipped
         axis (the information a slide buys; a slide, not travel, is the budget)."""
@@ -250,19 +270,41 @@ class Explorer(_Planner):
         ei = self.ei_grid()
         s = self.map.suggestion
         if s is not None and _dist(start, s) >= self.safety.min_rake_m:
-            clipped = self.safety.clip_rake(start, s, c.kind, c.cr)
-            if clipped is not None and _dist(start, clipped) >= c.keep_fraction * _dist(start, s):
+            clipped = self.safety.clip_rake(start, s, c.kind, c.cr, blind_rule)
+            # kept unless the clip leaves a rake that buys nothing (over already explored ground)
+            if (clipped is not None and _dist(start, clipped) >= c.keep_fraction * _dist(start, s)
+                    and self._path_ei(ei, start, clipped) > MIN_PATH_EI):
                 return clipped, np.inf
         pts = self.map.grid.points()
+        goals = list(pts[self.rng.choice(len(pts), size=min(c.n_goal_candidates, len(pts)), replace=False)])
+        if self.safety.blind_m > 0:
+            goals += self._along_path_goals(start)
         best, best_score = None, -np.inf
-        for k in self.rng.choice(len(pts), size=min(c.n_goal_candidates, len(pts)), replace=False):
-            clipped = self.safety.clip_rake(start, pts[k], c.kind, c.cr)
+        for g in goals:
+            clipped = self.safety.clip_rake(start, g, c.kind, c.cr, blind_rule)
             if clipped is None:
                 continue
             score = self._path_ei(ei, start, clipped)
             if score > best_score:
                 best, best_score = clipped, score
         return best, best_score
+
+    def _along_path_goals(self, start: XY) -> list[XY]:
+        """With a blind stretch, a rake must begin on raked ground, which mostly means along an
+        earlier rake: goals on the area's edge along (and against) every earlier rake's axis."""
+        (xmin, xmax), (ymin, ymax) = self.config.bounds
+        out = []
+        for path in self.paths:
+            d = np.subtract(path[-1], path[0])
+            n = float(np.hypot(*d))
+            if n < self.safety.min_rake_m:
+                continue
+            for u in (d / n, -d / n):
+                t = min(((hi - p) / du if du > 0 else (lo - p) / du) for p, du, lo, hi in
+                        ((start[0], u[0], xmin, xmax), (start[1], u[1], ymin, ymax)) if abs(du) > 1e-12)
+                if t > self.safety.min_rake_m:
+                    out.append(_xy(np.asarray(start) + t * u))
+        return out
 
     def _path_ei(self, ei: np.ndarray, start: XY, goal: XY) -> float:
         n = max(2, int(_dist(start, goal) / self.safety.axis_step_m) + 1)
@@ -278,7 +320,7 @@ class Explorer(_Planner):
         (xmin, xmax), (ymin, ymax) = c.bounds
         for _ in range(100):
             g = _xy(self.rng.uniform([xmin, ymin], [xmax, ymax]))
-            clipped = self.safety.clip_rake(c.x_init, g, c.kind, c.cr)
+            clipped = self.safety.clip_rake(c.x_init, g, c.kind, c.cr, blind_rule=False)
             if _dist(g, c.x_init) >= c.min_first_goal_m and clipped is not None:
                 return Rake(_xy(c.x_init), clipped, c.kind, penetrate_at=_xy(c.x_init), reason="first goal at random")
         return Done("no admissible first goal from x_init")
@@ -377,6 +419,12 @@ class Explorer(_Planner):
             goal, score = self._goal_from(p)
             if goal is not None and score > best_score:
                 best, best_score = (p, goal), score
+        if self.safety.blind_m > 0 and self.safety.check_penetration(self.config.x_init).ok:
+            # With a blind stretch few raked points admit a rake: x_init's neighbourhood (blind_m
+            # around it) is assumed free, as for the first rake, so rakes may also fan out from it.
+            goal, score = self._goal_from(self.config.x_init, blind_rule=False)
+            if goal is not None and score > best_score:
+                best, best_score = (self.config.x_init, goal), score
         if best is None:
             return Done(f"no safe restart ({why})")
         return Rake(best[0], best[1], self.config.kind, penetrate_at=best[0], reason=f"restart: {why}")
@@ -413,7 +461,8 @@ class RasterPlanner(_Planner):
             p = start
             while float(np.hypot(*(end - p))) >= self.safety.min_rake_m:
                 if self.safety.check_penetration(p).ok and not any(_dist(p, f) < 0.01 for f in self.failed_penetrations):
-                    goal = self.safety.clip_rake(_xy(p), _xy(end), c.kind, c.cr)
+                    # raster lines start at the area's edge, assumed free like x_init: no blind rule
+                    goal = self.safety.clip_rake(_xy(p), _xy(end), c.kind, c.cr, blind_rule=False)
                     if goal is not None:
                         return Rake(_xy(p), goal, c.kind, penetrate_at=_xy(p), reason=f"raster line {self._line}")
                 p = p + 0.01 * u
