@@ -271,6 +271,30 @@ class ExplorationObservation(Message):
     slide: int
 
 
+class ExploreCommand(Message):
+    """Start an exploration (BPES, paper text S8): `slides` rakes inside the search bounds."""
+    SCHEMA: ClassVar[str] = "grains.ExploreCommand"
+    explore_id: int
+    slides: int = 20
+    bounds: tuple[float, float, float, float]   # x_min, x_max, y_min, y_max (m)
+    x_init: Vec2                    # assumed object-free (with the rake's blind stretch around it)
+    kind: Literal["spiral", "linear"] = "spiral"
+    seed: int = 0
+    mv: float | None = None         # None: the explorer's default
+    requester: str = ""
+
+
+class ExploreStatus(Message):
+    """Progress and end of an exploration: state running | done | failed (fail-safe stop) | refused."""
+    SCHEMA: ClassVar[str] = "grains.ExploreStatus"
+    explore_id: int
+    state: Literal["running", "done", "failed", "refused"]
+    reason: str = ""
+    slides_done: int = 0
+    slides_budget: int = 0
+    alarms: int = 0
+
+
 class MapSummary(Message):
     """The presence map: mean and variance on a regular grid (row-major, y rows), and outlines."""
     SCHEMA: ClassVar[str] = "grains.MapSummary"
@@ -377,6 +401,7 @@ class SimWorldCommand(Message):
 ALL_MESSAGES: tuple[type[Message], ...] = (
     SimWorldCommand,
     ClockTick, FlowAck, WrenchSample, ProbeState, RakeCommand, RakeResult, StopCommand,
-    JammingAlarm, CalibrationInfo, DetectorStatus, ExplorationObservation, MapSummary, Heartbeat,
+    JammingAlarm, CalibrationInfo, DetectorStatus, ExplorationObservation, MapSummary, ExploreCommand,
+    ExploreStatus, Heartbeat,
     DownlinkSummary, LinkAck, TruthSample, SceneTruth, SupervisorStatus, ArmHwCommand, ArmHwState,
 )

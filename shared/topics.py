@@ -124,6 +124,10 @@ _TOPICS: list[Topic] = [
           "presence observations (0 / 7) fed to the map"),
     Topic("map", "rover/explorer/map", m.MapSummary, COMMAND, None, True, True,
           "presence map mean/variance and outlines after each slide"),
+    Topic("explore_cmd", "rover/explorer/cmd", m.ExploreCommand, COMMAND, None, True, True,
+          "exploration requests to the explorer"),
+    Topic("explore_status", "rover/explorer/status", m.ExploreStatus, COMMAND, None, True, True,
+          "exploration progress, end and fail-safe stops (with the reason)"),
     # health
     Topic("heartbeat", "rover/health/{service}", m.Heartbeat, HEALTH, 2.0, True, True,
           "per-service heartbeat; watchdogs and `grains status` read it"),

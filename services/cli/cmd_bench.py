@@ -17,6 +17,7 @@ BENCHES: dict[str, str] = {
     "gp": "services.jamming_detector.bench:bench_gp",
     "logger": "services.logger.bench:bench_logger",
     "link": "services.space_link.bench:bench_link",
+    "explore": "services.explorer.bench:bench_explore",
     "proximity": "services.jamming_detector.proximity_bench:bench_proximity",
 }
 

@@ -26,6 +26,7 @@ COMMAND_MODULES = [
     "services.cli.cmd_detect",
     "services.cli.cmd_bag",
     "services.cli.cmd_rake",
+    "services.cli.cmd_explore",
 ]
 
 

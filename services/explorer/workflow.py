@@ -44,6 +44,11 @@ from .presence_map import PRESENCE, MapConfig, PresenceMap
 from .safety import SafetyPolicy
 
 XY = tuple[float, float]
+# Expected sensing range per material: rod centre to object surface at a GRAINS alarm (MV 0.3,
+# CR 2 cm, AV 1 cm, 4 cm deep). Sand: median gap at the stop of SimWorld alarms near objects,
+# 2.7 cm, + the rod radius 0.5 cm, rounded to 3 cm; the others scaled by their jamming length
+# against sand's (services/sim/materials.py). The value of ExplorerConfig.presence_offset_m.
+PRESENCE_OFFSET_M = {"sand": 0.03, "cat_litter": 0.032, "cassia_seed": 0.02, "soybean": 0.013}
 MIN_PATH_EI = 1e-3     # EI summed along a rake (target units x m) below which it explores nothing new
 
 

@@ -1,0 +1,162 @@
+"""`grains bench explore`: BPES vs the lawnmower raster in the simulator, closed loop, in-process.
+
+Per scene (sandbox_square, cassia_two_objects and `--random` random sand beds with 1-2 boxes or
+cylinders, built in code) the explorer rakes a `SimWorld` (services/explorer/sim_world.py: the
+granular simulator with the calibrated GP detector in the loop) for up to max(--slides) slides;
+the IoU of its outline mask with the true footprints is taken after each of --slides (10,15,20).
+The raster baseline runs once per slide count (its line spacing depends on the budget). Figures
+per run: IoU at each checkpoint, collisions (ground truth: must be 0), slides to the first alarm,
+alarms, wall time. Jobs run in a spawn pool (one per core); `--quick` = sandbox only, 10 slides.
+Rake settings: MV 0.3, CR 2 cm, AV 1 cm, 4 cm deep (see services/explorer/main.py for why not MV*).
+`--plots DIR` writes one Fig. 5-like PNG per run (final map, true outline dashed, paths dotted).
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+SCENES = ("sandbox_square", "cassia_two_objects")
+MV, CR, AV = 0.3, 0.02, 0.01
+
+
+def bench_explore_arguments(parser) -> None:
+    parser.add_argument("--slides", default="10,15,20", help="comma-separated checkpoints (slide budgets)")
+    parser.add_argument("--random", type=int, default=2, help="random scenes")
+    parser.add_argument("--quick", action="store_true", help="sandbox_square only, 10 slides")
+    parser.add_argument("--plots", default=None, metavar="DIR")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--calibration-dir", default="deploy/calibration")
+
+
+def random_scene(seed: int):
+    """A 49 x 47 cm sand bed with 1-2 random boxes / cylinders inside the sandbox's search area."""
+    import numpy as np
+
+    from services.sim.materials import get_material
+    from services.sim.scene import Bed, Box, Cylinder, Scene
+
+    rng = np.random.default_rng(seed)
+    objects, centres = [], []
+    for k in range(int(rng.integers(1, 3))):
+        for _ in range(100):
+            c = rng.uniform([0.16, 0.16], [0.33, 0.31])
+            if all(np.hypot(*(c - o)) > 0.12 for o in centres):
+                break
+        centres.append(c)
+        if rng.random() < 0.5:
+            objects.append(Cylinder(f"cyl{k}", float(c[0]), float(c[1]), float(rng.uniform(0.02, 0.035)), 0.01))
+        else:
+            objects.append(Box(f"box{k}", float(c[0]), float(c[1]), float(rng.uniform(0.04, 0.08)),
+                               float(rng.uniform(0.04, 0.08)), float(rng.uniform(0, 90)), 0.01))
+    return Scene(name=f"random{seed}", material=get_material("sand"), bed=Bed(0.0, 0.49, 0.0, 0.47, 0.15),
+                 objects=objects, packing=0.59,
+                 search_area={"x_min": 0.09, "x_max": 0.40, "y_min": 0.09, "y_max": 0.38})
+
+
+def truth_shapes(scene) -> list:
+    import numpy as np
+
+    from services.explorer.oracle import Circle
+
+    return [Circle((o.x, o.y), o.radius) if hasattr(o, "radius") else np.asarray(o.vertices) for o in scene.objects]
+
+
+def _scene(name: str):
+    from services.sim.scene import load_scene
+
+    return random_scene(int(name[len("random"):])) if name.startswith("random") else load_scene(name)
+
+
+def run_job(job: dict) -> dict:
+    """One exploration (planner "bpes" or "raster") of one scene; IoU at each checkpoint."""
+    from services.explorer import Explorer, ExplorerConfig, MapConfig, RakeOutcome, RasterPlanner, iou, rasterize
+    from services.explorer.plotting import plot_map
+    from services.explorer.safety import SafetyPolicy, blind_advance_m
+    from services.explorer.sim_world import SimWorld
+    from services.explorer.workflow import PRESENCE_OFFSET_M, Done
+    from services.jamming_detector.calibration import Calibration
+
+    t0 = time.perf_counter()
+    scene = _scene(job["scene"])
+    cal = Calibration.load(os.path.join(job["calibration_dir"], f"{scene.material.name}.json"))
+    sa = scene.search_area
+    bounds = ((sa["x_min"], sa["x_max"]), (sa["y_min"], sa["y_max"]))
+    budget = max(job["checkpoints"])
+    world = SimWorld(scene, cal, mv=MV, cr=CR, av=AV, seed=job["seed"])
+    dc = world.detector_config
+    safety = SafetyPolicy(blind_m=blind_advance_m(dc.skip + dc.train_window, "spiral", CR, AV, MV, dc.fs))
+    config = ExplorerConfig(bounds=bounds, x_init=(bounds[0][0] + 0.01, bounds[1][0] + 0.01), max_slides=budget,
+                            cr=CR, seed=job["seed"], presence_offset_m=PRESENCE_OFFSET_M.get(scene.material.name, 0.0),
+                            map=MapConfig(max_zero_obs=300))
+    planner = (Explorer if job["planner"] == "bpes" else RasterPlanner)(config, safety)
+    truth = rasterize(truth_shapes(scene), planner.map.grid)
+    ious, first_alarm, done = {}, None, "step cap"
+    for _ in range(config.max_slides * config.max_actions_per_slide + 1):
+        action = planner.next_action()
+        if isinstance(action, Done):
+            done = action.reason
+            break
+        if action.penetrate_at is not None and not world.penetrate(action.penetrate_at):
+            planner.report(RakeOutcome(penetrated=False, alarm=False, stop_xy=action.penetrate_at))
+            continue
+        before = planner.slides_done
+        outcome = world.rake(action.start, action.goal, action.kind)
+        planner.report(outcome)
+        if planner.slides_done > before:
+            if outcome.alarm and first_alarm is None:
+                first_alarm = planner.slides_done
+            if planner.slides_done in job["checkpoints"]:
+                ious[planner.slides_done] = round(iou(planner.object_mask(), truth), 3)
+    final_iou = round(iou(planner.object_mask(), truth), 3)
+    for n in job["checkpoints"]:          # ended early (Done): the map stays as it was
+        ious.setdefault(n, final_iou if n >= planner.slides_done else None)
+    if job.get("plots"):
+        os.makedirs(job["plots"], exist_ok=True)
+        title = f"{job['planner']} {job['scene']}"
+        png = plot_map(planner.map_update(), truth_shapes(scene), planner.paths, title=title)
+        path = os.path.join(job["plots"], f"{job['scene']}_{job['planner']}_{planner.slides_done}.png")
+        with open(path, "wb") as fh:
+            fh.write(png)
+    gaps = [r.gap_at_stop_m for r in world.records if r.alarm and r.gap_at_stop_m < 0.06]
+    return {"scene": job["scene"], "planner": job["planner"], "budget": budget, "slides": planner.slides_done,
+            "iou": {str(k): v for k, v in sorted(ious.items())}, "collisions": world.collisions,
+            "first_alarm_slide": first_alarm, "alarms": len(planner.map.presence_points), "done": done,
+            "median_gap_at_alarm_near_object_m": round(float(sorted(gaps)[len(gaps) // 2]), 4) if gaps else None,
+            "sim_time_s": round(world.sim_time_s, 1), "wall_s": round(time.perf_counter() - t0, 1)}
+
+
+def bench_explore(args) -> dict:
+    """IoU / collisions / first detection of BPES and the raster over simulated scenes."""
+    import multiprocessing as mp
+
+    checkpoints = sorted({int(s) for s in str(args.slides).split(",") if s.strip()})
+    scenes = list(SCENES) + [f"random{args.seed + k + 1}" for k in range(args.random)]
+    if args.quick:
+        scenes, checkpoints = ["sandbox_square"], [10]
+    base = {"seed": args.seed, "calibration_dir": args.calibration_dir, "plots": args.plots}
+    jobs = []
+    for sc in scenes:
+        jobs.append({**base, "scene": sc, "planner": "bpes", "checkpoints": checkpoints})
+        for n in checkpoints:
+            jobs.append({**base, "scene": sc, "planner": "raster", "checkpoints": [n]})
+    t0 = time.perf_counter()
+    runs = []
+    with mp.get_context("spawn").Pool(max(1, min(args.workers, len(jobs)))) as pool:
+        for r in pool.imap_unordered(run_job, jobs):
+            print(f"[bench explore] {r['scene']} {r['planner']} {r['slides']} slides: IoU {r['iou']} "
+                  f"collisions {r['collisions']} ({r['wall_s']} s)", file=sys.stderr, flush=True)
+            runs.append(r)
+    runs.sort(key=lambda r: (r["scene"], r["planner"], r["budget"]))
+    table = {}
+    for r in runs:
+        row = table.setdefault(r["scene"], {"bpes": {}, "raster": {}})
+        if r["planner"] == "bpes":
+            row["bpes"] = {"iou": r["iou"], "collisions": r["collisions"], "first_alarm_slide": r["first_alarm_slide"]}
+        else:
+            row["raster"][str(r["budget"])] = {"iou": r["iou"][str(r["budget"])], "collisions": r["collisions"]}
+    return {"checkpoints": checkpoints, "mv": MV, "cr": CR, "av": AV, "table": table,
+            "collisions_total": sum(r["collisions"] for r in runs),
+            "bpes_collisions": sum(r["collisions"] for r in runs if r["planner"] == "bpes"),
+            "runs": runs, "wall_s": round(time.perf_counter() - t0, 1)}

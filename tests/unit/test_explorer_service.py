@@ -1,0 +1,145 @@
+"""Explorer service on FakeNetwork + ManualClock: a fake arm answers rake commands; maps, observations
+(0 every 1 cm, 7 at the alarm), the safety re-check before publishing, fail-safe stops."""
+import argparse
+import math
+import threading
+
+import numpy as np
+import pytest
+
+from services.explorer.main import ExplorerService
+from shared.bus import FakeNetwork
+from shared.clock import ManualClock
+from shared.messages import (CalibrationInfo, DetectorStatus, ExploreCommand, JammingAlarm, ProbeState, RakeCommand,
+                             RakeOutcome, RakeResult, RakeState)
+
+BOUNDS = (0.09, 0.40, 0.09, 0.38)
+
+
+class FakeArm:
+    """Answers every RakeCommand: probe states every 5 mm of axis, then a result. Alarms on the
+    rakes listed in `alarm_on` (by order), half-way along; `fault_on`: a stale-force result."""
+
+    def __init__(self, net: FakeNetwork, alarm_on=(), fault_on=()):
+        self.bus = net.bus("arm_driver")
+        self.state = self.bus.publisher("probe_state")
+        self.result = self.bus.publisher("rake_result")
+        self.alarm = self.bus.publisher("alarm")
+        self.commands: list[RakeCommand] = []
+        self.alarm_on, self.fault_on = set(alarm_on), set(fault_on)
+        self.bus.subscribe("rake_cmd", lambda c, _k: threading.Thread(target=self._run, args=(c,)).start())
+
+    def _run(self, cmd: RakeCommand):
+        k = len(self.commands)
+        self.commands.append(cmd)
+        if k in self.fault_on:
+            self.result.put(RakeResult(rake_id=cmd.rake_id, outcome=RakeOutcome.STALE_FORCE, reason="no force"))
+            return
+        s, g = np.asarray(cmd.start), np.asarray(cmd.goal)
+        length = float(np.hypot(*(g - s)))
+        stop_at = 0.5 if k in self.alarm_on else 1.0
+        n = max(2, int(length * stop_at / 0.005))
+        u = (g - s) / length
+        for i in range(n + 1):
+            p = s + (g - s) * stop_at * i / n
+            self.state.put(ProbeState(x=p[0], y=p[1], z=-cmd.depth, vx=u[0] * 0.02, vy=u[1] * 0.02,
+                                      state=RakeState.RAKING, rake_id=cmd.rake_id, path_s_m=length * stop_at * i / n))
+        stop = s + (g - s) * stop_at
+        outcome = RakeOutcome.REACHED_GOAL
+        if k in self.alarm_on:
+            self.alarm.put(JammingAlarm(rake_id=cmd.rake_id, x=stop[0], y=stop[1], z=-0.04, threshold=4.7, f_xy=3.0,
+                                        mu=1.0, sigma=0.2, trigger_seq=1, sample_ns=0))
+            outcome = RakeOutcome.STOPPED_BY_DETECTOR
+        self.result.put(RakeResult(rake_id=cmd.rake_id, outcome=outcome, start=cmd.start,
+                                   stop_xy=(float(stop[0]), float(stop[1])), path_s_m=length * stop_at))
+
+
+def service(net: FakeNetwork, armed=True, **kw):
+    clock = ManualClock(1_000_000_000)
+    args = argparse.Namespace(mv=0.3, cr=0.02, av=0.01, depth=0.04, presence_offset=None, map_encoding="list",
+                              instance="explorer", **kw)
+    svc = ExplorerService(net.bus("explorer", clock), threading.Event(), args)
+    svc.setup()
+    det = net.bus("jamming_detector")
+    det.publisher("calibration").put(CalibrationInfo(material="sand", mv_star=0.7, t_star=125, threshold=4.7, cr=0.02,
+                                                     av=0.01, fs=62.5, train_window=2000, horizon=1000))
+    det.publisher("detector_status").put(DetectorStatus(armed=armed, reason="" if armed else "no calibration"))
+    return svc
+
+
+def explore(net, svc, slides=3):
+    cmd = ExploreCommand(explore_id=7, slides=slides, bounds=BOUNDS, x_init=(0.10, 0.10), seed=0)
+    svc.explore(cmd)
+    return net.messages("explore_status")
+
+
+def test_fake_rake_sequence_updates_the_map_with_zeros_every_cm_and_a_seven_at_the_alarm():
+    net = FakeNetwork()
+    arm = FakeArm(net, alarm_on={0})
+    svc = service(net)
+    statuses = explore(net, svc, slides=3)
+    assert statuses[-1].state == "done" and statuses[-1].slides_done == 3
+    maps = net.messages("map")
+    assert [m.slides_done for m in maps] == [1, 2, 3]
+    assert all(len(m.mean) == m.nx * m.ny == len(m.var) for m in maps)
+    obs = net.messages("observation")
+    first = [o for o in obs if o.slide == 1]
+    zeros = [o for o in first if o.value == 0.0]
+    sevens = [o for o in first if o.value == 7.0]
+    assert len(sevens) == 1
+    steps = np.hypot(*np.diff([(o.x, o.y) for o in zeros], axis=0).T)
+    assert np.all(steps > 0.009) and np.all(steps < 0.0125)       # one 0 per cm of raked path
+    cmd0 = arm.commands[0]
+    stop = np.add(cmd0.start, np.subtract(cmd0.goal, cmd0.start) * 0.5)
+    # the 7 sits past the stop by the sand sensing range, along the heading
+    assert math.dist((sevens[0].x, sevens[0].y), stop) == pytest.approx(0.03, abs=1e-6)
+    assert all(c.mv == 0.3 and c.cr == 0.02 and c.requester == "explorer" for c in arm.commands)
+    assert len(arm.commands) >= 3
+
+
+def test_no_unsafe_command_is_ever_published():
+    net = FakeNetwork()
+    seen = []
+    svc = service(net)
+    checker = net.bus("checker")
+
+    def check(cmd, _key):   # at the moment it is published, the map the explorer holds must admit it
+        ex = svc.explorer
+        from services.explorer.workflow import Rake
+        seen.append(svc.check_safe(ex, Rake(tuple(cmd.start), tuple(cmd.goal), cmd.kind,
+                                             penetrate_at=tuple(cmd.start))) == "")
+    checker.subscribe("rake_cmd", check)
+    FakeArm(net, alarm_on={0, 2})
+    explore(net, svc, slides=5)
+    assert seen and all(seen)
+
+
+def test_unsafe_action_is_refused_and_the_exploration_stops(monkeypatch):
+    net = FakeNetwork()
+    arm = FakeArm(net)
+    svc = service(net)
+    monkeypatch.setattr(svc, "check_safe", lambda ex, a: "object likely within sensing radius")
+    statuses = explore(net, svc)
+    assert statuses[-1].state == "failed" and "unsafe" in statuses[-1].reason
+    assert arm.commands == [] and net.messages("rake_cmd") == []
+
+
+def test_fail_safe_on_an_arm_fault_and_refusal_when_the_detector_is_not_armed():
+    net = FakeNetwork()
+    arm = FakeArm(net, fault_on={1})
+    svc = service(net)
+    statuses = explore(net, svc, slides=5)
+    assert statuses[-1].state == "failed" and "stale_force" in statuses[-1].reason
+    assert len(arm.commands) == 2 and len(net.messages("map")) == 1
+
+    net2 = FakeNetwork()
+    arm2 = FakeArm(net2)
+    svc2 = service(net2, armed=False)
+    import services.explorer.main as em
+    em.ARMED_WAIT_S, saved = 0.1, em.ARMED_WAIT_S
+    try:
+        statuses = explore(net2, svc2)
+    finally:
+        em.ARMED_WAIT_S = saved
+    assert statuses[-1].state == "refused" and "not armed" in statuses[-1].reason
+    assert arm2.commands == []
