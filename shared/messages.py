@@ -260,6 +260,59 @@ class DetectorStatus(Message):
     refits: int = 0
     refit_ms: float | None = None
     processed_seq: int = 0
+    upload: str = ""                # outcome of the latest calibration upload ("accepted: ..." / "rejected: why")
+
+
+class DetectorRake(Message):
+    """The live detector's record of one rake, for an exact offline replay (jamming_detector/replay.py):
+    state "started" at the first wrench sample fed to the rake's detector, "ended" when it stops feeding it."""
+    SCHEMA: ClassVar[str] = "grains.DetectorRake"
+    rake_id: int | None
+    state: Literal["started", "ended"]
+    first_seq: int                  # sensor_seq of the first sample fed (its sample_ns is the time origin)
+    t0_ns: int
+    start_ns: int                   # stamp of the RAKING transition: samples taken earlier are not fed
+    cr: float
+    av: float
+    mv: float
+    material: str
+    calibration_created: str = ""
+    config: dict                    # the rake's DetectorConfig (dataclass fields; init_hyper as a dict)
+    last_seq: int | None = None     # ended: sensor_seq of the last sample fed
+    n_samples: int = 0              # ended: samples fed
+    stop_reason: str = ""           # ended: reason of the stop the detector sent ("" = none)
+    stop_seq: int | None = None
+    stop_z: float | None = None
+    max_z: float | None = None      # ended: largest score (z, |z| if two-sided) of the rake; None = none scored
+
+
+class DetectorRefit(Message):
+    """One refit of the live detector, published when it lands (installed before the sample installed_seq
+    is scored, or failed): with DetectorRake, what an offline replay needs to install every prediction
+    at the same sample as live."""
+    SCHEMA: ClassVar[str] = "grains.DetectorRefit"
+    rake_id: int | None
+    refit: int                      # 1, 2, ... within the rake
+    window_end_seq: int             # sensor_seq of the sample after which the training window was taken
+    window_end_index: int           # its index in the rake (0 = the first sample fed)
+    installed_seq: int              # sensor_seq of the sample whose scoring the prediction preceded
+    installed_index: int
+    ok: bool                        # False: the fit failed, the previous prediction stayed
+    engine: str
+    hyper: dict[str, float] | None = None       # fitted hyperparameters (engines.Hyper fields)
+    init_hyper: dict[str, float] | None = None  # the warm start of the fit (None: cold start)
+    optimized: bool = False
+    fit_ms: float | None = None
+    lag_samples: int = 0            # samples scored between taking the window and installing
+
+
+class CalibrationUpload(Message):
+    """Harness / ground -> detector: validate, save as <material>.json and install this calibration."""
+    SCHEMA: ClassVar[str] = "grains.CalibrationUpload"
+    upload_id: int = 0
+    material: str
+    calibration: dict               # the whole calibration file (jamming_detector Calibration.to_dict())
+    requester: str = ""
 
 
 # --- exploration ------------------------------------------------------------------------------------
@@ -401,7 +454,7 @@ class SimWorldCommand(Message):
 ALL_MESSAGES: tuple[type[Message], ...] = (
     SimWorldCommand,
     ClockTick, FlowAck, WrenchSample, ProbeState, RakeCommand, RakeResult, StopCommand,
-    JammingAlarm, CalibrationInfo, DetectorStatus, ExplorationObservation, MapSummary, ExploreCommand,
+    JammingAlarm, CalibrationInfo, DetectorStatus, DetectorRake, DetectorRefit, CalibrationUpload, ExplorationObservation, MapSummary, ExploreCommand,
     ExploreStatus, Heartbeat,
     DownlinkSummary, LinkAck, TruthSample, SceneTruth, SupervisorStatus, ArmHwCommand, ArmHwState,
 )

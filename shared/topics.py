@@ -119,6 +119,12 @@ _TOPICS: list[Topic] = [
           "detector armed/trained state per refit"),
     Topic("calibration", "rover/detector/calibration", m.CalibrationInfo, COMMAND, None, True, True,
           "the calibration the detector loaded"),
+    Topic("calibration_cmd", "rover/detector/cmd/calibration", m.CalibrationUpload, COMMAND, None, True, False,
+          "calibration uploads to the detector (validated, saved, installed; outcome in detector_status)"),
+    Topic("detector_rake", "rover/detector/rake", m.DetectorRake, STREAM, None, True, False,
+          "per rake: the detector's config, first/last sample fed, its stop (exact offline replay)"),
+    Topic("detector_refit", "rover/detector/refit", m.DetectorRefit, STREAM, None, True, False,
+          "per refit: window end and install samples, fitted hyperparameters (exact offline replay)"),
     # exploration
     Topic("observation", "rover/explorer/observation", m.ExplorationObservation, STREAM, None, True, False,
           "presence observations (0 / 7) fed to the map"),
