@@ -2,6 +2,9 @@
 
 Subscribes to: rover/health/* and ground/health/* (heartbeats feed the watchdogs).
 Publishes: rover/supervisor/status (1 Hz) and answers it as a query for `grains status`.
+
+`SupervisedGraph` is the reusable part (the demo runs a mission against one); `up` adds the
+terminal: a live status table, Ctrl-C / SIGTERM handling.
 """
 from __future__ import annotations
 
@@ -24,6 +27,10 @@ from services.supervisor.core import Supervisor, render_table
 log = logging.getLogger("grains.supervisor")
 
 
+class GraphError(RuntimeError):
+    """The graph could not start (port in use, missing credentials, a router that died)."""
+
+
 def _auth_files(prof, run_dir: str, connect, explicit) -> dict[str, str]:
     """segment -> credentials file, for a profile with `auth = true` (shared/credentials.py).
     An external rover router (--connect) gets credentials only if some are configured."""
@@ -36,64 +43,110 @@ def _auth_files(prof, run_dir: str, connect, explicit) -> dict[str, str]:
     return files
 
 
+class SupervisedGraph:
+    """A profile's processes under a Supervisor, plus the buses that feed its watchdogs."""
+
+    def __init__(self, profile: str, *, registry_path=None, rover_port=None, ground_port=None, connect=None,
+                 log_dir=None, extra_args=None, credentials_file=None):
+        self.profile = profile
+        self.registry = load_registry(registry_path) if registry_path else load_registry()
+        self._own_run_dir = None if log_dir else tempfile.mkdtemp(prefix="grains-run-")
+        self.run_dir = log_dir or self._own_run_dir
+        try:
+            self.auth = _auth_files(self.registry.profiles[profile], self.run_dir, connect, credentials_file)
+        except credentials.CredentialsError as exc:
+            raise GraphError(str(exc)) from None
+        self.sup = Supervisor(self.registry, profile, rover_port=rover_port, ground_port=ground_port,
+                              connect=connect, log_dir=log_dir, extra_args=extra_args, credentials=self.auth,
+                              run_dir=self.run_dir)
+        self.connect = connect
+        self.buses: list[ZenohBus] = []
+        self._status_pub = None
+        self._last_status = 0.0
+
+    def credentials_for(self, segment: str):
+        return credentials.load(self.auth[segment]) if segment in self.auth else None
+
+    def start(self) -> None:
+        try:
+            self.sup.start()
+        except RuntimeError as exc:
+            self.sup.stop()
+            raise GraphError(str(exc)) from None
+        routers = self.sup.profile.routers
+        for seg, hb_topic in (("rover", "heartbeat"), ("ground", "ground_heartbeat")):
+            if seg not in routers and not (seg == "rover" and self.connect):
+                continue
+            bus = ZenohBus("supervisor", client_config(self.sup.endpoint_for(seg),
+                                                       credentials=self.credentials_for(seg)))
+            bus.subscribe(hb_topic, lambda hb, _k: self.sup.on_heartbeat(hb.service))
+            self.buses.append(bus)
+        if self.buses:
+            rover_bus = self.buses[0]
+            self._status_pub = rover_bus.publisher("supervisor_status")
+            rover_bus.queryable(T.topic("supervisor_status").key(),
+                                lambda _p: self.snapshot().model_dump_json().encode())
+
+    def snapshot(self) -> SupervisorStatus:
+        return SupervisorStatus(profile=self.profile, processes=[ProcessStatus(**r) for r in self.sup.table()])
+
+    def poll(self) -> None:
+        """One supervision step; publishes the status once a second."""
+        self.sup.poll()
+        now = time.monotonic()
+        if self._status_pub is not None and now - self._last_status >= 1.0:
+            self._last_status = now
+            self._status_pub.put(self.snapshot())
+
+    def supervise_in_background(self, stop: threading.Event, period_s: float = 0.05) -> threading.Thread:
+        def loop():
+            while not stop.wait(period_s):
+                self.poll()
+        th = threading.Thread(target=loop, name="supervise", daemon=True)
+        th.start()
+        return th
+
+    def stop(self) -> float:
+        for bus in self.buses:
+            bus.close()
+        self.buses = []
+        took = self.sup.stop()
+        if self._own_run_dir:
+            shutil.rmtree(self._own_run_dir, ignore_errors=True)
+        return took
+
+
 def up(profile: str, *, registry_path=None, rover_port=None, ground_port=None, connect=None,
        log_dir=None, extra_args=None, until=None, quiet=False, credentials_file=None) -> int:
     """Run until SIGINT/SIGTERM (or until `until()` returns True). Returns the exit code."""
-    registry = load_registry(registry_path) if registry_path else load_registry()
-    own_run_dir = None if log_dir else tempfile.mkdtemp(prefix="grains-run-")
-    run_dir = log_dir or own_run_dir
     try:
-        auth = _auth_files(registry.profiles[profile], run_dir, connect, credentials_file)
-    except credentials.CredentialsError as exc:
+        graph = SupervisedGraph(profile, registry_path=registry_path, rover_port=rover_port,
+                                ground_port=ground_port, connect=connect, log_dir=log_dir,
+                                extra_args=extra_args, credentials_file=credentials_file)
+    except GraphError as exc:
         print(f"grains up: error: {exc}", file=sys.stderr)
         return 2
-    sup = Supervisor(registry, profile, rover_port=rover_port, ground_port=ground_port, connect=connect,
-                     log_dir=log_dir, extra_args=extra_args, credentials=auth, run_dir=run_dir)
-    if auth and not quiet:
-        print(f"[supervisor] routers require credentials; other grains commands: "
-              f"export {credentials.ENV_VAR}={next(iter(auth.values()))}", flush=True)
+    if graph.auth and not quiet:
+        print(f"[supervisor] routers require credentials; other grains commands find them, or: "
+              f"export {credentials.ENV_VAR}={next(iter(graph.auth.values()))}", flush=True)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
-        sup.start()
-    except RuntimeError as exc:
+        graph.start()
+    except GraphError as exc:
         print(f"grains up: error: {exc}", file=sys.stderr)
-        sup.stop()
         return 2
-    buses = []
-    segments = {"rover": ("heartbeat", "rover"), "ground": ("ground_heartbeat", "ground")}
-    for seg, (hb_topic, _) in segments.items():
-        if seg == "rover" or seg in sup.profile.routers:
-            if seg == "ground" and seg not in sup.profile.routers:
-                continue
-            if seg == "rover" and "rover" not in sup.profile.routers and not connect:
-                continue
-            creds = credentials.load(auth[seg]) if seg in auth else None
-            bus = ZenohBus("supervisor", client_config(sup.endpoint_for(seg), credentials=creds))
-            bus.subscribe(hb_topic, lambda hb, _k: sup.on_heartbeat(hb.service))
-            buses.append(bus)
-    status_pub = None
-    if buses and buses[0]:
-        rover_bus = buses[0]
-
-        def snapshot() -> SupervisorStatus:
-            return SupervisorStatus(profile=profile, processes=[ProcessStatus(**r) for r in sup.table()])
-        status_pub = rover_bus.publisher("supervisor_status")
-        rover_bus.queryable(T.topic("supervisor_status").key(),
-                            lambda _p: snapshot().model_dump_json().encode())
     tty = sys.stdout.isatty() and not quiet
     last_render = 0.0
     last_states: dict[str, str] = {}
     try:
         while not stop.is_set():
-            sup.poll()
+            graph.poll()
             now = time.monotonic()
             if now - last_render >= 1.0:
                 last_render = now
-                rows = sup.table()
-                if status_pub is not None:
-                    status_pub.put(SupervisorStatus(profile=profile, processes=[ProcessStatus(**r) for r in rows]))
+                rows = graph.sup.table()
                 if tty:
                     sys.stdout.write("\x1b[H\x1b[2J" + render_table(rows, profile) + "\n")
                     sys.stdout.flush()
@@ -103,14 +156,10 @@ def up(profile: str, *, registry_path=None, rover_port=None, ground_port=None, c
                             print(f"[supervisor] {r['name']}: {r['state']} pid={r['pid']} "
                                   f"restarts={r['restarts']} {r['reason']}", flush=True)
                             last_states[r["name"]] = r["state"]
-            if until is not None and until(sup):
+            if until is not None and until(graph.sup):
                 break
             stop.wait(0.05)
     finally:
-        for bus in buses:
-            bus.close()
-        took = sup.stop()
-        if own_run_dir:
-            shutil.rmtree(own_run_dir, ignore_errors=True)
+        took = graph.stop()
         print(f"[supervisor] stopped every process in {took:.2f} s", flush=True)
     return 0

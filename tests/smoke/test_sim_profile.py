@@ -31,8 +31,9 @@ def test_sim_profile_up_kill_restart_and_stop(tmp_path, procs):
     up = procs.start(grains_cmd("up", "--profile", "sim", "--port", str(port), "--quiet",
                                 "--log-dir", str(tmp_path / "logs")),
                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    # the sim profile's routers require credentials: a dev default generated into the run (log) dir
-    creds_file = wait_until(lambda: (f := tmp_path / "logs" / "credentials").is_file() and f, 30,
+    # the sim profile's routers require credentials: the dev default that grains up creates once
+    # (tests/conftest.py points GRAINS_STATE_DIR at a private folder)
+    creds_file = wait_until(lambda: credentials.SIM_DEV_FILE.is_file() and credentials.SIM_DEV_FILE, 30,
                             what="dev credentials written by grains up")
     bus = ZenohBus("smoke-test", client_config(endpoint(port), credentials=credentials.load(creds_file)),
                    retry_s=20.0)
