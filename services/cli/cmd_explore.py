@@ -65,14 +65,25 @@ class _Graph:
         self.auth = _auth_files(reg.profiles["sim"], self.run_dir, None, credentials_file)
         can = endpoint(self.port + SIM_CAN_PORT_OFFSET)
         extra = {"sim": ["--scene", scene.name, "--speed", str(speed), "--seed", str(seed), "--can-channel", can],
-                 "ft_reader": ["--can-channel", can], "jamming_detector": ["--material", scene.material.name]}
+                 "ft_reader": ["--can-channel", can], "jamming_detector": ["--material", scene.material.name],
+                 "explorer": ["--material", scene.material.name]}
         self.sup = Supervisor(reg, "sim", rover_port=self.port, ground_port=self.port + 1, extra_args=extra,
                               credentials=self.auth, run_dir=self.run_dir, log_dir=log_dir)
         self.endpoint = endpoint(self.port)
         self._stop = threading.Event()
 
     def start(self) -> None:
+        from shared import credentials
+        from shared.bus import ZenohBus
+        from shared.zenoh_config import client_config
+
         self.sup.start()
+        self._buses = []
+        for seg, hb_topic in (("rover", "heartbeat"), ("ground", "ground_heartbeat")):   # the watchdogs' feed
+            creds = credentials.load(self.auth[seg]) if seg in self.auth else None
+            bus = ZenohBus("supervisor", client_config(self.sup.endpoint_for(seg), credentials=creds))
+            bus.subscribe(hb_topic, lambda hb, _k: self.sup.on_heartbeat(hb.service))
+            self._buses.append(bus)
         self._thread = threading.Thread(target=self._poll, name="supervisor", daemon=True)
         self._thread.start()
 
@@ -83,6 +94,8 @@ class _Graph:
     def stop(self) -> float:
         self._stop.set()
         self._thread.join(timeout=2.0)
+        for bus in self._buses:
+            bus.close()
         return self.sup.stop()
 
 

@@ -3,8 +3,10 @@
 Subscribes: rover/explorer/cmd (ExploreCommand: start an exploration), rover/arm/result (RakeResult
             of the rakes it commanded), rover/detector/alarm (JammingAlarm), rover/arm/state
             (ProbeState: the 0-observations every 1 cm of path actually raked, the heading at the
-            stop), rover/detector/status (DetectorStatus: armed?), rover/detector/calibration
-            (CalibrationInfo: material, window -> the detector's blind stretch).
+            stop), rover/health/jamming_detector (Heartbeat: ready = armed, as the arm driver reads
+            it) and rover/detector/status (DetectorStatus), rover/detector/calibration
+            (CalibrationInfo: material, window -> the detector's blind stretch; until one arrives the
+            detector's defaults, window 2000 at 62.5 Hz, and `--material`).
 Publishes:  rover/arm/cmd/rake (RakeCommand), rover/explorer/observation (ExplorationObservation:
             0 every 1 cm raked, 7 at an alarm), rover/explorer/map (MapSummary after every slide),
             rover/explorer/status (ExploreStatus: running per slide, done, failed with the reason).
@@ -34,6 +36,7 @@ from services.explorer.safety import SafetyPolicy, blind_advance_m
 from services.explorer.workflow import PRESENCE_OFFSET_M, Done, Explorer, ExplorerConfig, MapConfig, Rake, RakeOutcome
 from shared.lifecycle import Service, run_service
 from shared.messages import (CalibrationInfo, DetectorStatus, ExplorationObservation, ExploreCommand, ExploreStatus,
+                             Heartbeat,
                              JammingAlarm, MapSummary, ProbeState, RakeCommand, RakeOutcome as ArmOutcome, RakeResult,
                              RakeState)
 
@@ -86,7 +89,7 @@ class ExplorerService(Service):
         p.add_argument("--depth", type=float, default=0.04, help="raking depth (m)")
         p.add_argument("--presence-offset", type=float, default=None,
                        help="m past the stop where a 7 goes (default: the material's, workflow.PRESENCE_OFFSET_M)")
-        p.add_argument("--map-encoding", choices=["list"], default="list")
+        p.add_argument("--material", default="sand", help="bed material until the detector's CalibrationInfo says")
 
     def setup(self):
         self._lock = threading.Lock()
@@ -104,6 +107,7 @@ class ExplorerService(Service):
         self.counters.update(explorations=0, slides=0, rakes=0, alarms=0, unsafe_refused=0, fail_safe=0)
         self.bus.subscribe("calibration", self._on_calibration)
         self.bus.subscribe("detector_status", self._on_detector_status)
+        self.bus.subscribe("heartbeat", self._on_detector_heartbeat, service="jamming_detector")
         self.bus.subscribe("probe_state", self._on_probe_state)
         self.bus.subscribe("alarm", self._on_alarm)
         self.bus.subscribe("rake_result", self._on_result)
@@ -115,6 +119,9 @@ class ExplorerService(Service):
 
     def _on_detector_status(self, msg: DetectorStatus, _key) -> None:
         self.detector = msg
+
+    def _on_detector_heartbeat(self, hb: Heartbeat, _key) -> None:
+        self.detector = DetectorStatus(armed=hb.ready, reason=hb.detail)
 
     def _on_probe_state(self, st: ProbeState, _key) -> None:
         w = self._watch
@@ -157,22 +164,20 @@ class ExplorerService(Service):
     def _wait_armed(self) -> None:
         deadline = time.monotonic() + ARMED_WAIT_S
         while not self.stop.is_set() and time.monotonic() < deadline:
-            if self.detector is not None and self.detector.armed and self.calibration is not None:
+            if self.detector is not None and self.detector.armed:
                 return
             self.stop.wait(0.05)
         d = self.detector
-        why = "no detector status" if d is None else (d.reason or "detector not armed")
-        if self.calibration is None:
-            why += "; no calibration info from the detector"
-        raise FailSafe(f"detector not armed: {why}")
+        raise FailSafe(f"detector not armed: {'no detector status' if d is None else d.reason or 'not ready'}")
 
     def build_explorer(self, cmd: ExploreCommand) -> Explorer:
         a = self.args
         cal = self.calibration
+        window, fs, material = (cal.train_window, cal.fs, cal.material) if cal else (2000, 62.5, a.material)
         mv = cmd.mv or a.mv
-        unscored = cal.train_window + cal.train_window // 4       # the detector's default start skip + window
-        safety = SafetyPolicy(blind_m=blind_advance_m(unscored, cmd.kind, a.cr, a.av, mv, cal.fs))
-        offset = a.presence_offset if a.presence_offset is not None else PRESENCE_OFFSET_M.get(cal.material, 0.0)
+        unscored = window + window // 4       # the detector's default start skip + window
+        safety = SafetyPolicy(blind_m=blind_advance_m(unscored, cmd.kind, a.cr, a.av, mv, fs))
+        offset = a.presence_offset if a.presence_offset is not None else PRESENCE_OFFSET_M.get(material, 0.0)
         x0, x1, y0, y1 = cmd.bounds
         config = ExplorerConfig(bounds=((x0, x1), (y0, y1)), x_init=tuple(cmd.x_init), max_slides=cmd.slides,
                                 kind=cmd.kind, cr=a.cr, seed=cmd.seed, presence_offset_m=offset,

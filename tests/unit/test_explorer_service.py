@@ -56,7 +56,7 @@ class FakeArm:
 
 def service(net: FakeNetwork, armed=True, **kw):
     clock = ManualClock(1_000_000_000)
-    args = argparse.Namespace(mv=0.3, cr=0.02, av=0.01, depth=0.04, presence_offset=None, map_encoding="list",
+    args = argparse.Namespace(mv=0.3, cr=0.02, av=0.01, depth=0.04, presence_offset=None, material="sand",
                               instance="explorer", **kw)
     svc = ExplorerService(net.bus("explorer", clock), threading.Event(), args)
     svc.setup()
