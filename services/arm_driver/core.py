@@ -57,7 +57,7 @@ class DriverConfig:
     require_detector: bool = True
     force_deadline_s: float = 0.25
     detector_deadline_s: float = 1.5      # 3 periods of the registry's 2 Hz heartbeat
-    force_limit_n: float = 15.0
+    force_limit_n: float = 12.0            # below the 1 cm ABS probe's ~14 N break load (the last resort, not the sensor)
     tare_dwell_s: float = 0.4             # > tare samples / sensor rate (16 / 62.5 Hz = 0.26 s)
     penetrate_speed_m_s: float | None = None   # None: the controller's default
     watchdog_hz: float = 100.0

@@ -19,6 +19,7 @@ import threading
 
 from services.arm_driver.core import DETECTOR_SERVICE, ArmDriverCore, DriverConfig, Limits
 from shared.arm_backend import SimArmBackend
+from shared.flow import FlowAcker
 from shared.lifecycle import Service, run_service
 
 log = logging.getLogger("grains.arm_driver")
@@ -63,6 +64,7 @@ class ArmDriver(Service):
         p.add_argument("--force-limit-n", type=float, default=d.force_limit_n)
         p.add_argument("--tare-dwell-s", type=float, default=d.tare_dwell_s)
         p.add_argument("--penetrate-speed", type=float, default=0.02, help="m/s")
+        p.add_argument("--flow-ack", action="store_true", help="publish FlowAck (sim profile back-pressure)")
 
     def setup(self):
         a = self.args
@@ -80,7 +82,15 @@ class ArmDriver(Service):
         pub_result = self.bus.publisher("rake_result")
         self.core = ArmDriverCore(self.backend, self.clock, pub_state.put, pub_result.put, limits, config)
         self.bus.subscribe("stop", lambda msg, _k: self.core.on_stop(msg))
-        self.bus.subscribe("wrench", lambda msg, _k: self.core.on_wrench(msg))
+        # The driver reads every force sample (force cap, stale force): in the sim profile it holds a
+        # faster-than-real-time sim with FlowAcks, so sim time never outruns its view of the force.
+        self.acker = FlowAcker(self.bus, self.name) if a.flow_ack else None
+
+        def on_wrench(msg, _key):
+            self.core.on_wrench(msg)
+            if self.acker is not None:
+                self.acker.processed(msg.sensor_seq)
+        self.bus.subscribe("wrench", on_wrench)
         self.bus.subscribe("heartbeat", lambda msg, _k: self.core.on_detector_heartbeat(msg),
                            service=DETECTOR_SERVICE)
         self.bus.subscribe("rake_cmd", lambda msg, _k: self.core.on_rake_cmd(msg))
@@ -103,7 +113,9 @@ class ArmDriver(Service):
         status.join(timeout=1.0)
 
     def _status_loop(self):
-        while not self.stop.wait(0.2):
+        while not self.stop.wait(0.05):
+            if self.acker is not None:
+                self.acker.tick()
             self.counters.update(self.core.counters)
             self.detail = f"{self.core.phase.value} rake={self.core.rake_id}"
 

@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "services.cli.cmd_trajectory",
     "services.cli.cmd_sim_trace",
     "services.cli.cmd_up",
+    "services.cli.cmd_demo",
     "services.cli.cmd_ground",
     "services.cli.cmd_topic",
     "services.cli.cmd_bench",

@@ -1,0 +1,283 @@
+"""`grains demo`: the whole mission in the sim, from one command, ending in a run folder.
+
+  1. start the sim profile (every process of deploy/processes.toml's `sim` profile) on a free
+     block of loopback ports, the sim clock at `--speed`, the logger writing into the run folder;
+  2. calibrate in the object-free sample container through the graph: the harness switches the sim's
+     world to `sample_container` (filled with the material), commands calibration rakes at
+     MV 0.2 .. 0.7 (the arm accepts them without an armed detector inside its calibration area),
+     collects the force samples each rake produced and runs the offline calibration (paper Fig. 3A,
+     the same code as `grains calibrate`); the result is uploaded to the detector, which arms;
+  3. one online proximity-sensing rake toward the four buried cylinders (paper Fig. 4) at MV*: the
+     detector must stop the arm before contact (checked against the sim's ground truth);
+  4. explore the sandbox with the BPES explorer (paper Fig. 5) and outline the buried brick;
+  5. stop every process, then write the report: the MCAP bag, the calibration table, the detection
+     plot (the recorded rake replayed through the detector offline: the same decisions as live),
+     the exploration map, the ground station's digest, and report.html with all of them.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from services.demo.harness import GraphSession, MissionError, free_port_block
+from shared.messages import RakeOutcome
+
+log = logging.getLogger("grains.demo")
+
+PLANET_DELAY = {"earth": "0.05", "moon": "moon", "mars": "mars-min"}   # one-way light delay of the link
+
+
+@dataclass
+class DemoOptions:
+    material: str = "sand"
+    planet: str = "earth"
+    speed: float = 0.0                 # 0: as fast as the slowest consumer keeps up
+    seed: int = 0
+    slides: int = 20
+    quick: bool = False                # the CI version: fewer calibration MVs, fewer slides
+    out: Path = Path("runs")
+    calibration: Path | None = None    # use this calibration instead of calibrating
+    port: int | None = None
+
+
+@dataclass
+class DemoResult:
+    run_dir: Path
+    figures: dict = field(default_factory=dict)
+    timings_s: dict = field(default_factory=dict)
+    ok: bool = False
+
+
+def validate(opts: DemoOptions) -> None:
+    """Clear errors before anything starts: unknown material/planet, occupied port, missing calibration."""
+    from services.sim.materials import MATERIALS
+    from services.sim.materials import PLANETS
+
+    if opts.material not in MATERIALS:
+        raise MissionError(f"unknown material {opts.material!r}; known: {', '.join(sorted(MATERIALS))}")
+    if opts.planet not in PLANETS:
+        raise MissionError(f"unknown planet {opts.planet!r}; known: {', '.join(sorted(PLANETS))}")
+    if opts.speed < 0:
+        raise MissionError("--speed must be >= 0 (0 = as fast as the graph keeps up)")
+    if opts.port is not None:
+        from services.demo.harness import _port_free
+        from services.supervisor.core import SIM_CAN_PORT_OFFSET
+        for p in (opts.port, opts.port + 1, opts.port + SIM_CAN_PORT_OFFSET):
+            if not _port_free(p):
+                raise MissionError(f"port {p} is in use (rover router {opts.port}, ground {opts.port + 1}, "
+                                   f"sim CAN hub {opts.port + SIM_CAN_PORT_OFFSET}): choose another --port")
+    if opts.calibration is not None:
+        if not opts.calibration.is_file():
+            raise MissionError(f"calibration file {opts.calibration} does not exist")
+        from services.jamming_detector.calibration import Calibration
+        try:
+            cal = Calibration.load(opts.calibration)
+        except (ValueError, KeyError, json.JSONDecodeError) as exc:
+            raise MissionError(f"calibration file {opts.calibration} is not usable: {exc}") from None
+        if cal.material != opts.material:
+            raise MissionError(f"calibration {opts.calibration} is for {cal.material}, not {opts.material}")
+
+
+def _say(msg: str) -> None:
+    print(f"[demo] {msg}", flush=True)
+
+
+class Mission:
+    def __init__(self, opts: DemoOptions, run_dir: Path):
+        self.opts = opts
+        self.run_dir = run_dir
+        self.session: GraphSession | None = None
+        self.result = DemoResult(run_dir)
+        self.calibration = None
+        self.proximity = None
+
+    # --- graph ---------------------------------------------------------------------------------------
+    def extra_args(self) -> dict[str, list[str]]:
+        o = self.opts
+        delay = PLANET_DELAY[o.planet]
+        return {
+            "sim": ["--scene", "sample_container", "--material", o.material, "--planet", o.planet,
+                    "--seed", str(o.seed), "--speed", f"{o.speed:g}"],
+            "jamming_detector": ["--material", o.material, "--calibration-dir", str(self.run_dir / "calibration")],
+            "explorer": ["--material", o.material],
+            "logger": ["--out", str(self.run_dir / "bag")],
+            "space_link": ["--delay", delay],
+            "ground_station": ["--delay", delay],
+        }
+
+    def progress_tick(self) -> None:
+        s = self.session
+        now = s.clock.now_ns()
+        if now == getattr(self, "_last_tick_ns", None):
+            return          # nothing moved: say nothing
+        self._last_tick_ns = now
+        st = s.last_probe
+        where = f"probe {st.state.value} at ({st.x:.3f}, {st.y:.3f}) {100 * st.progress:4.0f} %" if st else "probe -"
+        print(f"[demo]   sim t = {s.clock.now_ns() / 1e9:7.1f} s   {where}", flush=True)
+
+    # --- phases --------------------------------------------------------------------------------------
+    def calibrate(self):
+        """Calibration rakes in the sample container, through the graph, then Table 2."""
+        from services.jamming_detector import sim_calibration as sc
+        from services.jamming_detector.calibration import CalibrationRun, calibrate, format_table
+        from services.jamming_detector.core import DEFAULT_HORIZON, DEFAULT_TRAIN_WINDOW, DetectorConfig
+
+        s, o = self.session, self.opts
+        mvs = (0.3, 0.5, 0.7) if o.quick else sc.CALIBRATION_MVS
+        skip = DetectorConfig(threshold=1.0, period_prior_s=1.0, train_window=DEFAULT_TRAIN_WINDOW,
+                              horizon=DEFAULT_HORIZON).skip
+        overhead = skip + DEFAULT_TRAIN_WINDOW
+        needed = (2 if o.quick else 4) * DEFAULT_HORIZON
+        runs = []
+        for i, mv in enumerate(mvs):
+            passes, length = sc.plan_passes(mv, needed, overhead)
+            # a freshly filled container per MV, as the in-process calibration does
+            s.switch_world(sc.SCENE, material=o.material, seed=o.seed * 100 + i)
+            for k in range(passes):
+                y = sc.LANE_Y0_M + k * sc.LANE_PITCH_M
+                start, goal = (sc.LANE_X0_M, y), (sc.LANE_X0_M + length, y)
+                _say(f"calibration MV {mv:g}: pass {k + 1}/{passes}, {length:g} m spiral "
+                     f"(~{sc.rake_samples(length, mv)} samples)")
+                rec = s.rake(start=start, goal=goal, mv=mv, cr=sc.CAL_CR_M, av=sc.CAL_AV_M, depth=sc.CAL_DEPTH_M,
+                             purpose="calibration")
+                if rec.result.outcome != RakeOutcome.REACHED_GOAL:
+                    raise MissionError(f"calibration rake at MV {mv:g} ended {rec.result.outcome.value}: "
+                                       f"{rec.result.reason}")
+                t, f = rec.trace()
+                runs.append(CalibrationRun(mv=mv, t_s=t, f_xy=f, source=f"graph:{sc.SCENE}[{o.material}] "
+                                                                        f"mv{mv:g} rake {rec.cmd.rake_id}"))
+        _say(f"calibrating on {sum(len(r.t_s) for r in runs)} samples from {len(runs)} rakes ...")
+        cal = calibrate(runs, sc.CAL_CR_M, sc.CAL_AV_M, material=o.material,
+                        progress=lambda m: _say(f"  {m}"))
+        out = self.run_dir / "calibration"
+        out.mkdir(parents=True, exist_ok=True)
+        cal.save(out / f"{o.material}.json")
+        table = format_table(cal)
+        (out / "table.txt").write_text(table + "\n", encoding="utf-8")
+        print(table, flush=True)
+        return cal
+
+    def arm_detector(self, cal) -> None:
+        _say(f"uploading the calibration: MV* {cal.mv_star:g}, T* {cal.t_star:.0f}, threshold {cal.threshold:.2f}")
+        self.session.upload_calibration(cal.to_dict(), self.opts.material)
+        _say("the detector is armed")
+
+    def proximity_rake(self) -> dict:
+        """Paper Fig. 4: rake toward the four cylinders at MV*; it must stop before contact."""
+        from services.sim.scene import load_scene
+
+        s, o, cal = self.session, self.opts, self.calibration
+        scene_name = "four_cylinders_sand"
+        s.switch_world(scene_name, material=o.material, seed=o.seed)
+        rake = load_scene(scene_name).rake("fig4")
+        _say(f"proximity rake toward the buried cylinders: {rake.start} -> {rake.goal}, MV* {cal.mv_star:g}, "
+             f"CR {rake.cr:g}, AV {rake.av:g}")
+        rec = s.rake(start=rake.start, goal=rake.goal, mv=cal.mv_star, cr=rake.cr, av=rake.av, depth=rake.depth_m)
+        res = rec.result
+        # the ground truth at the stop: the gap between rod and nearest cylinder when it halted
+        gap_at_stop = rec.truth[-1][3] if rec.truth else None
+        fig = {
+            "rake_id": rec.cmd.rake_id, "outcome": res.outcome.value, "reason": res.reason,
+            "stop_xy": list(res.stop_xy) if res.stop_xy else None, "contact": rec.contact,
+            "min_gap_m": rec.min_gap_m, "gap_at_stop_m": gap_at_stop,
+            "stopped_before_contact": res.outcome == RakeOutcome.STOPPED_BY_DETECTOR and not rec.contact,
+            "alarm_z": rec.stops[0].z if rec.stops else None, "threshold": cal.threshold,
+            "halt_latency_ms": res.halt_latency_ns / 1e6 if res.halt_latency_ns else None,
+            "samples": len(rec.samples),
+        }
+        verdict = "stopped before contact" if fig["stopped_before_contact"] else "DID NOT stop before contact"
+        _say(f"proximity rake: {res.outcome.value}, {verdict}; gap at stop "
+             f"{'-' if gap_at_stop is None else f'{100 * gap_at_stop:.1f} cm'}")
+        self.proximity_record = rec
+        return fig
+
+    def explore(self) -> dict:
+        from services.sim.scene import load_scene
+
+        s, o = self.session, self.opts
+        scene_name = "sandbox_square"
+        s.switch_world(scene_name, material=o.material, seed=o.seed)
+        sa = load_scene(scene_name).search_area
+        bounds = (sa["x_min"], sa["x_max"], sa["y_min"], sa["y_max"])
+        slides = min(o.slides, 3) if o.quick else o.slides
+        _say(f"exploring {scene_name}: {slides} slides in x {bounds[0]:g}..{bounds[1]:g}, y {bounds[2]:g}..{bounds[3]:g}")
+        final = s.explore(explore_id=int(time.time()) % 1_000_000, slides=slides, bounds=bounds,
+                          x_init=(bounds[0] + 0.01, bounds[2] + 0.01), seed=o.seed,
+                          progress=lambda st: _say(f"exploration: slide {st.slides_done}/{st.slides_budget}, "
+                                                   f"{st.alarms} alarm(s)"))
+        last = s.maps[-1] if s.maps else None
+        fig = {"state": final.state, "reason": final.reason, "slides_done": final.slides_done,
+               "alarms": final.alarms, "outlines": len(last.outlines) if last else 0,
+               "map_messages": len(s.maps)}
+        _say(f"exploration {final.state}: {final.slides_done} slides, {final.alarms} alarm(s), "
+             f"{fig['outlines']} outline(s) {final.reason}")
+        return fig
+
+
+def run_demo(opts: DemoOptions) -> DemoResult:
+    from services.supervisor.main import GraphError, SupervisedGraph
+
+    validate(opts)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    run_dir = (opts.out / f"demo-{stamp}-{opts.material}-{opts.planet}").resolve()
+    run_dir.mkdir(parents=True, exist_ok=False)
+    mission = Mission(opts, run_dir)
+    port = opts.port or free_port_block()
+    t_start = time.monotonic()
+    _say(f"run folder {run_dir}")
+    _say(f"starting the sim profile on tcp/127.0.0.1:{port} (material {opts.material}, planet {opts.planet}, "
+         f"speed {'max' if opts.speed == 0 else f'{opts.speed:g}x'})")
+    try:
+        graph = SupervisedGraph("sim", rover_port=port, ground_port=port + 1, log_dir=str(run_dir / "graph"),
+                                extra_args=mission.extra_args())
+        graph.start()
+    except GraphError as exc:
+        raise MissionError(str(exc)) from None
+    import threading
+    stop = threading.Event()
+    graph.supervise_in_background(stop)
+    timings = mission.result.timings_s
+    try:
+        with GraphSession(connect=graph.sup.endpoint_for("rover"), credentials=graph.credentials_for("rover"),
+                          name="demo") as session:
+            mission.session = session
+            session.on_wait_tick = mission.progress_tick
+            rover_services = [p.name for p in graph.registry.for_profile("sim") if p.segment == "rover"]
+            session.wait_ready(rover_services)
+            timings["startup"] = time.monotonic() - t_start
+            _say(f"all {len(rover_services)} rover services are up ({timings['startup']:.1f} s)")
+            t0 = time.monotonic()
+            if opts.calibration is not None:
+                from services.jamming_detector.calibration import Calibration
+                mission.calibration = Calibration.load(opts.calibration)
+                _say(f"using calibration {opts.calibration}")
+            else:
+                mission.calibration = mission.calibrate()
+            mission.arm_detector(mission.calibration)
+            timings["calibration"] = time.monotonic() - t0
+            t0 = time.monotonic()
+            mission.result.figures["proximity"] = mission.proximity_rake()
+            timings["proximity_rake"] = time.monotonic() - t0
+            t0 = time.monotonic()
+            mission.result.figures["exploration"] = mission.explore()
+            timings["exploration"] = time.monotonic() - t0
+            mission.result.figures["sim_time_s"] = session.clock.now_ns() / 1e9
+            mission.map_state = session.map_state()
+    finally:
+        stop.set()
+        took = graph.stop()
+        timings["shutdown"] = took
+        _say(f"stopped every process in {took:.2f} s")
+    timings["total"] = time.monotonic() - t_start
+    from services.demo.report import write_report
+    write_report(mission)
+    r = mission.result
+    prox, expl = r.figures.get("proximity", {}), r.figures.get("exploration", {})
+    r.ok = bool(prox.get("stopped_before_contact")) and expl.get("state") == "done" and expl.get("outlines", 0) > 0
+    _say(f"report: {run_dir / 'report.html'}  ({'mission accomplished' if r.ok else 'mission INCOMPLETE'}, "
+         f"{timings['total']:.0f} s)")
+    return r

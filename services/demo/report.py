@@ -1,0 +1,169 @@
+"""The demo's run folder and report.html (self-contained: PNGs inline as base64).
+
+    run folder/
+      bag/*.mcap                 the flight recording (every logged key)
+      calibration/<m>.json       the calibration the detector used, table.txt its Table 2
+      detection.png              force, prediction band, z and threshold around the stop
+      map.png, map.json          the exploration map (mean | variance, true outline dashed)
+      ground_report.html         the ground station's digest of what came down the space link
+      figures.json               every measured figure and timing
+      report.html                all of the above on one page
+      graph/                     process logs, the link's queue, the ground archive
+"""
+from __future__ import annotations
+
+import base64
+import html
+import json
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("grains.demo")
+
+
+def _b64(png: bytes) -> str:
+    return "data:image/png;base64," + base64.b64encode(png).decode()
+
+
+def detection_plot(rake_id: int | None, bag_dir: Path) -> tuple[bytes | None, dict]:
+    """Replay the recorded proximity rake through the detector (the live decisions, reproduced) and
+    plot the force, the prediction band, z and the threshold around the stop."""
+    from matplotlib.figure import Figure
+
+    from services.jamming_detector.replay import load_rake, replay_rake
+
+    bags = sorted(bag_dir.glob("*.mcap"))
+    if not bags:
+        return None, {"error": "no bag recorded"}
+    live = None
+    for bag in bags:
+        try:
+            live = load_rake(bag, rake_id)
+            break
+        except Exception as exc:   # the rake is in another file of a rotated recording
+            last_error = exc
+    if live is None:
+        return None, {"error": f"rake {rake_id} not found in the bag: {last_error}"}
+    res = replay_rake(live, trace=True)
+    tr = res.trace
+    t = np.asarray(tr["t_s"])
+    x, mu, sd, z = (np.asarray(tr[k], dtype=float) for k in ("x", "mu", "sigma", "z"))
+    stop_i = res.alarm_index if res.alarm_index is not None else len(t) - 1
+    lo = max(0, stop_i - 1500)
+    sl = slice(lo, min(len(t), stop_i + 60))
+    fig = Figure(figsize=(10, 6.2), dpi=100)
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    ax1.plot(t[sl], x[sl], lw=0.8, color="tab:blue", label="|F_xy| measured")
+    ok = np.isfinite(mu[sl])
+    ax1.plot(t[sl][ok], mu[sl][ok], "--", lw=1.0, color="tab:orange", label="GP mean")
+    ax1.fill_between(t[sl][ok], (mu - 2.576 * sd)[sl][ok], (mu + 2.576 * sd)[sl][ok], color="tab:orange",
+                     alpha=0.25, label="99 % band")
+    ax1.set_ylabel("N")
+    ax1.legend(loc="upper left", fontsize=8)
+    ax2.plot(t[sl], z[sl], lw=0.8, color="tab:green", label="z")
+    ax2.axhline(res.threshold, color="tab:red", ls="--", label=f"threshold {res.threshold:.2f}")
+    if res.alarm_index is not None:
+        for ax in (ax1, ax2):
+            ax.axvline(t[stop_i], color="tab:red", lw=1.0)
+    ax2.set_ylabel("z")
+    ax2.set_xlabel("t (s) since the start of raking")
+    ax2.legend(loc="upper left", fontsize=8)
+    ax1.set_title(f"proximity rake {res.rake_id}: {'stop at sample %d' % stop_i if res.alarm_index is not None else 'no alarm'}"
+                  f"  (offline replay {'= live' if res.same_as_live else 'DIFFERS from live'})")
+    import io
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return buf.getvalue(), {"same_as_live": res.same_as_live, "replay_alarm_seq": res.alarm_seq,
+                            "live_alarm_seq": res.live_alarm_seq, "max_z": None if not math.isfinite(res.max_z) else res.max_z,
+                            "mismatches": res.mismatches}
+
+
+def write_report(mission) -> Path:
+    from services.explorer.bench import truth_shapes
+    from services.explorer.plotting import plot_map
+    from services.ground_station.report import write_report as ground_report
+    from services.jamming_detector.calibration import format_table
+    from services.sim.scene import load_scene
+
+    r = mission.result
+    run = r.run_dir
+    figs = r.figures
+    sections = []
+    # calibration
+    if mission.calibration is not None:
+        table = format_table(mission.calibration)
+        sections.append(("Calibration in the sample container (paper Table 2)", f"<pre>{html.escape(table)}</pre>"))
+    # detection
+    prox = figs.get("proximity")
+    if prox:
+        try:
+            png, replay = detection_plot(prox.get("rake_id"), run / "bag")
+        except Exception as exc:   # the report must still be written
+            log.exception("detection plot failed")
+            png, replay = None, {"error": str(exc)}
+        prox["replay"] = replay
+        body = "<table>" + "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(str(v))}</td></tr>"
+                                   for k, v in prox.items() if k != "replay") + "</table>"
+        if png:
+            (run / "detection.png").write_bytes(png)
+            body += f'<img src="{_b64(png)}" alt="detection plot">'
+        body += f"<p>offline replay: {html.escape(json.dumps(replay))}</p>"
+        sections.append(("Online proximity sensing toward the buried cylinders (paper Fig. 4)", body))
+    # exploration
+    state = getattr(mission, "map_state", None)
+    expl = figs.get("exploration")
+    if state is not None:
+        scene = load_scene("sandbox_square")
+        paths = [mission.session.paths[k] for k in sorted(mission.session.paths)] if mission.session else []
+        png = plot_map(state, truth_shapes(scene), paths, title="sandbox_square")
+        (run / "map.png").write_bytes(png)
+        (run / "map.json").write_text(json.dumps(state), encoding="utf-8")
+        try:
+            from services.explorer.outline import iou, object_mask, rasterize
+            from services.explorer.presence_map import GridSpec
+            g = state["grid"]
+            grid = GridSpec(g["x0"], g["y0"], g["dx"], g["nx"], g["ny"])
+            est = object_mask(np.asarray(state["mean"]))
+            expl["iou"] = round(float(iou(est, rasterize(truth_shapes(scene), grid))), 3)
+        except Exception as exc:
+            log.warning("IoU not computed: %s", exc)
+        body = "<table>" + "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(str(v))}</td></tr>"
+                                   for k, v in (expl or {}).items()) + "</table>"
+        body += f'<img src="{_b64(png)}" alt="exploration map">'
+        sections.append(("Exploration of the sandbox (paper Fig. 5)", body))
+    # ground
+    ground_dir = run / "graph" / "ground"
+    try:
+        n = ground_report(ground_dir, run / "ground_report.html")
+        figs["ground_summaries"] = n
+        sections.append(("The ground station's digest",
+                         f'<p>{n} summaries arrived on the ground through the space link: '
+                         f'<a href="ground_report.html">ground_report.html</a></p>'))
+    except Exception as exc:
+        log.warning("ground report failed: %s", exc)
+        figs["ground_summaries"] = 0
+        sections.append(("The ground station's digest", f"<p>not available: {html.escape(str(exc))}</p>"))
+    bags = sorted((run / "bag").glob("*.mcap"))
+    figs["bag_files"] = [b.name for b in bags]
+    figs["bag_bytes"] = sum(b.stat().st_size for b in bags)
+    timings = r.timings_s
+    (run / "figures.json").write_text(json.dumps({"figures": figs, "timings_s": timings}, indent=1, default=str),
+                                      encoding="utf-8")
+    o = mission.opts
+    head = (f"<p>material <b>{html.escape(o.material)}</b>, planet <b>{html.escape(o.planet)}</b>, "
+            f"sim speed {'max' if o.speed == 0 else f'{o.speed:g}x'}, seed {o.seed}; "
+            f"sim time {figs.get('sim_time_s', 0):.0f} s in {timings.get('total', 0):.0f} s wall.</p>"
+            "<table>" + "".join(f"<tr><th>{k}</th><td>{v:.1f} s</td></tr>" for k, v in timings.items()) + "</table>"
+            f"<p>bag: {', '.join(html.escape(b) for b in figs['bag_files'])} ({figs['bag_bytes'] / 1e6:.1f} MB)</p>")
+    page = ["<!doctype html><html><head><meta charset='utf-8'><title>GRAINS demo report</title>",
+            "<style>body{font-family:sans-serif;max-width:1100px;margin:auto}th{text-align:left;padding-right:1em}"
+            "img{max-width:100%}pre{background:#f4f4f4;padding:.5em}</style></head><body>",
+            "<h1>GRAINS demo report</h1>", head]
+    for title, body in sections:
+        page += [f"<h2>{html.escape(title)}</h2>", body]
+    page.append("</body></html>")
+    (run / "report.html").write_text("\n".join(page), encoding="utf-8")
+    return run / "report.html"
