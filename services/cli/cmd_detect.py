@@ -4,6 +4,16 @@ calibrate: CSV mode `--csv PATH:MV ...` (columns t_s, fx_N, fy_N); without --csv
 the simulator's calibration is used (services.jamming_detector.sim_calibration:calibrate_in_sim).
 detect: one trace (`--csv PATH`) against a calibration file; prints
 {"alarm", "alarm_index", "alarm_t_s", "max_z", "threshold"} with --json.
+detect --bag FILE [--rake-id N]: replays the live detector's rake from a flight recording on the
+schedule it recorded (services/jamming_detector/replay.py: same config, same windows, predictions
+installed at the same samples), so it makes the decisions made live; --json prints
+{"alarm", "alarm_index", "alarm_t_s", "max_z", "threshold", "live_alarm_seq", "same_as_live"} and also
+"rake_id", "alarm_seq", "alarm_z", "mismatches" (schedule differences, e.g. after a core change).
+alarm_index counts the rake's samples from 0, alarm_t_s is from its first sample; --hyper recorded
+uses the hyperparameters fitted live instead of re-optimising (machine-independent to ~1e-12).
+With --calibration --cr --av --mv, the bag's wrench samples of --rake-id are run through the
+synchronous detector instead, as a CSV is (for recordings without the detector's records;
+live_alarm_seq from the recorded stop, same_as_live null).
 Progress goes to stderr; results to stdout.
 """
 from __future__ import annotations
@@ -38,10 +48,15 @@ def register(sub) -> None:
 
     d = sub.add_parser("detect", help="offline jamming detection on a recorded trace")
     d.add_argument("--csv", default=None, metavar="PATH", help="trace CSV (t_s, fx_N, fy_N)")
-    d.add_argument("--calibration", required=True, help="calibration JSON from `grains calibrate`")
-    d.add_argument("--cr", type=float, required=True, help="circular radius of this rake, m")
-    d.add_argument("--av", type=float, required=True, help="advance per revolution of this rake, m")
-    d.add_argument("--mv", type=float, required=True, help="motion velocity of this rake, 0..1")
+    d.add_argument("--bag", default=None, metavar="FILE",
+                   help="MCAP recording: replay the live detector's rake exactly (no other option needed)")
+    d.add_argument("--rake-id", type=int, default=None, help="with --bag: the rake (default: the only one)")
+    d.add_argument("--hyper", choices=("refit", "recorded"), default="refit",
+                   help="with --bag: re-optimise every window (default) or use the hyperparameters fitted live")
+    d.add_argument("--calibration", default=None, help="calibration JSON from `grains calibrate` (required with --csv)")
+    d.add_argument("--cr", type=float, default=None, help="circular radius of this rake, m (required with --csv)")
+    d.add_argument("--av", type=float, default=None, help="advance per revolution of this rake, m (required with --csv)")
+    d.add_argument("--mv", type=float, default=None, help="motion velocity of this rake, 0..1 (required with --csv)")
     _add_window_args(d, defaults=False)
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=run_detect)
@@ -150,12 +165,58 @@ def _calibrate_csv(args):
 
 
 def _load_trace(args):
-    """The trace to run the detector on. (`--bag FILE` from the logger will branch here.)"""
+    """The trace to run the synchronous detector on: a CSV, or a bag's wrench samples of --rake-id."""
     from services.cli.main import CliError
 
     if args.csv:
         return _read_csv(args.csv)
-    raise CliError("give --csv PATH (a trace with columns t_s, fx_N, fy_N)")
+    if args.bag:
+        from services.jamming_detector.csvio import ForceTrace
+        from shared.bag import BagError, wrench_trace
+
+        try:
+            tr = wrench_trace(args.bag, args.rake_id)
+        except (BagError, OSError) as exc:
+            raise CliError(str(exc)) from None
+        return ForceTrace(tr["t_s"], tr["f_xy"], args.bag)
+    raise CliError("give --csv PATH (a trace with columns t_s, fx_N, fy_N) or --bag FILE (a flight recording)")
+
+
+def _bag_live_stop_seq(args) -> int | None:
+    """The alarm stop the live detector sent in --rake-id (for a bag without its replay records)."""
+    from shared.bag import iter_messages
+
+    seqs = [m.trigger_seq for _k, _t, m in iter_messages(args.bag, ["stop"])
+            if m.reason == "granular jamming" and (args.rake_id is None or m.rake_id == args.rake_id)]
+    return seqs[0] if seqs else None
+
+
+def _replay_bag(args) -> int:
+    from services.cli.main import CliError
+    from services.jamming_detector.replay import ReplayError, load_rake, replay_rake
+    from shared.bag import BagError
+
+    try:
+        res = replay_rake(load_rake(args.bag, args.rake_id), args.hyper)
+    except (ReplayError, BagError) as exc:
+        raise CliError(str(exc)) from None
+    except OSError as exc:
+        raise CliError(f"{args.bag}: cannot read ({exc.strerror or exc})") from None
+    out = res.as_json()
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    live = (f"live alarm at sensor_seq {res.live_alarm_seq}" if res.live_alarm_seq is not None else "no live alarm")
+    same = "same as live" if res.same_as_live else "DIFFERENT from live"
+    if res.alarm_index is not None:
+        print(f"rake {res.rake_id}: ALARM at sample {res.alarm_index} (sensor_seq {res.alarm_seq}, "
+              f"t = {res.alarm_t_s:.3f} s, z {res.alarm_z:.3f}); max z {res.max_z:.2f}, threshold {res.threshold:.2f}; "
+              f"{live}: {same}")
+    else:
+        print(f"rake {res.rake_id}: no alarm; max z {res.max_z:.2f}, threshold {res.threshold:.2f}; {live}: {same}")
+    for note in res.mismatches:
+        print(f"  mismatch: {note}")
+    return 0
 
 
 def run_detect(args) -> int:
@@ -163,6 +224,13 @@ def run_detect(args) -> int:
     from services.jamming_detector.calibration import Calibration
     from services.jamming_detector.core import run_trace
 
+    if args.bag and args.csv:
+        raise CliError("give --csv or --bag, not both")
+    if args.bag and args.calibration is None:
+        return _replay_bag(args)
+    missing = [f"--{n}" for n in ("calibration", "cr", "av", "mv") if getattr(args, n) is None]
+    if missing:
+        raise CliError(f"{', '.join(missing)} required (a CSV trace carries no calibration or rake settings)")
     try:
         cal = Calibration.load(args.calibration)
     except OSError as exc:
@@ -183,6 +251,8 @@ def run_detect(args) -> int:
         raise CliError(f"{trace.path}: no sample could be scored (timestamps not increasing?)")
     out = {"alarm": res.alarm_index is not None, "alarm_index": res.alarm_index,
            "alarm_t_s": res.alarm_t_s, "max_z": res.max_stat, "threshold": cfg.threshold}
+    if args.bag:
+        out.update(live_alarm_seq=_bag_live_stop_seq(args), same_as_live=None)
     if args.json:
         print(json.dumps(out))
     elif out["alarm"]:

@@ -6,13 +6,22 @@ Subscribes: rover/arm/cmd/rake (RakeCommand: rake_id, CR/AV/MV -> the eq. S2 per
             (WrenchSample: |F_xy| scored on arrival).
 Publishes:  rover/arm/cmd/stop (StopCommand) FIRST on an alarm, then rover/detector/alarm
             (JammingAlarm); rover/detector/status (DetectorStatus) per refit and on changes;
-            rover/detector/calibration (CalibrationInfo) on load and at every rake command;
+            rover/detector/calibration (CalibrationInfo) on load, on an accepted upload and at every rake
+            command; rover/detector/rake (DetectorRake: the rake's config and first sample fed, then its
+            last sample and stop) and rover/detector/refit (DetectorRefit: window end, install sample and
+            hyperparameters of every refit) -- the schedule `grains detect --bag` replays exactly
+            (services/jamming_detector/replay.py);
             rover/flow/jamming_detector (FlowAck on the wrench stream, last_seq = the sensor_seq of
             the last sample processed, every `--ack-every` samples); heartbeat ready = armed.
 
 Arming: the calibration of `--material` (`--calibration-dir/<material>.json`, or `--calibration
 FILE`) must load, else the detector is not armed (ready False, the detail says why, logged once)
 and the arm driver, which requires an armed detector, refuses to rake.
+Calibration upload: rover/detector/cmd/calibration (CalibrationUpload, the whole calibration JSON) is
+validated (calibration_store.validate_calibration), saved atomically as --calibration-dir/<material>.json
+and installed (armed, CalibrationInfo published); the outcome is logged and carried by every
+DetectorStatus (`upload`). A rejected upload leaves the calibration in force. A rake already running
+keeps the settings it started with; the next rake uses the new calibration.
 
 Threads: the wrench callback is the hot path (core `observe`: O(1), no fit) and also installs
 landed predictions and takes training windows (the core's one-thread contract); one background
@@ -40,10 +49,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.jamming_detector.calibration import Calibration
+from services.jamming_detector.calibration_store import CalibrationRejected, save_atomically, validate_calibration
 from services.jamming_detector.core import Detector, DetectorConfig, Prediction
+from services.jamming_detector.replay import config_to_dict, deterministic_refit
 from shared.lifecycle import Service, run_service
-from shared.messages import (CalibrationInfo, CalibrationRow, DetectorStatus, FlowAck, JammingAlarm, ProbeState,
-                             RakeCommand, RakeState, StopCommand, WrenchSample)
+from shared.messages import (CalibrationInfo, CalibrationRow, CalibrationUpload, DetectorRake, DetectorRefit,
+                             DetectorStatus, FlowAck, JammingAlarm, ProbeState, RakeCommand, RakeState, StopCommand,
+                             WrenchSample)
 
 log = logging.getLogger("grains.jamming_detector")
 
@@ -58,7 +70,11 @@ class RakeRun:
     rake_id: int | None
     detector: Detector
     config: DetectorConfig
+    cr: float
+    av: float
     mv: float
+    material: str = ""
+    calibration_created: str = ""
     note: str = ""
     t0_ns: int | None = None          # sample_ns of the first sample (detector time origin)
     start_ns: int = 0                 # stamp of the RAKING transition: earlier samples are not this rake's
@@ -66,6 +82,14 @@ class RakeRun:
     coverage_end: int | None = None   # n_seen up to which the current / in-flight prediction covers
     take_n: int = 0                   # n_seen when the in-flight window was taken
     take_ns: int = 0
+    take_seq: int = 0                 # sensor_seq of the sample after which it was taken
+    take_init_hyper: dict | None = None
+    first_seq: int | None = None      # sensor_seq of the first sample fed
+    last_seq: int | None = None       # ... and of the last one
+    stop_seq: int | None = None
+    stop_z: float | None = None
+    max_stat: float | None = None     # largest score of the rake
+    ended: bool = False               # the "ended" DetectorRake record is out
     in_flight: bool = False
     stopped: str = ""                 # reason of the stop sent in this rake ("" = none)
     last_z: float | None = None
@@ -91,6 +115,9 @@ class JammingDetector(Service):
         self.pub_alarm = self.bus.publisher("alarm")
         self.pub_status = self.bus.publisher("detector_status")
         self.pub_cal = self.bus.publisher("calibration")
+        self.pub_rake = self.bus.publisher("detector_rake")
+        self.pub_refit = self.bus.publisher("detector_refit")
+        self.upload = ""
         self.pub_ack = self.bus.publisher("flow_ack", consumer=self.name)
         self.calibration: Calibration | None = None
         self.reason = ""
@@ -105,12 +132,13 @@ class JammingDetector(Service):
         self._jobs: queue.Queue = queue.Queue()
         self.counters.update(samples=0, rake_samples=0, scored=0, alarms=0, stops=0, behind_stops=0, refits=0,
                              refit_failures=0, refit_ms_last=0.0, refit_ms_max=0.0, refit_lag_samples_max=0,
-                             refit_lag_ms_max=0.0, acks_held=0, rakes=0)
+                             refit_lag_ms_max=0.0, acks_held=0, rakes=0, uploads_accepted=0, uploads_rejected=0)
         self._worker = threading.Thread(target=self._refit_worker, name="refit", daemon=True)
         self._worker.start()
         self.bus.subscribe("rake_cmd", self._on_rake_cmd)
         self.bus.subscribe("probe_state", self._on_probe_state)
         self.bus.subscribe("wrench", self._on_wrench)
+        self.bus.subscribe("calibration_cmd", self._on_calibration_upload)
         if self.calibration is not None:
             self.pub_cal.put(self._calibration_info())
         self._publish_status()
@@ -134,11 +162,14 @@ class JammingDetector(Service):
         if cal.material != material:
             self._disarm(f"calibration {path} is for {cal.material!r}, not {material!r}")
             return
+        self._arm(cal)
+        log.info("%s (%s)", self.detail, path)
+
+    def _arm(self, cal: Calibration) -> None:
         self.calibration = cal
         self.ready = True
-        self.detail = self.reason = (f"armed: {material} MV* {cal.mv_star:g} T* {cal.t_star:.0f} "
+        self.detail = self.reason = (f"armed: {cal.material} MV* {cal.mv_star:g} T* {cal.t_star:.0f} "
                                      f"threshold {cal.threshold:.2f}")
-        log.info("%s (%s)", self.detail, path)
 
     def _disarm(self, why: str) -> None:
         self.calibration = None
@@ -153,6 +184,33 @@ class JammingDetector(Service):
                                rows=[CalibrationRow(mv=r.mv, period_prior=r.t_prior, rmse=r.rmse,
                                                     max_z=r.max_z_sustained, n_segments=r.n_segments)
                                      for r in c.rows])
+
+    # --- calibration upload (bus thread) -----------------------------------------------------------------
+    def _on_calibration_upload(self, up: CalibrationUpload, _key) -> None:
+        who = f"calibration upload {up.upload_id}" + (f" from {up.requester}" if up.requester else "")
+        try:
+            if up.material != self.args.material:
+                raise CalibrationRejected(f"upload is for material {up.material!r}, this detector senses "
+                                          f"{self.args.material!r}")
+            cal = validate_calibration(up.calibration, self.args.material)
+            path = save_atomically(cal, self.args.calibration_dir)
+        except (CalibrationRejected, OSError) as exc:
+            why = f"cannot save: {exc}" if isinstance(exc, OSError) else str(exc)
+            with self._lock:
+                self.upload = f"{who} rejected: {why}"
+                self.counters["uploads_rejected"] += 1
+                log.warning("%s (the calibration in force is unchanged)", self.upload)
+                self._publish_status()
+            return
+        with self._lock:
+            self._arm(cal)
+            self.upload = f"{who} accepted: saved {path}"
+            self.counters["uploads_accepted"] += 1
+            log.info("%s; %s", self.upload, self.detail)
+            if self.args.calibration:
+                log.warning("--calibration %s overrides %s at the next start", self.args.calibration, path)
+            self.pub_cal.put(self._calibration_info())
+            self._publish_status()
 
     # --- rake bookkeeping (bus threads) -----------------------------------------------------------------
     def _on_rake_cmd(self, cmd: RakeCommand, _key) -> None:
@@ -171,6 +229,7 @@ class JammingDetector(Service):
                 self._start_rake(st)
             elif rake is not None and st.state in END_STATES and st.rake_id in (None, rake.rake_id):
                 self.rake = None
+                self._publish_rake_end(rake)
                 self._publish_status(rake)
 
     def _start_rake(self, st: ProbeState) -> None:
@@ -188,7 +247,10 @@ class JammingDetector(Service):
             note = (f"rake MV {mv:g} differs from the calibrated MV* {cal.mv_star:g}: prior T for MV {mv:g}, "
                     f"threshold of MV*")
         config = cal.detector_config(cr, av, mv)
-        self.rake = RakeRun(st.rake_id, Detector(config), config, mv, note, start_ns=st.header.stamp_ns)
+        if self.rake is not None:
+            self._publish_rake_end(self.rake)     # a new rake without an end state for the previous one
+        self.rake = RakeRun(st.rake_id, Detector(config), config, cr, av, mv, cal.material, cal.created, note,
+                            start_ns=st.header.stamp_ns)
         self.counters["rakes"] += 1
         if note:
             log.info("rake %s: %s", st.rake_id, note)
@@ -207,17 +269,21 @@ class JammingDetector(Service):
 
     def _process(self, rake: RakeRun, w: WrenchSample) -> None:
         det = rake.detector
-        self._install_landed(rake)
+        self._install_landed(rake, w)
         if rake.t0_ns is None:
-            rake.t0_ns = w.sample_ns
+            rake.t0_ns, rake.first_seq = w.sample_ns, w.sensor_seq
+            self.pub_rake.put(self._rake_record(rake, "started"))
         t = (w.sample_ns - rake.t0_ns) / 1e9
         unscored = det.n_unscored
         d = det.observe(w.f_xy if w.header.valid else math.nan, t)
         rake.n_seen += 1
+        rake.last_seq = w.sensor_seq
         self.counters["rake_samples"] += 1
         if d.trained:
             self.counters["scored"] += 1
             rake.last_z = d.z
+            stat = abs(d.z) if rake.config.two_sided else d.z
+            rake.max_stat = stat if rake.max_stat is None else max(rake.max_stat, stat)
         exhausted = det.n_unscored > unscored or (
             det.prediction is None and rake.coverage_end is not None and rake.n_seen > rake.coverage_end)
         if exhausted:
@@ -225,6 +291,7 @@ class JammingDetector(Service):
             self.counters["behind_stops"] += 1
             log.error("rake %s: no prediction covers sample %d (refit in flight for %d samples): fail-safe stop",
                       rake.rake_id, w.sensor_seq, rake.n_seen - rake.take_n)
+            self._publish_rake_end(rake)
             self._publish_status(rake)
             return
         if d.alarm:
@@ -234,11 +301,14 @@ class JammingDetector(Service):
             self.pub_alarm.put(JammingAlarm(rake_id=rake.rake_id, x=p.x if p else math.nan, y=p.y if p else math.nan,
                                             z=p.z if p else math.nan, threshold=d.threshold, f_xy=d.x, mu=d.mu,
                                             sigma=d.sigma, trigger_seq=w.sensor_seq, sample_ns=w.sample_ns))
+            self._publish_rake_end(rake)
             self._publish_status(rake)
             return
         if det.needs_refit():
             window = det.take_window()
             rake.in_flight, rake.take_n, rake.take_ns = True, rake.n_seen, self.clock.now_ns()
+            rake.take_seq = w.sensor_seq
+            rake.take_init_hyper = window.init_hyper.as_dict() if window.init_hyper is not None else None
             if rake.coverage_end is None:
                 rake.coverage_end = rake.n_seen + rake.config.horizon
             self._jobs.put((det, window))
@@ -247,9 +317,24 @@ class JammingDetector(Service):
         """The stop key goes out before anything else is published about it."""
         self.pub_stop.put(StopCommand(reason=reason, rake_id=rake.rake_id, trigger_seq=w.sensor_seq, z=z))
         rake.stopped = reason
+        rake.stop_seq, rake.stop_z = w.sensor_seq, z
         self.counters["stops"] += 1
 
-    def _install_landed(self, rake: RakeRun) -> None:
+    def _rake_record(self, rake: RakeRun, state: str) -> DetectorRake:
+        return DetectorRake(
+            rake_id=rake.rake_id, state=state, first_seq=rake.first_seq, t0_ns=rake.t0_ns, start_ns=rake.start_ns,
+            cr=rake.cr, av=rake.av, mv=rake.mv, material=rake.material, calibration_created=rake.calibration_created,
+            config=config_to_dict(rake.config), last_seq=rake.last_seq, n_samples=rake.n_seen,
+            stop_reason=rake.stopped, stop_seq=rake.stop_seq, stop_z=rake.stop_z, max_z=rake.max_stat)
+
+    def _publish_rake_end(self, rake: RakeRun) -> None:
+        """Once per rake that was fed samples: where feeding ended and why (replay needs the end)."""
+        if rake.first_seq is None or rake.ended:
+            return
+        rake.ended = True
+        self.pub_rake.put(self._rake_record(rake, "ended"))
+
+    def _install_landed(self, rake: RakeRun, w: WrenchSample) -> None:
         landed, self._landed = self._landed, None
         if landed is None:
             return
@@ -259,6 +344,12 @@ class JammingDetector(Service):
         det.install(pred)
         rake.in_flight = False
         lag_n = rake.n_seen - rake.take_n
+        self.pub_refit.put(DetectorRefit(
+            rake_id=rake.rake_id, refit=len(rake.refit_lags) + 1, window_end_seq=rake.take_seq,
+            window_end_index=rake.take_n - 1, installed_seq=w.sensor_seq, installed_index=rake.n_seen,
+            ok=pred is not None, engine=rake.config.engine, hyper=pred.hyper.as_dict() if pred else None,
+            init_hyper=rake.take_init_hyper, optimized=bool(pred and pred.optimized), fit_ms=fit_ms,
+            lag_samples=lag_n))
         lag_ms = (self.clock.now_ns() - rake.take_ns) / 1e6
         c = self.counters
         if pred is None:
@@ -298,7 +389,7 @@ class JammingDetector(Service):
             if not current:
                 continue                    # the rake ended: nobody needs this fit
             t0 = time.perf_counter()
-            pred = det.refit(window)
+            pred = deterministic_refit(det, window)     # one BLAS thread: replayable bit for bit
             fit_ms = (time.perf_counter() - t0) * 1e3
             with self._lock:
                 self._landed = (det, pred, fit_ms)
@@ -324,7 +415,7 @@ class JammingDetector(Service):
             trained=bool(det and det.prediction is not None), last_z=rake.last_z if rake else None,
             period_samples=rake.config.period_prior_s * rake.config.fs if rake else None,
             refits=det.n_refits if det else 0, refit_ms=self.counters["refit_ms_last"] or None,
-            processed_seq=self._last_seq))
+            processed_seq=self._last_seq, upload=self.upload))
 
     def close(self) -> None:
         self.stop.set()
