@@ -51,7 +51,7 @@ from pathlib import Path
 from services.jamming_detector.calibration import Calibration
 from services.jamming_detector.calibration_store import CalibrationRejected, save_atomically, validate_calibration
 from services.jamming_detector.core import Detector, DetectorConfig, Prediction
-from services.jamming_detector.replay import config_to_dict, deterministic_refit
+from services.jamming_detector.replay import config_to_dict, decision_score, deterministic_refit
 from shared.lifecycle import Service, run_service
 from shared.messages import (CalibrationInfo, CalibrationRow, CalibrationUpload, DetectorRake, DetectorRefit,
                              DetectorStatus, FlowAck, JammingAlarm, ProbeState, RakeCommand, RakeState, StopCommand,
@@ -282,7 +282,7 @@ class JammingDetector(Service):
         if d.trained:
             self.counters["scored"] += 1
             rake.last_z = d.z
-            stat = abs(d.z) if rake.config.two_sided else d.z
+            stat = decision_score(d, rake.config)
             rake.max_stat = stat if rake.max_stat is None else max(rake.max_stat, stat)
         exhausted = det.n_unscored > unscored or (
             det.prediction is None and rake.coverage_end is not None and rake.n_seen > rake.coverage_end)

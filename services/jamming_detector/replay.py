@@ -53,6 +53,11 @@ def deterministic_refit(det: Detector, window: TrainingWindow) -> Prediction | N
         return det.refit(window)
 
 
+def decision_score(d, config: DetectorConfig) -> float:
+    """The score of a scored sample that max_z reports (z, |z| if two-sided), live and offline alike."""
+    return abs(d.z) if config.two_sided else d.z
+
+
 def config_to_dict(config: DetectorConfig) -> dict:
     """A DetectorConfig as JSON-ready data (init_hyper as a dict)."""
     return asdict(config)
@@ -261,7 +266,7 @@ def replay_rake(live: LiveRake, hyper: Literal["refit", "recorded"] = "refit") -
         fed += 1
         if d.trained:
             n_scored += 1
-            max_stat = max(max_stat, abs(d.z) if cfg.two_sided else d.z)
+            max_stat = max(max_stat, decision_score(d, cfg))
         if d.alarm:
             alarm, alarm_seq = d, s.seq
             break                         # live, the stop ends the feeding

@@ -13,7 +13,7 @@ from services.jamming_detector.synthetic import synthetic_trace
 from shared import topics as T
 from shared.bus import FakeNetwork
 from shared.clock import ManualClock
-from shared.messages import ProbeState, RakeCommand, RakeState, WrenchSample
+from shared.messages import CalibrationUpload, ProbeState, RakeCommand, RakeState, WrenchSample
 from shared.trajectory import period_prior_samples
 from tests.helpers import wait_until
 
@@ -227,3 +227,61 @@ def test_fail_safe_stop_when_the_horizon_runs_out(harness):
         assert "stopped: detector_behind" in harness.net.messages("detector_status")[-1].reason
     finally:
         release.set()
+
+
+# --- calibration upload ------------------------------------------------------------------------------------
+def _upload(h: Harness, data: dict, material: str = "sand", upload_id: int = 1) -> None:
+    h.net.bus("ground").publisher("calibration_cmd").put(
+        CalibrationUpload(upload_id=upload_id, material=material, calibration=data, requester="test"))
+
+
+def test_an_uploaded_calibration_is_saved_armed_and_published(tmp_path):
+    h = Harness(tmp_path)                  # no sand.json: not armed
+    try:
+        assert h.svc.heartbeat().ready is False
+        cal = small_calibration()
+        cal.threshold = 7.5
+        _upload(h, cal.to_dict())
+        assert h.svc.heartbeat().ready is True and "threshold 7.50" in h.svc.heartbeat().detail
+        saved = Calibration.load(tmp_path / "sand.json")
+        assert saved.to_dict() == cal.to_dict()
+        assert not [p for p in tmp_path.iterdir() if p.name != "sand.json"]      # no temporary left
+        info = h.net.messages("calibration")[-1]
+        assert info.material == "sand" and info.threshold == 7.5
+        status = h.net.messages("detector_status")[-1]
+        assert status.armed and status.upload.startswith("calibration upload 1 from test accepted")
+        h.start_rake(1)                    # the next rake scores with it
+        assert h.svc.rake.config.threshold == 7.5
+    finally:
+        h.close()
+
+
+@pytest.mark.parametrize("mutate, why", [
+    (lambda d: d.update(material="soybean"), "is for material 'soybean'"),
+    (lambda d: d.update(threshold="high"), "threshold must be a number"),
+    (lambda d: d.update(threshold=float("inf")), "threshold must be"),      # JSON null
+    (lambda d: d.update(version=7), "unsupported calibration version 7"),
+    (lambda d: d.pop("horizon"), "bad fields"),
+    (lambda d: d.update(colour="red"), "bad fields"),
+    (lambda d: d.update(train_window=5), "train_window must be an integer >= 10"),
+    (lambda d: d.update(engine="magic"), "unknown engine 'magic'"),
+    (lambda d: d.update(rows=[]), "no calibration rows"),
+])
+def test_a_bad_upload_is_rejected_and_the_calibration_in_force_stays(harness, cal_dir, mutate, why):
+    before = (cal_dir / "sand.json").read_bytes()
+    data = small_calibration().to_dict()
+    data["threshold"] = 9.0
+    mutate(data)
+    _upload(harness, data, material="sand")
+    status = harness.net.messages("detector_status")[-1]
+    assert "calibration upload 1 from test rejected" in status.upload and why in status.upload, status.upload
+    assert status.armed and harness.svc.heartbeat().ready
+    assert harness.svc.calibration.threshold == 6.0 and harness.net.messages("calibration")[-1].threshold == 6.0
+    assert (cal_dir / "sand.json").read_bytes() == before
+    assert harness.svc.counters["uploads_rejected"] == 1
+
+
+def test_an_upload_for_another_material_is_rejected(harness):
+    _upload(harness, small_calibration("soybean").to_dict(), material="soybean")
+    assert "this detector senses 'sand'" in harness.net.messages("detector_status")[-1].upload
+    assert harness.svc.calibration.material == "sand"
