@@ -118,6 +118,7 @@ class JammingDetector(Service):
         self.pub_rake = self.bus.publisher("detector_rake")
         self.pub_refit = self.bus.publisher("detector_refit")
         self.upload = ""
+        self._upload_lock = threading.Lock()   # one upload at a time: the file saved is the one in force
         self.pub_ack = self.bus.publisher("flow_ack", consumer=self.name)
         self.calibration: Calibration | None = None
         self.reason = ""
@@ -187,6 +188,11 @@ class JammingDetector(Service):
 
     # --- calibration upload (bus thread) -----------------------------------------------------------------
     def _on_calibration_upload(self, up: CalibrationUpload, _key) -> None:
+        # Validation and the fsynced save run outside self._lock: the wrench hot path never waits on a disk.
+        with self._upload_lock:
+            self._install_upload(up)
+
+    def _install_upload(self, up: CalibrationUpload) -> None:
         who = f"calibration upload {up.upload_id}" + (f" from {up.requester}" if up.requester else "")
         try:
             if up.material != self.args.material:
