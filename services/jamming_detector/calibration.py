@@ -3,16 +3,37 @@
 Input: object-free rakes of one granular material at several motion velocities MV_i (paper: 0.2..0.7,
 CR 0.02 m, AV 0.01 m). For each MV_i: T_i = eq. S2 prior; the trace is cut into segments; the GP
 fitted on the `train_window` samples before a segment z-scores that segment; RMSE_i of all z-scores
-(sqrt(mean z^2): 1 for a perfectly calibrated GP). MV* = argmin RMSE_i, T* = T_i at MV*,
-threshold = max z at MV* (+ an optional additive margin, default 0 as in the paper).
+(sqrt(mean z^2): 1 for a perfectly calibrated GP).
 
 The z-scores come from the online detector itself (`core.run_trace`, synchronous), so calibration
-and detection share every choice: start skip, despiking, one/two-sided score, warm-started refits.
-Segments are `refit_every` samples long (default = the detector's default cadence, stored in the
-file and reused by detection so the threshold matches the statistic the detector computes; pass
-refit_every = horizon for the paper's exact segmentation). With min_consecutive = m the threshold
-is the largest z held for m scored samples in a row (m = 1: the plain max z of the paper); the raw
-max z is reported as well. Several runs at the same MV are pooled.
+and detection share every choice: start skip, despiking, one/two-sided score, score window,
+warm-started refits. Segments are `refit_every` samples long (default = the detector's cadence,
+stored in the file and reused by detection). Several runs at the same MV are pooled.
+
+MV* (`mv_rule`):
+  "paper"  argmin RMSE_i.
+  "tied_slowest" (default)  RMSE_i has a sampling error (the z of one segment are correlated, and a
+           few segments dominate): it is estimated by a block bootstrap over `refit_every`-sample
+           blocks. The one-standard-error rule (Breiman et al. 1984; Hastie et al., ESL 7.10): MVs
+           whose RMSE is within one standard error of the minimum (the SE of the best MV) are
+           not distinguishable from it; among them the slowest is chosen (shorter stopping
+           distance and more samples per cm of advance: the safe side).
+
+Threshold (`threshold_rule`), on the detection statistic s (the score; with min_consecutive = c the
+running minimum of c scores, since an alarm needs c in a row):
+  "paper"  max s at MV* over the calibration data (+ margin). An online rake scoring B samples has
+           its own max, which exceeds the max of a calibration set of similar size about half the
+           time: the per-rake false-alarm rate of this rule is uncontrolled.
+  "evt" (default)  the (1 - alpha) quantile of the maximum of s over an online rake of
+           `rake_span` scored samples (alpha = per-rake false-alarm rate, default 0.05), from a
+           peaks-over-threshold model of the calibration tail: exceedances of s over its
+           (1 - tail_fraction) quantile u follow a generalised Pareto law (sigma, xi); exceedances
+           come in clusters (s is autocorrelated), whose rate is the extremal index theta
+           (intervals estimator of Ferro & Segers 2003, no cluster-length choice needed); then
+               P(max over B samples <= x) = F(x)^(theta B),  1 - F(x) = zeta_u (1 + xi (x-u)/sigma)^(-1/xi)
+           and the threshold solves P = 1 - alpha. xi is held >= 0: a bounded (xi < 0) tail is not
+           extrapolated from a few dozen clusters, and z-like statistics are in the Gumbel domain
+           (xi = 0); heavier tails (spiky materials) give xi > 0 and a higher threshold.
 
 The result is a plain dataclass saved as JSON: the calibration file the detector service loads.
 """
@@ -26,11 +47,19 @@ from typing import Callable
 
 import numpy as np
 
-from services.jamming_detector.core import (DEFAULT_HORIZON, DEFAULT_MIN_CONSECUTIVE, DEFAULT_TRAIN_WINDOW,
-                                            DetectorConfig, default_refit_every, run_trace, sustained_max)
+from services.jamming_detector.core import (DEFAULT_HORIZON, DEFAULT_MIN_CONSECUTIVE, DEFAULT_TRAIN_WINDOW, DetectorConfig, default_refit_every, run_trace)
 from services.jamming_detector.engines import make_engine
 
 CALIBRATION_VERSION = 1
+THRESHOLD_RULES = ("evt", "paper")
+MV_RULES = ("tied_slowest", "paper")
+DEFAULT_ALPHA = 0.05          # per-rake false-alarm rate on object-free rakes
+DEFAULT_RAKE_SPAN = 2000      # scored samples of an online rake (~32 s at 62.5 Hz)
+DEFAULT_TAIL_FRACTION = 0.02  # exceedances of the top 2 % of s (>= ~40 clusters on 12 000 samples)
+BOOTSTRAP_SAMPLES = 400
+# Median of 5 z: robust to 2 impulsive samples in a row (measured on sim soybean object-free rakes:
+# isolated 10-20 sigma collisions and a 2-sample 86/12 sigma pair), ~3 samples (48 ms) of delay.
+CALIBRATION_SCORE_WINDOW = 5
 
 
 @dataclass
@@ -52,6 +81,11 @@ class CalibrationRow:
     max_z_sustained: float    # largest z held for min_consecutive samples (== max_z when 1)
     n_segments: int
     n_scored: int
+    rmse_se: float | None = None        # block-bootstrap standard error of rmse (None: < 2 blocks)
+    threshold_evt: float | None = None  # (1 - alpha) quantile of the max of s over rake_span samples
+    tail: dict | None = None            # peaks-over-threshold model: u, zeta, sigma, xi, theta, n_exceed, n
+    block_exceed: float | None = None   # fraction of rake_span blocks of the calibration data above threshold_evt
+    n_blocks: int = 0
 
 
 @dataclass
@@ -77,6 +111,11 @@ class Calibration:
     version: int = CALIBRATION_VERSION
     sources: list[str] = field(default_factory=list)
     trend: bool = True
+    score_window: int = 1
+    threshold_rule: str = "paper"     # files from before the EVT rule used the paper's max z
+    mv_rule: str = "paper"
+    alpha: float = DEFAULT_ALPHA
+    rake_span: int = DEFAULT_RAKE_SPAN
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -112,7 +151,15 @@ class Calibration:
             refit_every=refit_every or min(self.refit_every, horizon),
             start_skip=self.start_skip if window == self.train_window else None,
             min_consecutive=self.min_consecutive, two_sided=self.two_sided, trend=self.trend,
-            engine=engine or self.engine)
+            engine=engine or self.engine, score_window=self.score_window)
+
+    def threshold_for(self, mv: float, rake_span: int | None = None, alpha: float | None = None) -> float:
+        """The threshold of the MV row for another rake length / false-alarm rate (same rule)."""
+        row = next(r for r in self.rows if abs(r.mv - mv) < 1e-9)
+        if self.threshold_rule == "paper" or row.tail is None:
+            return row.max_z_sustained + self.threshold_margin
+        return evt_threshold(row.tail, rake_span or self.rake_span, self.alpha if alpha is None else alpha) \
+            + self.threshold_margin
 
 
 def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 62.5,
@@ -120,12 +167,21 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
               refit_every: int | None = None, start_skip: int | None = None,
               min_consecutive: int = DEFAULT_MIN_CONSECUTIVE, two_sided: bool = False,
               threshold_margin: float = 0.0, trend: bool = True, material: str = "unknown", engine: str = "fast",
+              score_window: int = CALIBRATION_SCORE_WINDOW, threshold_rule: str = "evt",
+              mv_rule: str = "tied_slowest",
+              alpha: float = DEFAULT_ALPHA, rake_span: int = DEFAULT_RAKE_SPAN,
               progress: Callable[[str], None] | None = None) -> Calibration:
     """Table 2 for one material. Raises ValueError for unusable input (no runs, a run too short)."""
     from shared.trajectory import period_prior_samples
 
     if not runs:
         raise ValueError("no calibration runs")
+    if threshold_rule not in THRESHOLD_RULES:
+        raise ValueError(f"threshold_rule must be one of {THRESHOLD_RULES}, got {threshold_rule!r}")
+    if mv_rule not in MV_RULES:
+        raise ValueError(f"mv_rule must be one of {MV_RULES}, got {mv_rule!r}")
+    if not 0.0 < alpha < 1.0 or rake_span < 1:
+        raise ValueError("alpha must be in (0, 1) and rake_span >= 1")
     refit_every = default_refit_every(horizon) if refit_every is None else refit_every
     by_mv: dict[float, list[CalibrationRun]] = {}
     for run in runs:
@@ -136,10 +192,10 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
         t_prior = period_prior_samples(cr, av, mv, fs)
         cfg = DetectorConfig(threshold=math.inf, period_prior_s=t_prior / fs, fs=fs, train_window=train_window,
                              horizon=horizon, refit_every=refit_every, start_skip=start_skip,
-                             min_consecutive=min_consecutive, two_sided=two_sided, trend=trend, engine=engine)
+                             min_consecutive=min_consecutive, two_sided=two_sided, trend=trend, engine=engine,
+                             score_window=score_window)
         skip = cfg.skip
-        stats, periods, n_segments = [], [], 0
-        sustained = -math.inf
+        zs, held, periods, n_segments = [], [], [], 0
         for run in by_mv[mv]:
             valid = int(np.sum(np.isfinite(run.f_xy) & np.isfinite(run.t_s)))
             if valid < cfg.min_samples:
@@ -150,39 +206,152 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
                 progress(f"MV {mv:g}: T prior {t_prior:.1f} samples, {len(run.f_xy)} samples"
                          f"{' from ' + run.source if run.source else ''}")
             res = run_trace(run.t_s, run.f_xy, cfg, make_engine(engine))
-            s = res.stat[np.isfinite(res.stat)]
-            stats.append(s)
-            sustained = max(sustained, sustained_max(s, min_consecutive))
+            z = res.z[np.isfinite(res.z)]
+            zs.append(np.abs(z) if two_sided else z)
+            held.append(held_statistic(res.stat, min_consecutive))
             n_segments += len(res.predictions)
             periods += [p.hyper.period_s * fs for p in res.predictions]
-        s = np.concatenate(stats)
+        z_all = np.concatenate(zs)
+        s_all = np.concatenate(held)
+        tail = fit_tail(held)
+        thr_evt = evt_threshold(tail, rake_span, alpha) if tail is not None else None
+        exceed, n_blocks = block_exceedance(held, rake_span, thr_evt)
         rows.append(CalibrationRow(mv=mv, t_prior=t_prior, t_fit=float(np.median(periods)),
-                                   rmse=float(np.sqrt(np.mean(s * s))), max_z=float(np.max(s)),
-                                   max_z_sustained=float(sustained), n_segments=n_segments, n_scored=len(s)))
+                                   rmse=float(np.sqrt(np.mean(z_all * z_all))), max_z=float(np.max(z_all)),
+                                   max_z_sustained=float(np.max(s_all)), n_segments=n_segments,
+                                   n_scored=len(z_all), rmse_se=bootstrap_rmse_se(zs, refit_every),
+                                   threshold_evt=thr_evt, tail=tail, block_exceed=exceed, n_blocks=n_blocks))
         if progress:
             r = rows[-1]
-            progress(f"MV {mv:g}: RMSE {r.rmse:.4f}  max z {r.max_z:.2f}  ({r.n_segments} segments)")
-    best = min(rows, key=lambda r: (r.rmse, r.mv))   # ties: the slower, safer MV
+            progress(f"MV {mv:g}: RMSE {r.rmse:.4f} +- {r.rmse_se or math.nan:.4f}  max z {r.max_z:.2f}  "
+                     f"max s {r.max_z_sustained:.2f}  EVT threshold {r.threshold_evt or math.nan:.2f}  "
+                     f"({r.n_segments} segments)")
+    best = choose_mv_star(rows, mv_rule)
+    if threshold_rule == "evt" and best.threshold_evt is not None:
+        threshold = best.threshold_evt + threshold_margin
+    else:
+        threshold, threshold_rule = best.max_z_sustained + threshold_margin, "paper"
     return Calibration(material=material, rows=rows, mv_star=best.mv, t_star=best.t_prior, t_star_fit=best.t_fit,
-                       threshold=best.max_z_sustained + threshold_margin, cr=cr, av=av, fs=fs,
+                       threshold=threshold, cr=cr, av=av, fs=fs,
                        train_window=train_window, horizon=horizon, refit_every=refit_every, start_skip=skip,
                        min_consecutive=min_consecutive, two_sided=two_sided, threshold_margin=threshold_margin,
                        engine=engine, created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                       sources=[r.source for r in runs], trend=trend)
+                       sources=[r.source for r in runs], trend=trend, score_window=score_window,
+                       threshold_rule=threshold_rule, mv_rule=mv_rule, alpha=alpha, rake_span=rake_span)
+
+
+def choose_mv_star(rows: list[CalibrationRow], rule: str = "tied_slowest") -> CalibrationRow:
+    """MV* by the rule (see the module docstring); ties of the paper's rule go to the slower MV."""
+    best = min(rows, key=lambda r: (r.rmse, r.mv))
+    if rule == "paper" or best.rmse_se is None:
+        return best
+    return min((r for r in rows if r.rmse <= best.rmse + best.rmse_se), key=lambda r: r.mv)
+
+
+def held_statistic(stat: np.ndarray, run: int) -> np.ndarray:
+    """The statistic an alarm rule with `run` consecutive exceedances compares with the threshold:
+    the running minimum of `run` scored values (scored values only, in order; run = 1: itself)."""
+    s = np.asarray(stat, dtype=float)
+    s = s[np.isfinite(s)]
+    if run <= 1 or len(s) < run:
+        return s if run <= 1 else s[:0]
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    return np.min(sliding_window_view(s, run), axis=1)
+
+
+def extremal_index(exceed_positions: list[np.ndarray]) -> float:
+    """Intervals estimator of the extremal index (Ferro & Segers 2003), pooled over runs: 1 for
+    isolated exceedances, 1/(mean cluster size) for clustered ones."""
+    gaps = np.concatenate([np.diff(p) for p in exceed_positions if len(p) > 1] or [np.array([])]).astype(float)
+    if len(gaps) < 2:
+        return 1.0
+    if gaps.max() <= 2:
+        theta = 2.0 * gaps.sum() ** 2 / (len(gaps) * float(np.sum(gaps * gaps)))
+    else:
+        theta = 2.0 * (gaps - 1).sum() ** 2 / (len(gaps) * float(np.sum((gaps - 1) * (gaps - 2))))
+    return float(min(max(theta, 1.0 / len(gaps)), 1.0))
+
+
+def fit_tail(series: list[np.ndarray], tail_fraction: float = DEFAULT_TAIL_FRACTION) -> dict | None:
+    """Peaks-over-threshold model of the pooled series (each array one run, in time order):
+    u, zeta = P(s > u), generalised Pareto (sigma, xi >= 0) of s - u, extremal index theta.
+    None when there are too few exceedances (< 10) to fit."""
+    from scipy.stats import genpareto
+
+    pooled = np.concatenate([np.asarray(x, dtype=float) for x in series]) if series else np.array([])
+    pooled = pooled[np.isfinite(pooled)]
+    if len(pooled) == 0:
+        return None
+    u = float(np.quantile(pooled, 1.0 - tail_fraction))
+    exc = pooled[pooled > u] - u
+    if len(exc) < 10:
+        return None
+    xi, _, sigma = genpareto.fit(exc, floc=0.0)
+    if not (math.isfinite(xi) and math.isfinite(sigma) and sigma > 0) or xi < 0:
+        xi, sigma = 0.0, float(np.mean(exc))          # exponential tail (MLE)
+    xi = float(min(xi, 0.9))
+    theta = extremal_index([np.flatnonzero(np.asarray(x) > u) for x in series])
+    return {"u": u, "zeta": len(exc) / len(pooled), "sigma": float(sigma), "xi": xi, "theta": theta,
+            "n_exceed": int(len(exc)), "n": int(len(pooled))}
+
+
+def evt_threshold(tail: dict, rake_span: int, alpha: float) -> float:
+    """x with P(max of s over rake_span samples > x) = alpha under the tail model."""
+    p = -math.expm1(math.log1p(-alpha) / (tail["theta"] * rake_span))     # per-sample exceedance prob
+    u, zeta, sigma, xi = tail["u"], tail["zeta"], tail["sigma"], tail["xi"]
+    if p >= zeta:
+        return u          # below the fitted tail: rake_span too short for the tail model to matter
+    if xi < 1e-9:
+        return u + sigma * math.log(zeta / p)
+    return u + sigma / xi * ((p / zeta) ** (-xi) - 1.0)
+
+
+def block_exceedance(series: list[np.ndarray], block: int, threshold: float | None) -> tuple[float | None, int]:
+    """Fraction of the non-overlapping `block`-sample blocks (within runs) whose max exceeds
+    threshold: the empirical check of the EVT threshold on the calibration data itself."""
+    maxima = [float(np.max(x[i:i + block])) for x in series for i in range(0, len(x) - block + 1, block)]
+    if not maxima or threshold is None:
+        return None, len(maxima)
+    return float(np.mean(np.array(maxima) > threshold)), len(maxima)
+
+
+def bootstrap_rmse_se(zs: list[np.ndarray], block: int, n_boot: int = BOOTSTRAP_SAMPLES,
+                      seed: int = 0) -> float | None:
+    """Standard error of sqrt(mean z^2) by a non-overlapping block bootstrap (blocks of one refit
+    segment, within runs: neighbouring z share a fit and are correlated)."""
+    sums, counts = [], []
+    for z in zs:
+        for i in range(0, len(z), block):
+            b = z[i:i + block]
+            sums.append(float(b @ b))
+            counts.append(len(b))
+    if len(sums) < 2:
+        return None
+    sums, counts = np.array(sums), np.array(counts)
+    idx = np.random.default_rng(seed).integers(0, len(sums), size=(n_boot, len(sums)))
+    return float(np.std(np.sqrt(sums[idx].sum(axis=1) / counts[idx].sum(axis=1)), ddof=1))
 
 
 def format_table(cal: Calibration) -> str:
     """Table-2-style text: one line per MV, the chosen MV* marked with '*'."""
     score = "|z|" if cal.two_sided else "z"
-    held = f"max {score} x{cal.min_consecutive}"
+    stat = score if cal.score_window == 1 else f"{score}{cal.score_window}"
+    held = f"max {stat} x{cal.min_consecutive}"
+    evt = f"EVT a={cal.alpha:g}/{cal.rake_span}"
     lines = [f"GM {cal.material}: CR {cal.cr:g} m, AV {cal.av:g} m, fs {cal.fs:g} Hz, window {cal.train_window}, "
              f"horizon {cal.horizon}, segments of {cal.refit_every}, engine {cal.engine}"
-             f"{', trend' if cal.trend else ''}",
-             f"{'':2}{'MV':>5} {'T_prior':>8} {'T_fit':>8} {'RMSE':>8} {'max ' + score:>8} {held:>12} {'segments':>9}"]
+             f"{', trend' if cal.trend else ''}, score window {cal.score_window}, "
+             f"MV rule {cal.mv_rule}, threshold rule {cal.threshold_rule}",
+             f"{'':2}{'MV':>5} {'T_prior':>8} {'T_fit':>8} {'RMSE':>8} {'+-SE':>7} {'max ' + score:>8} {held:>12} "
+             f"{evt:>16} {'blocks>':>9} {'segments':>9}"]
     for r in cal.rows:
         mark = "*" if r.mv == cal.mv_star else " "
-        lines.append(f"{mark:2}{r.mv:5.2f} {r.t_prior:8.0f} {r.t_fit:8.1f} {r.rmse:8.4f} {r.max_z:8.2f} "
-                     f"{r.max_z_sustained:12.2f} {r.n_segments:9d}")
+        blocks = f"{r.block_exceed:.2f}/{r.n_blocks}" if r.block_exceed is not None else "-"
+        se = f"{r.rmse_se:7.4f}" if r.rmse_se is not None else f"{'-':>7}"
+        evt_thr = f"{r.threshold_evt:16.2f}" if r.threshold_evt is not None else f"{'-':>16}"
+        lines.append(f"{mark:2}{r.mv:5.2f} {r.t_prior:8.0f} {r.t_fit:8.1f} {r.rmse:8.4f} {se} "
+                     f"{r.max_z:8.2f} {r.max_z_sustained:12.2f} {evt_thr} {blocks:>9} {r.n_segments:9d}")
     lines.append(f"MV* = {cal.mv_star:g}   T* = {cal.t_star:.0f} samples (fitted {cal.t_star_fit:.1f})   "
                  f"threshold = {cal.threshold:.2f}")
     return "\n".join(lines)

@@ -15,6 +15,15 @@ over the next `horizon` samples (paper: 1000) at fit time. Choices where the pap
   data the detector stays silent; min_consecutive=1 is exactly the paper's rule. Training windows
   are despiked (single-sample glitches beyond 6 robust sigmas, see `despike`) so a glitch does not
   inflate the fitted noise; the scored samples themselves are never altered.
+* Score window (`score_window` m, default 1 = the paper's raw z): the statistic compared with the
+  threshold is the median of the last m z-scores, which ignores up to (m-1)//2 impulsive samples
+  (grain collisions in coarse media reach z 10-90 far from any object) while a sustained jamming
+  excess passes it within (m+1)//2 samples. Calibration scores the same statistic.
+* Fit-quality guard (`fit_guard`): the joint optimiser can land in a bad optimum (a flat mean with
+  the periodic pattern absorbed by the noise term, or a wrong period mode kept by warm starts); a
+  fit whose in-sample residual variance exceeds FIT_GUARD_RATIO x that of the seasonal (phase-fold)
+  mean of the best period in the band is refitted from the prior, and the better fit by marginal
+  likelihood kept.
 * Start transient (static friction, paper: the first ~500 of 2000 samples): the first `start_skip`
   valid samples of a rake (default train_window // 4) are neither trained on nor scored. Nothing is
   scored before the first window is trained, so the transient can never alarm.
@@ -47,12 +56,17 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from services.jamming_detector.engines import GPEngine, Hyper, HyperBounds, initial_hyper, make_engine
+from services.jamming_detector.engines import (GPEngine, Hyper, HyperBounds, initial_hyper, make_engine,
+                                               scan_period_fold)
 
 DEFAULT_TRAIN_WINDOW = 2000
 DEFAULT_HORIZON = 1000
 DEFAULT_REFIT_EVERY = 250
 DEFAULT_MIN_CONSECUTIVE = 2
+DEFAULT_SCORE_WINDOW = 1
+# Fit-quality guard: a fit whose in-sample residual variance exceeds this multiple of the seasonal
+# (phase-fold) baseline's explains much less than a periodic mean would: refit from the prior.
+FIT_GUARD_RATIO = 1.5
 
 
 def default_refit_every(horizon: int) -> int:
@@ -76,6 +90,8 @@ class DetectorConfig:
     despike_k: float | None = 6.0         # glitch threshold for training windows (noise sigmas), None: off
     trend: bool = True                    # linear-trend term for slow drift of the force level
     engine: str = "fast"
+    score_window: int = DEFAULT_SCORE_WINDOW   # m: score the median of the last m z (1: raw z, the paper)
+    fit_guard: bool = True                # refit from the prior when a fit explains less than a fold
 
     def __post_init__(self):
         if self.train_window < 10:
@@ -86,6 +102,8 @@ class DetectorConfig:
             raise ValueError(f"refit_every must be in 1..horizon ({self.horizon}), got {self.refit_every}")
         if self.min_consecutive < 1:
             raise ValueError("min_consecutive must be >= 1")
+        if self.score_window < 1:
+            raise ValueError("score_window must be >= 1")
         if not (self.period_prior_s > 0 and self.fs > 0):
             raise ValueError("period prior and fs must be positive")
         if self.start_skip is not None and self.start_skip < 0:
@@ -120,6 +138,7 @@ class Decision:
     alarm: bool
     threshold: float
     trained: bool       # a prediction covered this sample and it was scored
+    score: float = math.nan   # the detection statistic compared with the threshold (== z when score_window 1)
 
 
 @dataclass(frozen=True)
@@ -204,6 +223,7 @@ class Detector:
         self._taken_seq: int | None = None
         self._in_flight = False
         self._run = 0
+        self._recent_z: list[float] = []   # the last score_window z-scores
         self.prediction: Prediction | None = None
         self.hyper: Hyper | None = None
         self.first_alarm: Decision | None = None
@@ -212,6 +232,7 @@ class Detector:
         self.n_unscored = 0                # valid samples after the first fit with no prediction covering them
         self.n_refits = 0
         self.n_fit_failures = 0
+        self.n_cold_refits = 0             # fits the guard sent back to the prior
 
     # -- hot path -----------------------------------------------------------------------------------
     def observe(self, x: float, t: float | None = None) -> Decision:
@@ -230,7 +251,7 @@ class Detector:
             return Decision(idx, t, x, math.nan, math.nan, math.nan, False, cfg.threshold, False)
         self._last_t = t
         self._n_valid += 1
-        z = mu = sigma = math.nan
+        z = mu = sigma = score = math.nan
         alarm = trained = False
         pred = self.prediction
         if pred is not None:
@@ -238,23 +259,44 @@ class Detector:
             if ms is None:
                 self.n_unscored += 1
                 self._run = 0
+                self._recent_z.clear()
             else:
                 mu, sigma = ms
                 z = (x - mu) / sigma
                 trained = True
-                stat = abs(z) if cfg.two_sided else z
-                self._run = self._run + 1 if stat > cfg.threshold else 0
-                alarm = self._run >= cfg.min_consecutive
+                score = self._score(z)
+                if math.isfinite(score):
+                    stat = abs(score) if cfg.two_sided else score
+                    self._run = self._run + 1 if stat > cfg.threshold else 0
+                    alarm = self._run >= cfg.min_consecutive
         if self._n_valid > cfg.skip:
             self._buf_t[self._pos] = t
             self._buf_y[self._pos] = x
             self._pos = (self._pos + 1) % cfg.train_window
             self._filled = min(self._filled + 1, cfg.train_window)
             self._seq += 1
-        d = Decision(idx, t, x, z, mu, sigma, alarm, cfg.threshold, trained)
+        d = Decision(idx, t, x, z, mu, sigma, alarm, cfg.threshold, trained, score)
         if alarm and self.first_alarm is None:
             self.first_alarm = d
         return d
+
+    def _score(self, z: float) -> float:
+        """Median of the last m z-scores (m = score_window; NaN until m are scored in a row).
+
+        Jamming is a sustained, growing excess; a grain collision is one or two impulsive samples
+        (soybean: single samples at z 10-90 on object-free rakes). The median ignores up to
+        (m-1)//2 such samples in its window, however large, while a mean of m lets a 90-sigma spike
+        through at 90/m; a sustained excess passes the median within (m+1)//2 samples."""
+        m = self.config.score_window
+        if m == 1:
+            return z
+        buf = self._recent_z
+        buf.append(z)
+        if len(buf) > m:
+            del buf[0]
+        if len(buf) < m:
+            return math.nan
+        return float(np.median(buf))
 
     def update(self, x: float, t: float | None = None) -> Decision:
         """observe + synchronous refit when due (offline / bench / tests)."""
@@ -297,15 +339,19 @@ class Detector:
         elif cfg.init_hyper is not None:
             init = cfg.init_hyper
         else:
-            init = initial_hyper(y, cfg.period_prior_s, bounds)
+            init = initial_hyper(y, cfg.period_prior_s, bounds, window.t)
+        trend_var = 0.0
         if cfg.trend:
             # Prior slope: one window std over half a window (a drift the data can confirm or not).
             half = max(0.5 * float(window.t[-1] - window.t[0]), 1e-6)
-            init = replace(init, trend_var=max(float(np.var(y)), 1e-12) / half ** 2)
+            trend_var = max(float(np.var(y)), 1e-12) / half ** 2
+        init = replace(init, trend_var=trend_var)
         optimized = cfg.optimize
         try:
             hyper = self.engine.fit(window.t, y, init, bounds=bounds, optimize=cfg.optimize, scan_period=cold)
             optimized = cfg.optimize and getattr(self.engine, "optimizer_ok_", True)
+            if cfg.optimize and cfg.fit_guard and not self._fit_is_sane(window.t, y, bounds):
+                hyper, optimized = self._refit_from_prior(window.t, y, bounds, trend_var, hyper, optimized)
         except Exception:
             self.n_fit_failures += 1
             optimized = False
@@ -329,6 +375,31 @@ class Detector:
         return Prediction(float(window.t[-1]), dt, mu, sigma, hyper, window.end_seq, t1 - t0,
                           time.perf_counter() - t1, optimized, float(getattr(self.engine, "lml_", math.nan)))
 
+    def _fit_is_sane(self, t: np.ndarray, y: np.ndarray, bounds: HyperBounds) -> bool:
+        """The fitted GP mean explains the window at least about as well as the seasonal mean of
+        the best period in the band (phase fold, a model-free periodic baseline). A GP much worse
+        than that sits in a bad optimum: a flat mean with the pattern absorbed by the noise term,
+        a too-long length scale, or a wrong period mode carried over by a warm start."""
+        mean_fn = getattr(self.engine, "predict_mean", None)
+        mu = mean_fn(t) if mean_fn is not None else self.engine.predict(t)[0]
+        resid = float(np.mean((y - mu) ** 2))
+        _, baseline = scan_period_fold(t, y, *bounds.period_s)
+        return not resid > FIT_GUARD_RATIO * baseline
+
+    def _refit_from_prior(self, t, y, bounds, trend_var: float, fitted: Hyper, fitted_ok: bool):
+        """Cold fit (period scan from the prior band); the better of the two by marginal likelihood
+        (same data, same model family) is kept, and the engine left in that state."""
+        self.n_cold_refits += 1
+        lml_fitted = float(getattr(self.engine, "lml_", math.nan))
+        init = replace(initial_hyper(y, self.config.period_prior_s, bounds, t), trend_var=trend_var)
+        cold = self.engine.fit(t, y, init, bounds=bounds, optimize=True, scan_period=True)
+        cold_ok = getattr(self.engine, "optimizer_ok_", True)
+        lml_cold = float(getattr(self.engine, "lml_", math.nan))
+        if math.isfinite(lml_fitted) and not lml_cold >= lml_fitted:
+            self.engine.fit(t, y, fitted, optimize=False)      # back to the warm fit's posterior
+            return fitted, fitted_ok
+        return cold, cold_ok
+
     def install(self, prediction: Prediction | None) -> None:
         """Make a refit's prediction current (None: the refit failed, keep the old one)."""
         self._in_flight = False
@@ -343,7 +414,7 @@ class Detector:
     def stats(self) -> dict:
         return {"samples": self._index, "valid": self._n_valid, "invalid": self.n_invalid,
                 "out_of_order": self.n_out_of_order, "unscored": self.n_unscored, "refits": self.n_refits,
-                "fit_failures": self.n_fit_failures,
+                "fit_failures": self.n_fit_failures, "cold_refits": self.n_cold_refits,
                 "hyper": self.hyper.as_dict() if self.hyper else None}
 
 
@@ -351,7 +422,7 @@ class Detector:
 class TraceResult:
     """Synchronous run of a detector over a whole recorded trace."""
     z: np.ndarray                  # per sample, NaN where not scored
-    stat: np.ndarray               # z or |z| (two-sided), NaN where not scored
+    stat: np.ndarray               # the detection statistic (score, |score| two-sided), NaN where not scored
     alarm_index: int | None
     alarm_t_s: float | None
     max_stat: float                # NaN if nothing was scored
@@ -368,15 +439,17 @@ def run_trace(t_s, x, config: DetectorConfig, engine: GPEngine | None = None) ->
         raise ValueError("t_s and x must have the same length")
     det = Detector(config, engine)
     z = np.full(len(x), np.nan)
+    score = np.full(len(x), np.nan)
     preds: list[Prediction] = []
     for i in range(len(x)):
         d = det.observe(x[i], t_s[i])
         z[i] = d.z
+        score[i] = d.score
         if d.trained and (not preds or preds[-1] is not det.prediction):
             preds.append(det.prediction)
         if det.needs_refit():
             det.install(det.refit(det.take_window()))
-    stat = np.abs(z) if config.two_sided else z
+    stat = np.abs(score) if config.two_sided else score
     scored = np.isfinite(stat)
     fa = det.first_alarm
     return TraceResult(z=z, stat=stat, alarm_index=fa.index if fa else None, alarm_t_s=fa.t_s if fa else None,

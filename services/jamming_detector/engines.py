@@ -34,6 +34,11 @@ from typing import Protocol
 import numpy as np
 
 LOG_2PI = math.log(2.0 * math.pi)
+# How far (in log T) the joint optimisation may move the period: after a cold scan, one grid step
+# of the scan (the scan resolved the mode to that); from a warm start, 2 % (the period of a rake is
+# fixed by its MV; a wrong warm period is caught by the detector's fit-quality guard, not here).
+PERIOD_SCAN_BAND = 0.012
+PERIOD_WARM_BAND = 0.02
 
 
 def _one_blas_thread():
@@ -116,14 +121,60 @@ class HyperBounds:
         return Hyper.from_log(out, h.trend_var)
 
 
-def initial_hyper(y: np.ndarray, period_prior_s: float, bounds: HyperBounds) -> Hyper:
-    """Cold start: noise from the robust spread of first differences, the rest of the variance periodic."""
+def phase_fold_residual(t: np.ndarray, y: np.ndarray, period_s: np.ndarray | float, bins: int) -> np.ndarray:
+    """Residual variance of y around its seasonal (phase-binned) mean, for each trial period: the
+    phase-dispersion statistic of Stellingwerf (1978), a cheap, model-free periodic baseline. Bin
+    means cost one parameter each, so the residual sum is divided by n - bins (unbiased)."""
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    periods = np.atleast_1d(np.asarray(period_s, dtype=float))
+    n = len(y)
+    phase = np.mod(np.outer(1.0 / periods, t - t[0]), 1.0)                  # (P, n)
+    idx = np.minimum((phase * bins).astype(np.int64), bins - 1) + bins * np.arange(len(periods))[:, None]
+    cnt = np.bincount(idx.ravel(), minlength=bins * len(periods))
+    s1 = np.bincount(idx.ravel(), weights=np.tile(y, len(periods)), minlength=bins * len(periods))
+    s2 = float(y @ y)
+    # residual sum of squares = sum y^2 - sum_b s1_b^2 / cnt_b
+    with np.errstate(invalid="ignore", divide="ignore"):
+        fit = np.where(cnt > 0, s1 * s1 / np.maximum(cnt, 1), 0.0).reshape(len(periods), bins).sum(axis=1)
+    used = (cnt > 0).reshape(len(periods), bins).sum(axis=1)
+    return (s2 - fit) / np.maximum(n - used, 1)
+
+
+def fold_bins(period_samples: float) -> int:
+    """Phase bins of the seasonal baseline: ~4 samples per bin (finer than the pattern's features at
+    62.5 Hz and the length scales the GP fits), between 8 and 64 bins."""
+    return int(min(max(round(period_samples / 4.0), 8), 64))
+
+
+def scan_period_fold(t: np.ndarray, y: np.ndarray, lo_s: float, hi_s: float, points: int = 241) -> tuple[float, float]:
+    """(period, residual variance) minimising the phase-fold residual over [lo, hi] (log grid).
+    The grid is ~0.25 % apart: finer than the width of the period peak of a 2000-sample window
+    (~T / cycles / harmonic, >= 0.5 %), so the global mode cannot fall between grid points."""
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float) - float(np.mean(y))
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+    grid = np.exp(np.linspace(math.log(lo_s), math.log(hi_s), points))
+    res = phase_fold_residual(t, y, grid, fold_bins(math.sqrt(lo_s * hi_s) / dt))
+    i = int(np.argmin(res))
+    return float(grid[i]), float(res[i])
+
+
+def initial_hyper(y: np.ndarray, period_prior_s: float, bounds: HyperBounds, t: np.ndarray | None = None) -> Hyper:
+    """Cold start. With the sample times t: period from the phase-fold scan over the allowed band and
+    noise = the fold's residual variance (what a periodic mean does not explain); without t: the
+    prior period and the noise from the robust spread of first differences. The rest of the
+    variance is periodic signal."""
     y = np.asarray(y, dtype=float)
     v = max(float(np.var(y)), 1e-12)
-    d = np.diff(y)
-    noise = (1.4826 * float(np.median(np.abs(d - np.median(d))))) ** 2 / 2.0 if len(d) else 0.5 * v
+    period = period_prior_s
+    if t is not None and len(y) >= 20:
+        period, noise = scan_period_fold(t, y, *bounds.period_s)
+    else:
+        d = np.diff(y)
+        noise = (1.4826 * float(np.median(np.abs(d - np.median(d))))) ** 2 / 2.0 if len(d) else 0.5 * v
     noise = min(max(noise, 0.05 * v), 0.9 * v)
-    return bounds.clip(Hyper(signal_var=max(v - noise, 0.1 * v), length_scale=1.0, period_s=period_prior_s,
+    return bounds.clip(Hyper(signal_var=max(v - noise, 0.1 * v), length_scale=1.0, period_s=period,
                              noise_var=noise, const_var=v))
 
 
@@ -257,8 +308,6 @@ class FourierPeriodicEngine:
             log_bounds = bounds.log_list()
             theta0 = np.array([min(max(x, lo), hi) for x, (lo, hi) in zip(theta0, log_bounds)])
             trend_var = init_hyper.trend_var
-            if scan_period:
-                theta0 = self._scan_period(theta0, log_bounds[2], tc, yc, trend_var)
 
             def objective(theta):
                 self.n_evals_ += 1
@@ -270,8 +319,22 @@ class FourierPeriodicEngine:
                     return 1e25, np.zeros_like(theta)
                 return -val, -g
 
+            # The LML peak in T is ~T/(cycles x harmonic) wide (~1 % for a 2000-sample window) and
+            # its gradient there is huge: a joint L-BFGS-B step from a point where the other
+            # parameters are still off jumps out of the peak into the flat side lobes, where a
+            # model with no periodic signal (all variance "noise") is a local optimum (the flat GP
+            # means of the sim benches). So: the period mode is found by a scan (cold) or taken
+            # from the previous fit (warm); the other four are fitted at that period; the joint
+            # refinement may move T only within that mode.
+            period_band = PERIOD_SCAN_BAND if scan_period else PERIOD_WARM_BAND
             try:
-                res = minimize(objective, theta0, jac=True, method="L-BFGS-B", bounds=log_bounds,
+                if scan_period:
+                    theta0 = self._scan_period(theta0, log_bounds[2], tc, yc, trend_var)
+                    theta0 = self._fit_at_period(objective, theta0, log_bounds)
+                t_lo, t_hi = log_bounds[2]
+                narrowed = list(log_bounds)
+                narrowed[2] = (max(t_lo, theta0[2] - period_band), min(t_hi, theta0[2] + period_band))
+                res = minimize(objective, theta0, jac=True, method="L-BFGS-B", bounds=narrowed,
                                options={"maxiter": self.maxiter})
                 f0, _ = objective(theta0)
                 if np.all(np.isfinite(res.x)) and res.fun <= f0 and res.fun < 1e24:
@@ -283,6 +346,26 @@ class FourierPeriodicEngine:
         self.lml_, self._state = self._lml(h, tc, yc, grad=False)
         self.hyper_ = h
         return h
+
+    def _fit_at_period(self, objective, theta0: np.ndarray, log_bounds) -> np.ndarray:
+        """L-BFGS-B over (s2, l, sn2, c2) with the period held at theta0's."""
+        from scipy.optimize import minimize
+
+        free = [0, 1, 3, 4]
+
+        def sub(x):
+            theta = theta0.copy()
+            theta[free] = x
+            val, g = objective(theta)
+            return val, g[free]
+
+        res = minimize(sub, theta0[free], jac=True, method="L-BFGS-B", bounds=[log_bounds[i] for i in free],
+                       options={"maxiter": self.maxiter})
+        if not (np.all(np.isfinite(res.x)) and res.fun < 1e24):
+            return theta0
+        out = theta0.copy()
+        out[free] = res.x
+        return out
 
     def _scan_period(self, theta0, period_log_bounds, tc, yc, trend_var: float) -> np.ndarray:
         """Cold start only: the LML is multimodal in T (side lobes every ~T/cycles); take the best
@@ -299,6 +382,14 @@ class FourierPeriodicEngine:
             if val > best:
                 best, best_theta = val, theta
         return best_theta
+
+    def predict_mean(self, t_new) -> np.ndarray:
+        """Posterior mean only (the fit-quality check on the training window)."""
+        if self._state is None:
+            raise RuntimeError("predict before fit")
+        chol, beta, h = self._state
+        phi, *_ = self._features(np.asarray(t_new, dtype=float) - self._t_ref, h)
+        return phi @ beta + self._y_mean
 
     def predict(self, t_new) -> tuple[np.ndarray, np.ndarray]:
         from scipy.linalg import solve_triangular
@@ -372,6 +463,13 @@ class SklearnEngine:
             warnings.simplefilter("ignore")
             mean, std = self._gpr.predict(x, return_std=True)
         return mean + self._y_mean, std
+
+    def predict_mean(self, t_new) -> np.ndarray:
+        if self._gpr is None:
+            raise RuntimeError("predict before fit")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return self._gpr.predict((np.asarray(t_new, dtype=float) - self._t_ref)[:, None]) + self._y_mean
 
 
 ENGINES = {"fast": FourierPeriodicEngine, "sklearn": SklearnEngine}

@@ -7,7 +7,7 @@ from the calibration's). Every rake is `simulate_trace(..., stop_when=method)`: 
 sample the method alarms on. Methods:
   grains         calibrated: MV*, T(MV*), threshold (deploy/calibration/<material>.json)
   grains_nonopt  GRAINS at a non-optimal MV: cat litter 0.5 (paper Fig. 4G), the others the MV with
-                 the worst calibration RMSE; that MV's calibrated threshold
+                 the worst calibration RMSE; that MV's threshold under the file's threshold rule
   fixed_15N      a fixed 15 N threshold on |F_xy| (prior art, paper ref. 31), active from the start
   adaptive       short moving mean (ADAPTIVE_SHORT samples) of |F_xy| over the mean of the
                  preceding training window, active when GRAINS is (after start skip + window);
@@ -75,7 +75,7 @@ class GrainsMethod:
         self.n = 0
         self.refit_s: list[float] = []
         self.record = record
-        self.mu, self.sigma, self.z = [], [], []
+        self.mu, self.sigma, self.z, self.score = [], [], [], []
 
     def __call__(self, t: float, f: float) -> bool:
         t0 = time.perf_counter()
@@ -86,6 +86,7 @@ class GrainsMethod:
             self.mu.append(d.mu)
             self.sigma.append(d.sigma)
             self.z.append(d.z)
+            self.score.append(d.score)
         if self.det.needs_refit():
             t1 = time.perf_counter()
             self.det.install(self.det.refit(self.det.take_window()))
@@ -207,7 +208,8 @@ def run_task(task: Task) -> dict:
         out["refit_ms"] = [s * 1e3 for s in method.refit_s]
         if task.record:
             out["record"] = {"t": tr.t_s.tolist(), "f": forces, "mu": method.mu, "sigma": method.sigma,
-                             "z": method.z, "gap": tr.gap_m.tolist(), "threshold": task.threshold}
+                             "z": method.z, "score": method.score, "gap": tr.gap_m.tolist(),
+                             "threshold": task.threshold, "score_window": config.score_window}
     if isinstance(method, AdaptiveMethod):
         out["max_ratio"] = method.max_ratio
     return out
@@ -223,7 +225,8 @@ def _nonopt_mv(material: str, cal) -> float:
 
 
 def _row_threshold(cal, mv: float) -> float:
-    return next(r.max_z_sustained for r in cal.rows if abs(r.mv - mv) < 1e-9)
+    """That MV's threshold under the calibration's own rule (EVT quantile or the paper's max z)."""
+    return cal.threshold_for(mv)
 
 
 def _seed(base: int, material: str, trial: int, with_object: bool) -> int:
@@ -386,7 +389,10 @@ def _plot(material: str, rec: dict, summary: dict, folder):
     axg = ax1.twinx()
     axg.plot(t[sl], np.where(np.isfinite(gap[sl]), gap[sl], np.nan), color="tab:green", lw=0.8)
     axg.set_ylabel("gap to cylinder (cm)", color="tab:green")
-    ax2.plot(t[sl], z[sl], color="tab:purple", lw=0.8, label="z")
+    ax2.plot(t[sl], z[sl], color="tab:purple", lw=0.6, alpha=0.6, label="z")
+    if rec.get("score_window", 1) > 1:
+        score = np.asarray(rec["score"], dtype=float)
+        ax2.plot(t[sl], score[sl], color="k", lw=0.9, label=f"score (median of {rec['score_window']} z)")
     ax2.axhline(thr, color="k", ls="--", lw=0.8, label=f"threshold {thr:.2f}")
     ax2.axvline(t[end], color="tab:red", lw=0.8, label="stop")
     ax2.set_xlabel("t (s)")

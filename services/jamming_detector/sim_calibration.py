@@ -6,14 +6,16 @@ with the simulator library, and hands the traces to `calibration.calibrate` (the
 calibrates recorded CSV rakes). Pure: no zenoh, no processes.
 
 Rake lengths (the scene's own suggested rakes are ~70 s each, too short for a 2000-sample window
-at low MV): every MV gets at least `min_scored` scored samples (default 4 horizons, i.e. >= 4 of
-the paper's 1000-sample segments and >= 16 of the detector's 250-sample refit segments). A pass
-along one lane may be at most `MAX_LANE_M` long (the container keeps >= 10 cm between a spiral and
-its walls, because the simulator's failure wedge feels walls like objects); when one pass cannot
-give enough samples, the MV gets several passes in parallel lanes, each a separate run with its
-own start transient (pooled by `calibrate`). Each MV rakes a freshly prepared container (its own
+at low MV): every MV gets at least `min_scored` scored samples (default CALIBRATION_RAKE_SPANS = 6
+online rake spans of 2000 samples: the threshold is an extreme quantile of the max over a rake, and
+its tail model needs a few dozen exceedance clusters). A pass along one lane may be at most
+`MAX_LANE_M` long (the container keeps >= 10 cm between a spiral and its walls, because the
+simulator's failure wedge feels walls like objects); when one pass cannot give enough samples, the
+MV gets several passes in parallel lanes, each a separate run with its own start transient (pooled
+by `calibrate`), and when one container's MAX_LANES lanes are not enough, the container is
+refilled (a fresh bed) for the next lanes. Each MV rakes a freshly prepared container (its own
 bed seed), like re-filling the sample container between MVs, so one MV's wake never disturbs
-another's. The F/T sensor is tared at the start of every pass (offset of the held rod), as
+another's. Calibration time is a one-off on the rover, cheap in the sim. The F/T sensor is tared at the start of every pass (offset of the held rod), as
 ft_reader does on the rover.
 """
 from __future__ import annotations
@@ -23,7 +25,8 @@ from typing import Callable
 
 import numpy as np
 
-from services.jamming_detector.calibration import Calibration, CalibrationRun, calibrate
+from services.jamming_detector.calibration import (CALIBRATION_SCORE_WINDOW, DEFAULT_ALPHA, DEFAULT_RAKE_SPAN,
+                                                   Calibration, CalibrationRun, calibrate)
 from services.jamming_detector.core import DEFAULT_HORIZON, DEFAULT_MIN_CONSECUTIVE, DEFAULT_TRAIN_WINDOW
 from shared.trajectory import FS_FT_HZ, revolution_length_m, speed_m_s
 
@@ -37,6 +40,7 @@ MAX_LANE_M = 0.36         # ... and end >= 10 cm before x_max (bed 0.62 m, spira
 LANE_Y0_M = 0.10
 LANE_PITCH_M = 0.075      # a CR 0.02 spiral sweeps 4 cm sideways; its loosened band ~1 cm more
 MAX_LANES = 6             # y 0.10 .. 0.475 (+4 cm sweep): >= 10 cm from the y_max wall
+CALIBRATION_RAKE_SPANS = 6
 
 
 def rake_samples(length_m: float, mv: float, cr: float = CAL_CR_M, av: float = CAL_AV_M,
@@ -52,8 +56,6 @@ def plan_passes(mv: float, needed_per_mv: int, overhead: int, fs: float = FS_FT_
         raise ValueError(f"MV {mv:g}: a {MAX_LANE_M} m pass is shorter than the {overhead}-sample "
                          f"start skip + training window")
     passes = max(1, math.ceil(needed_per_mv / full))
-    if passes > MAX_LANES:
-        raise ValueError(f"MV {mv:g}: needs {passes} passes, the container holds {MAX_LANES} lanes")
     per_pass = math.ceil(needed_per_mv / passes) + overhead + 50      # a little slack for the end stop
     length = MAX_LANE_M
     while length > 0.01 and rake_samples(length - 0.005, mv, fs=fs) >= per_pass:
@@ -63,18 +65,22 @@ def plan_passes(mv: float, needed_per_mv: int, overhead: int, fs: float = FS_FT_
 
 def rake_container(material: str, mv: float, *, passes: int, length_m: float, planet: str | float = "earth",
                    seed: int = 0, fs: float = FS_FT_HZ) -> list[CalibrationRun]:
-    """Object-free spiral passes at one MV in a freshly prepared container of `material`."""
+    """Object-free spiral passes at one MV in freshly prepared containers of `material`
+    (MAX_LANES lanes per fill; the first fill's seed is the one earlier versions used)."""
     from services.sim.ft_model import FTSensorModel
     from services.sim.physics import GranularBed, simulate_trace
     from services.sim.scene import load_scene
 
     scene = load_scene(SCENE).with_material(material)
-    bed_seed = int(np.random.SeedSequence([seed, int(round(mv * 1000))]).generate_state(1)[0])
-    bed = GranularBed(scene, seed=bed_seed, planet=planet)
     runs = []
     for k in range(passes):
-        y = LANE_Y0_M + k * LANE_PITCH_M
-        sensor = FTSensorModel(rate_hz=fs, seed=bed_seed + 7919 + k)
+        fill, lane = divmod(k, MAX_LANES)
+        if lane == 0:
+            key = [seed, int(round(mv * 1000))] + ([fill] if fill else [])
+            bed_seed = int(np.random.SeedSequence(key).generate_state(1)[0])
+            bed = GranularBed(scene, seed=bed_seed, planet=planet)
+        y = LANE_Y0_M + lane * LANE_PITCH_M
+        sensor = FTSensorModel(rate_hz=fs, seed=bed_seed + 7919 + lane)
         tare = sensor.offset.copy()
         tr = simulate_trace(scene, "spiral", (LANE_X0_M, y), (LANE_X0_M + length_m, y), mv, cr=CAL_CR_M,
                             av=CAL_AV_M, depth_m=CAL_DEPTH_M, fs=fs, planet=planet, bed=bed, sensor=sensor)
@@ -82,7 +88,7 @@ def rake_container(material: str, mv: float, *, passes: int, length_m: float, pl
         if tr.contact.any():
             raise RuntimeError(f"calibration pass {k} at MV {mv:g} touched a wall or object: scene too small")
         runs.append(CalibrationRun(mv=mv, t_s=tr.t_s, f_xy=f_xy,
-                                   source=f"sim:{SCENE}[{material}] mv{mv:g} lane{k} {length_m:g}m seed{bed_seed}"))
+                                   source=f"sim:{SCENE}[{material}] mv{mv:g} lane{lane} {length_m:g}m seed{bed_seed}"))
     return runs
 
 
@@ -91,7 +97,9 @@ def calibrate_in_sim(material: str, planet: str | float = "earth", seed: int = 0
                      mvs: tuple[float, ...] = CALIBRATION_MVS, min_scored: int | None = None,
                      refit_every: int | None = None, min_consecutive: int = DEFAULT_MIN_CONSECUTIVE,
                      two_sided: bool = False, threshold_margin: float = 0.0, trend: bool = True,
-                     engine: str = "fast", fs: float = FS_FT_HZ,
+                     engine: str = "fast", fs: float = FS_FT_HZ, score_window: int = CALIBRATION_SCORE_WINDOW,
+                     threshold_rule: str = "evt", mv_rule: str = "tied_slowest", alpha: float = DEFAULT_ALPHA,
+                     rake_span: int = DEFAULT_RAKE_SPAN,
                      progress: Callable[[str], None] | None = None) -> Calibration:
     """Table 2 for `material` from simulated object-free rakes (see the module docstring)."""
     from services.jamming_detector.core import DetectorConfig
@@ -102,7 +110,7 @@ def calibrate_in_sim(material: str, planet: str | float = "earth", seed: int = 0
     skip = DetectorConfig(threshold=1.0, period_prior_s=1.0, train_window=train_window, horizon=horizon,
                           refit_every=min(refit_every or horizon, horizon)).skip
     overhead = skip + train_window
-    needed = min_scored if min_scored is not None else 4 * horizon
+    needed = min_scored if min_scored is not None else CALIBRATION_RAKE_SPANS * rake_span
     runs: list[CalibrationRun] = []
     for mv in mvs:
         passes, length = plan_passes(mv, needed, overhead, fs)
@@ -113,4 +121,5 @@ def calibrate_in_sim(material: str, planet: str | float = "earth", seed: int = 0
     return calibrate(runs, CAL_CR_M, CAL_AV_M, fs=fs, train_window=train_window, horizon=horizon,
                      refit_every=refit_every, min_consecutive=min_consecutive, two_sided=two_sided,
                      threshold_margin=threshold_margin, trend=trend, material=material, engine=engine,
-                     progress=progress)
+                     score_window=score_window, threshold_rule=threshold_rule, mv_rule=mv_rule, alpha=alpha,
+                     rake_span=rake_span, progress=progress)

@@ -1,4 +1,5 @@
-"""Offline calibration (Table 2): per-MV RMSE of z-scores, MV* = argmin, threshold = max z at MV*."""
+"""Offline calibration (Table 2): per-MV RMSE of z-scores and its bootstrap error, MV* (paper argmin
+or one-SE tie rule), threshold (paper max z, or the EVT quantile of the per-rake maximum)."""
 from __future__ import annotations
 
 import json
@@ -6,7 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from services.jamming_detector.calibration import Calibration, CalibrationRun, calibrate, format_table
+from services.jamming_detector.calibration import (Calibration, CalibrationRow, CalibrationRun, block_exceedance,
+                                                   calibrate, choose_mv_star, evt_threshold, extremal_index,
+                                                   fit_tail, format_table)
 from services.jamming_detector.core import run_trace
 from services.jamming_detector.synthetic import synthetic_trace
 from shared.trajectory import period_prior_samples
@@ -51,8 +54,11 @@ def test_calibration_picks_the_cleanest_mv(cal):
 
 def test_threshold_and_period_come_from_mv_star(cal):
     row = next(r for r in cal.rows if r.mv == cal.mv_star)
-    assert cal.threshold == row.max_z_sustained
+    assert cal.threshold_rule == "evt" and cal.threshold == row.threshold_evt
+    assert cal.threshold == pytest.approx(cal.threshold_for(cal.mv_star))
+    assert cal.threshold_for(cal.mv_star, rake_span=20000) > cal.threshold     # longer rake, higher max
     assert row.max_z_sustained <= row.max_z
+    assert all(r.rmse_se is not None and r.rmse_se > 0 for r in cal.rows)
     assert cal.t_star == pytest.approx(period_prior_samples(CR, AV, CLEAN_MV))
     assert abs(cal.t_star_fit / (0.99 * cal.t_star) - 1) < 0.05     # synthetic true period
     assert all(r.n_segments == 4 and r.n_scored == 4 * M for r in cal.rows)
@@ -61,6 +67,7 @@ def test_threshold_and_period_come_from_mv_star(cal):
 
 
 def test_detector_with_calibrated_threshold_is_silent_on_calibration_data(cal, runs):
+    assert cal.score_window == 5 and cal.detector_config(CR, AV, cal.mv_star).score_window == 5
     run = next(r for r in runs if r.mv == cal.mv_star)
     cfg = cal.detector_config(CR, AV, cal.mv_star)
     res = run_trace(run.t_s, run.f_xy, cfg)
@@ -72,11 +79,45 @@ def test_detector_with_calibrated_threshold_is_silent_on_calibration_data(cal, r
     assert run_trace(ramp.t_s, ramp.f_xy, cfg).alarm_index >= LENGTH
 
 
-def test_paper_rule_threshold_is_plain_max_z(runs):
-    cal1 = calibrate(runs[2:4], CR, AV, train_window=N, horizon=M, min_consecutive=1, threshold_margin=0.5)
+def test_paper_rules_threshold_is_plain_max_z_at_argmin_rmse(runs):
+    cal1 = calibrate(runs[2:4], CR, AV, train_window=N, horizon=M, min_consecutive=1, threshold_margin=0.5,
+                     score_window=1, threshold_rule="paper", mv_rule="paper")
     row = next(r for r in cal1.rows if r.mv == cal1.mv_star)
+    assert row.mv == min(cal1.rows, key=lambda r: r.rmse).mv
     assert row.max_z_sustained == row.max_z
     assert cal1.threshold == pytest.approx(row.max_z + 0.5)
+    assert cal1.threshold_for(row.mv) == cal1.threshold
+
+
+def test_one_standard_error_rule_prefers_the_slowest_tied_mv():
+    def row(mv, rmse, se):
+        return CalibrationRow(mv, 100.0, 100.0, rmse, 4.0, 4.0, 10, 1000, rmse_se=se)
+    rows = [row(0.2, 1.30, 0.05), row(0.3, 1.13, 0.04), row(0.5, 1.10, 0.04), row(0.7, 1.12, 0.04)]
+    assert choose_mv_star(rows, "paper").mv == 0.5
+    assert choose_mv_star(rows).mv == 0.3                  # 1.13 <= 1.10 + 0.04; 0.2 is worse
+    assert choose_mv_star([row(0.2, 1.30, 0.01), row(0.5, 1.10, 0.01)]).mv == 0.5
+
+
+def test_evt_threshold_controls_the_per_rake_false_alarm_rate():
+    # iid N(0,1) "calibration" (20 000 samples) -> threshold for the max over 2000 samples at alpha 5 %,
+    # checked on 400 fresh 2000-sample rakes. Exact value: Phi^-1((0.95)^(1/2000)) = 4.39.
+    rng = np.random.default_rng(3)
+    tail = fit_tail([rng.standard_normal(10000), rng.standard_normal(10000)])
+    assert tail["theta"] > 0.8 and tail["xi"] >= 0.0
+    thr = evt_threshold(tail, 2000, 0.05)
+    assert 4.2 < thr < 5.0                                  # xi >= 0: on the conservative side
+    rate = float(np.mean(rng.standard_normal((400, 2000)).max(axis=1) > thr))
+    assert rate <= 0.08
+    assert evt_threshold(tail, 2000, 0.01) > thr and evt_threshold(tail, 200, 0.05) < thr
+    exceed, blocks = block_exceedance([rng.standard_normal(10000)], 2000, thr)
+    assert blocks == 5 and 0.0 <= exceed <= 1.0
+
+
+def test_extremal_index_sees_clusters():
+    isolated = [np.array([10, 50, 90, 200, 260, 400])]
+    clustered = [np.array([10, 11, 12, 50, 51, 52, 90, 91, 92, 200, 201, 202])]
+    assert extremal_index(isolated) == pytest.approx(1.0)
+    assert 0.2 < extremal_index(clustered) < 0.5
 
 
 def test_save_load_round_trip(cal, tmp_path):

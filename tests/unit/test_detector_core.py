@@ -203,3 +203,36 @@ def test_config_validation():
         config(refit_every=M + 1)
     with pytest.raises(ValueError):
         config(optimize=False)
+
+
+def test_median_score_ignores_impulsive_spikes_but_not_a_ramp():
+    # Grain collisions: isolated samples far above the pattern (soybean: z 10-90).
+    tr = synthetic_trace(1800, PERIOD, FS, seed=21)
+    x = tr.f_xy.copy()
+    x[[700, 701, 1000, 1400]] += 5.0                      # ~60 noise sigmas, one pair
+    raw = run_trace(tr.t_s, x, config(threshold=6.0, min_consecutive=1))
+    med = run_trace(tr.t_s, x, config(threshold=6.0, min_consecutive=1, score_window=5))
+    assert raw.alarm_index == 700
+    assert med.alarm_index is None
+    scored = np.isfinite(med.stat)
+    assert np.all(med.stat[scored] <= np.nanmax(raw.stat))
+    ramp = synthetic_trace(1800, PERIOD, FS, seed=12, ramp_start=1300, ramp_gain=0.6)
+    a_raw = run_trace(ramp.t_s, ramp.f_xy, config(min_consecutive=1)).alarm_index
+    a_med = run_trace(ramp.t_s, ramp.f_xy, config(min_consecutive=1, score_window=5)).alarm_index
+    # same threshold: the median waits for the ramp itself (not its noise) to cross, < 0.5 s later
+    assert a_raw is not None and a_med is not None and 0 <= a_med - a_raw <= 30
+
+
+def test_fit_guard_refits_a_bad_warm_start_from_the_prior():
+    from services.jamming_detector.core import TrainingWindow
+    from services.jamming_detector.engines import Hyper
+
+    tr = synthetic_trace(N, PERIOD, FS, seed=22)
+    # A warm start in the wrong period mode with the pattern in the noise term (a flat mean).
+    bad = Hyper(signal_var=1e-4, length_scale=5.0, period_s=PERIOD * 1.2 / FS, noise_var=0.5, const_var=0.1)
+    for guard, fixed in ((False, False), (True, True)):
+        det = Detector(config(fit_guard=guard))
+        pred = det.refit(TrainingWindow(tr.t_s, tr.f_xy, N, bad))
+        good_period = abs(pred.hyper.period_s * FS / (PERIOD * 0.99) - 1) < 0.02
+        assert good_period == fixed
+        assert det.n_cold_refits == int(guard)
