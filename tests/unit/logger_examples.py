@@ -28,6 +28,12 @@ def example(topic: T.Topic, i: int = 0) -> m.Message:
         m.CalibrationInfo: lambda: m.CalibrationInfo(
             material="sand", mv_star=0.2, t_star=1.3, threshold=3.0, cr=0.02, av=0.01, fs=62.5,
             train_window=200, horizon=25, rows=[m.CalibrationRow(mv=0.2, period_prior=1.3, rmse=0.1, max_z=2.0)]),
+        m.CalibrationUpload: lambda: m.CalibrationUpload(upload_id=i, material="sand", calibration={"threshold": 3.0}),
+        m.DetectorRake: lambda: m.DetectorRake(rake_id=1, state="started", first_seq=i, t0_ns=i, start_ns=i, cr=0.02,
+                                               av=0.01, mv=0.7, material="sand", config={"threshold": 3.0}),
+        m.DetectorRefit: lambda: m.DetectorRefit(rake_id=1, refit=i + 1, window_end_seq=10 + i, window_end_index=i,
+                                                 installed_seq=12 + i, installed_index=i + 2, ok=True, engine="fast",
+                                                 hyper={"period_s": 2.0}),
         m.ExplorationObservation: lambda: m.ExplorationObservation(x=x, y=0.2, value=7.0, slide=i),
         m.MapSummary: lambda: m.MapSummary(x0=0.0, y0=0.0, dx=0.1, nx=2, ny=2, mean=[0.0, 1.0, 2.0, 3.0],
                                            var=[1.0] * 4, slides_done=i, slides_budget=10, observations=4,
