@@ -50,7 +50,7 @@ def detection_plot(rake_id: int | None, bag_dir: Path) -> tuple[bytes | None, di
     res = replay_rake(live, trace=True)
     tr = res.trace
     t = np.asarray(tr["t_s"])
-    x, mu, sd, z = (np.asarray(tr[k], dtype=float) for k in ("x", "mu", "sigma", "z"))
+    x, mu, sd, z, score = (np.asarray(tr[k], dtype=float) for k in ("x", "mu", "sigma", "z", "score"))
     stop_i = res.alarm_index if res.alarm_index is not None else len(t) - 1
     lo = max(0, stop_i - 1500)
     sl = slice(lo, min(len(t), stop_i + 60))
@@ -63,7 +63,9 @@ def detection_plot(rake_id: int | None, bag_dir: Path) -> tuple[bytes | None, di
                      alpha=0.25, label="99 % band")
     ax1.set_ylabel("N")
     ax1.legend(loc="upper left", fontsize=8)
-    ax2.plot(t[sl], z[sl], lw=0.8, color="tab:green", label="z")
+    ax2.plot(t[sl], z[sl], lw=0.6, color="tab:green", alpha=0.6, label="z (per sample)")
+    if np.isfinite(score[sl]).any() and not np.allclose(score[sl], z[sl], equal_nan=True):
+        ax2.plot(t[sl], score[sl], lw=1.0, color="tab:purple", label="detection statistic")
     ax2.axhline(res.threshold, color="tab:red", ls="--", label=f"threshold {res.threshold:.2f}")
     if res.alarm_index is not None:
         for ax in (ax1, ax2):

@@ -117,6 +117,7 @@ class ReplayResult:
     live_max_z: float | None
     same_as_live: bool
     mismatches: list[str] = field(default_factory=list)
+    trace: dict | None = None         # replay_rake(trace=True): per-sample arrays for plots
 
     def as_json(self) -> dict:
         """The `grains detect --json` answer."""
@@ -232,10 +233,11 @@ def _consistency(live: LiveRake, cfg: DetectorConfig) -> list[str]:
     return notes
 
 
-def replay_rake(live: LiveRake, hyper: Literal["refit", "recorded"] = "refit") -> ReplayResult:
+def replay_rake(live: LiveRake, hyper: Literal["refit", "recorded"] = "refit", trace: bool = False) -> ReplayResult:
     """Run the detector over the rake's recorded samples on the live refit schedule. hyper="refit":
     every window is fitted again (the optimiser reproduced); "recorded": the prediction of each window
-    at the hyperparameters live fitted (no optimisation; needs them in the refit records)."""
+    at the hyperparameters live fitted (no optimisation; needs them in the refit records).
+    trace=True keeps every decision (t_s, x, mu, sigma, z, score) in `ReplayResult.trace`, for plots."""
     cfg = config_from_dict(live.start.config)
     det = Detector(cfg)
     # the posterior at given hyperparameters: the same model, optimisation off
@@ -251,6 +253,7 @@ def replay_rake(live: LiveRake, hyper: Literal["refit", "recorded"] = "refit") -
     max_stat = -math.inf
     n_scored = 0
     fed = 0
+    decisions: list | None = [] if trace else None
     for s in live.samples:
         if pending is not None and s.seq == pending[0].installed_seq:
             rec, pred = pending
@@ -264,6 +267,8 @@ def replay_rake(live: LiveRake, hyper: Literal["refit", "recorded"] = "refit") -
                                   f"({pred.hyper.as_dict()} vs {rec.hyper})")
         d = det.observe(s.f_xy if s.valid else math.nan, (s.sample_ns - t0) / 1e9)
         fed += 1
+        if decisions is not None:
+            decisions.append(d)
         if d.trained:
             n_scored += 1
             max_stat = max(max_stat, decision_score(d, cfg))
@@ -305,7 +310,9 @@ def replay_rake(live: LiveRake, hyper: Literal["refit", "recorded"] = "refit") -
         alarm_t_s=alarm.t_s if alarm else None, alarm_z=alarm.z if alarm else None, max_z=max_z,
         threshold=cfg.threshold, n_samples=fed, n_scored=n_scored, refits=det.n_refits,
         live_alarm_seq=live_alarm[0] if live_alarm else None, live_alarm_z=live_alarm[1] if live_alarm else None,
-        live_max_z=live_max, same_as_live=bool(same), mismatches=mismatches)
+        live_max_z=live_max, same_as_live=bool(same), mismatches=mismatches,
+        trace=None if decisions is None else {k: [getattr(d, k) for d in decisions]
+                                              for k in ("t_s", "x", "mu", "sigma", "z", "score")})
 
 
 def _close(a: float | None, b: float | None) -> bool:

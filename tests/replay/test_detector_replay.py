@@ -121,3 +121,14 @@ def test_late_refits_are_replayed_where_they_landed(tmp_path):
     t = np.array([(s.sample_ns - live.start.t0_ns) / 1e9 for s in live.samples])
     sync = run_trace(t, np.array([s.f_xy for s in live.samples]), config_from_dict(live.start.config))
     assert sync.alarm_index != res.alarm_index or not math.isclose(sync.max_stat, res.max_z, rel_tol=1e-9)
+
+
+def test_replay_trace_keeps_every_decision_for_plots():
+    from services.jamming_detector.replay import load_rake, replay_rake
+
+    live = load_rake(FIXTURE)
+    res = replay_rake(live, trace=True)
+    assert res.same_as_live
+    n = res.n_samples
+    assert all(len(res.trace[k]) == n for k in ("t_s", "x", "mu", "sigma", "z", "score"))
+    assert res.trace["z"][res.alarm_index] == res.alarm_z
