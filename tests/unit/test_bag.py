@@ -43,7 +43,8 @@ def test_iter_messages_filters_by_name_and_key_expression(recorded):
     hb = list(bag.iter_messages(path, ["heartbeat"]))
     assert len(hb) == 5 and all(k == key_of(T.topic("heartbeat")) for k, _t, _m in hb)
     assert len(list(bag.iter_messages(path, ["rover/health/*"]))) == 5
-    assert len(list(bag.iter_messages(path, ["sim/**"]))) == 10
+    sim_topics = [t for t in T.logged_topics() if t.segment == "sim"]
+    assert len(list(bag.iter_messages(path, ["sim/**"]))) == 5 * len(sim_topics)
     assert list(bag.iter_messages(path, ["rover/nothing"])) == []
     times = [t for _k, t, _m in bag.iter_messages(path)]
     assert times == sorted(times)

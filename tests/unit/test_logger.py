@@ -2,6 +2,8 @@
 rotation, the time-bound chunk flush (crash loss), the bounded queue, flow acks."""
 from __future__ import annotations
 
+import math
+
 import argparse
 import json
 import re
@@ -77,9 +79,9 @@ def test_rotation_by_size_names_and_keeps_every_message(tmp_path):
 
 
 def test_rotation_by_duration(tmp_path):
-    # 48 records 1 ms apart, a new file every 10 ms
+    # records 1 ms apart (3 per logged topic), a new file every 10 ms
     rec, records = record_all(tmp_path, per_topic=3, rotate_s=0.010)
-    assert len(rec.paths) == 5
+    assert len(rec.paths) == math.ceil(len(records) / 10)
     infos = [bag.info(p) for p in rec.paths]
     assert sum(i.messages for i in infos) == len(records)
     assert all(i.end_ns - i.start_ns < 10_000_000 for i in infos)
