@@ -1,0 +1,37 @@
+"""The main job, short: `grains demo --quick` runs the whole mission in the sim and leaves a run
+folder with the bag, the calibration, the detection plot, the map, the ground digest and the report.
+It checks what the mission must achieve: the stop happened before contact, the map has an outline,
+the ground station got summaries; and that every process is gone afterwards."""
+import json
+import subprocess
+
+import pytest
+
+from tests.helpers import REPO, env, grains_cmd
+
+pytestmark = pytest.mark.smoke
+
+
+def test_demo_quick_leaves_a_complete_run_folder(tmp_path):
+    out = tmp_path / "runs"
+    proc = subprocess.run(grains_cmd("demo", "--quick", "--out", str(out)), cwd=str(REPO), env=env(),
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=900)
+    log = proc.stdout[-4000:] + proc.stderr[-4000:]
+    runs = list(out.glob("demo-*"))
+    assert len(runs) == 1, log
+    run = runs[0]
+    for name in ("report.html", "figures.json", "detection.png", "map.png", "map.json", "ground_report.html",
+                 "calibration/sand.json", "calibration/table.txt"):
+        assert (run / name).is_file(), f"{name} missing\n{log}"
+    assert list((run / "bag").glob("*.mcap")), log
+    figs = json.loads((run / "figures.json").read_text())["figures"]
+    prox = figs["proximity"]
+    assert prox["outcome"] == "stopped_by_detector" and not prox["contact"], prox
+    assert prox["stopped_before_contact"] and prox["gap_at_stop_m"] > 0
+    assert prox["replay"]["same_as_live"], prox["replay"]
+    assert figs["exploration"]["state"] == "done" and figs["exploration"]["outlines"] >= 1, figs["exploration"]
+    assert figs["ground_summaries"] > 0
+    assert proc.returncode == 0, log
+    # nothing left running from the demo's graph
+    ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
+    assert str(run) not in ps, "processes of the demo are still running"
