@@ -66,7 +66,7 @@ def bench_gp(args) -> dict:
         for k in range(args.n):
             t, y, t_new = window(size, k)
             bounds = HyperBounds.for_window(y, prior / fs)
-            hyper = FourierPeriodicEngine().fit(t, y, initial_hyper(y, prior / fs, bounds), bounds=bounds,
+            hyper = FourierPeriodicEngine().fit(t, y, initial_hyper(y, prior / fs, bounds, t), bounds=bounds,
                                                 scan_period=True)
             fast, skl = FourierPeriodicEngine(), SklearnEngine()
             _, tf = _timed(fast.fit, t, y, hyper, optimize=False)
@@ -92,7 +92,8 @@ def bench_gp(args) -> dict:
     t, y, _ = window(args.fast_window, 0)
     bounds = HyperBounds.for_window(y, prior / fs)
     fast = FourierPeriodicEngine()
-    hyper_cold, t_cold = _timed(fast.fit, t, y, initial_hyper(y, prior / fs, bounds), bounds=bounds, scan_period=True)
+    hyper_cold, t_cold = _timed(fast.fit, t, y, initial_hyper(y, prior / fs, bounds, t), bounds=bounds,
+                                scan_period=True)
     evals_cold, lml_cold = fast.n_evals_, fast.lml_
     t2, y2, _ = window(args.fast_window, 1)
     bounds2 = HyperBounds.for_window(y2, prior / fs)
@@ -102,7 +103,7 @@ def bench_gp(args) -> dict:
     # sklearn's own optimiser vs the fast one from the same start, at a smaller window.
     ts_, ys_, _ = window(args.sklearn_window, 0)
     bs = HyperBounds.for_window(ys_, prior / fs)
-    init = initial_hyper(ys_, prior / fs, bs)
+    init = initial_hyper(ys_, prior / fs, bs, ts_)
     skl = SklearnEngine()
     _log(f"sklearn full fit at {args.sklearn_window} ...")
     hyper_skl, t_skl = _timed(skl.fit, ts_, ys_, init, bounds=bs)
