@@ -28,6 +28,8 @@ from shared.messages import RakeOutcome
 
 log = logging.getLogger("grains.demo")
 
+SENSING_MARGIN_M = 0.06     # > the longest precursor reach of the materials (cat litter ~4.7 cm)
+WALL_CLEARANCE_M = 0.05    # the failure wedge feels the container walls too
 PLANET_DELAY = {"earth": "0.05", "moon": "moon", "mars": "mars-min"}   # one-way light delay of the link
 
 
@@ -170,13 +172,29 @@ class Mission:
         """Paper Fig. 4: rake toward the four cylinders at MV*; it must stop before contact."""
         from services.sim.scene import load_scene
 
+        from services.explorer.safety import blind_advance_m
+
         s, o, cal = self.session, self.opts, self.calibration
         scene_name = "four_cylinders_sand"
         s.switch_world(scene_name, material=o.material, seed=o.seed)
-        rake = load_scene(scene_name).rake("fig4")
-        _say(f"proximity rake toward the buried cylinders: {rake.start} -> {rake.goal}, MV* {cal.mv_star:g}, "
-             f"CR {rake.cr:g}, AV {rake.av:g}")
-        rec = s.rake(start=rake.start, goal=rake.goal, mv=cal.mv_star, cr=rake.cr, av=rake.av, depth=rake.depth_m)
+        scene = load_scene(scene_name)
+        rake = scene.rake("fig4")
+        # The spiral the detector was calibrated for (CR, AV at MV*), started far enough back that the
+        # detector has trained (start skip + window: it scores nothing before) and a sensing range of
+        # margin remains before the first cylinder, as an operator setting up Fig. 4 would.
+        blind = blind_advance_m(cal.start_skip + cal.train_window, "spiral", cal.cr, cal.av, cal.mv_star, cal.fs)
+        first_face = min(ob.x - getattr(ob, "radius", 0.0) for ob in scene.objects)
+        start_x = min(rake.start[0], first_face - blind - SENSING_MARGIN_M)
+        wall_x = scene.bed.x_min + WALL_CLEARANCE_M
+        if start_x < wall_x:
+            _say(f"warning: at MV* {cal.mv_star:g} the detector trains over {100 * blind:.1f} cm of advance; the "
+                 f"bed leaves only {100 * (first_face - wall_x):.1f} cm before the cylinders: starting at the wall "
+                 f"clearance, the last {100 * (wall_x - start_x):.1f} cm of training are inside the sensing margin")
+            start_x = wall_x
+        start = (start_x, rake.start[1])
+        _say(f"proximity rake toward the buried cylinders: ({start[0]:.3f}, {start[1]:.3f}) -> {rake.goal}, "
+             f"MV* {cal.mv_star:g}, CR {cal.cr:g}, AV {cal.av:g} (detector trained after {100 * blind:.1f} cm)")
+        rec = s.rake(start=start, goal=rake.goal, mv=cal.mv_star, cr=cal.cr, av=cal.av, depth=rake.depth_m)
         res = rec.result
         # the ground truth at the stop: the gap between rod and nearest cylinder when it halted
         gap_at_stop = rec.truth[-1][3] if rec.truth else None

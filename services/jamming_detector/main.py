@@ -375,7 +375,7 @@ class JammingDetector(Service):
         # Hold the sim while a fit we need is in flight: the first one (until it lands nothing is
         # scored: the probe would rake blind) and any whose horizon is running out.
         held = (rake is not None and rake.in_flight and not rake.stopped
-                and (rake.coverage_end is None or rake.coverage_end - rake.n_seen < self.args.hold_margin))
+                and (rake.detector.prediction is None or rake.coverage_end - rake.n_seen < self.args.hold_margin))
         if held and not self._acks_held:
             self.counters["acks_held"] += 1
         self._acks_held = held
