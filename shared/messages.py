@@ -213,9 +213,10 @@ class ArmHwState(Message):
 class JammingAlarm(Message):
     SCHEMA: ClassVar[str] = "grains.JammingAlarm"
     rake_id: int | None
-    x: float
+    x: float                        # probe position when the alarm fired
     y: float
-    z: float
+    z_score: float                  # z of the triggering sample, (f_xy - mu) / sigma
+    score: float                    # the detection statistic that crossed the threshold
     threshold: float
     f_xy: float
     mu: float

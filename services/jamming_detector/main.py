@@ -305,7 +305,7 @@ class JammingDetector(Service):
             self.counters["alarms"] += 1
             p = self.probe
             self.pub_alarm.put(JammingAlarm(rake_id=rake.rake_id, x=p.x if p else math.nan, y=p.y if p else math.nan,
-                                            z=p.z if p else math.nan, threshold=d.threshold, f_xy=d.x, mu=d.mu,
+                                            z_score=d.z, score=d.score, threshold=d.threshold, f_xy=d.x, mu=d.mu,
                                             sigma=d.sigma, trigger_seq=w.sensor_seq, sample_ns=w.sample_ns))
             self._publish_rake_end(rake)
             self._publish_status(rake)

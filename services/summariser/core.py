@@ -120,7 +120,7 @@ class Summariser:
         if isinstance(msg, WrenchSample):
             self._force.add(msg)
         elif isinstance(msg, JammingAlarm):
-            self._event("alarm", 0, msg, {"rake_id": msg.rake_id, "x": _r(msg.x), "y": _r(msg.y), "z": _r(msg.z),
+            self._event("alarm", 0, msg, {"rake_id": msg.rake_id, "x": _r(msg.x), "y": _r(msg.y), "z": _r(msg.z_score), "score": _r(msg.score),
                                           "f_xy": _r(msg.f_xy), "threshold": _r(msg.threshold),
                                           "trigger_seq": msg.trigger_seq})
         elif isinstance(msg, StopCommand):

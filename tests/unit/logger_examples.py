@@ -22,7 +22,7 @@ def example(topic: T.Topic, i: int = 0) -> m.Message:
         m.StopCommand: lambda: m.StopCommand(reason="jamming", rake_id=1, trigger_seq=i, z=3.2),
         m.RakeResult: lambda: m.RakeResult(rake_id=i, outcome=m.RakeOutcome.STOPPED_BY_DETECTOR,
                                            start=(0.0, 0.0), stop_xy=(0.12, 0.0), halt_latency_ns=1_200_000),
-        m.JammingAlarm: lambda: m.JammingAlarm(rake_id=1, x=0.12, y=0.0, z=3.4, threshold=3.0, f_xy=2.5,
+        m.JammingAlarm: lambda: m.JammingAlarm(rake_id=1, x=0.12, y=0.0, z_score=3.4, score=3.2, threshold=3.0, f_xy=2.5,
                                                mu=1.0, sigma=0.4, trigger_seq=i, sample_ns=i),
         m.DetectorStatus: lambda: m.DetectorStatus(armed=True, trained=True, last_z=0.3, refits=i, refit_ms=4.5),
         m.CalibrationInfo: lambda: m.CalibrationInfo(

@@ -150,7 +150,7 @@ def test_stop_goes_out_before_the_alarm_on_a_jamming_ramp(harness):
     assert stop.trigger_seq == alarm.trigger_seq and stop.z == pytest.approx((alarm.f_xy - alarm.mu) / alarm.sigma)
     assert stop.trigger_seq > SKIP + WINDOW + 60
     assert stop.z > alarm.threshold == 6.0 and alarm.sigma > 0
-    assert (alarm.x, alarm.y, alarm.z) == (0.1, 0.1, -0.04)
+    assert (alarm.x, alarm.y) == (0.1, 0.1) and alarm.z_score == stop.z and alarm.score > alarm.threshold
     assert harness.svc.counters["alarms"] == 1 and harness.svc.counters["behind_stops"] == 0
     statuses = harness.net.messages("detector_status")
     assert any(s.trained and s.refits >= 1 and s.rake_id == 7 for s in statuses)

@@ -47,7 +47,7 @@ class FakeArm:
         stop = s + (g - s) * stop_at
         outcome = RakeOutcome.REACHED_GOAL
         if k in self.alarm_on:
-            self.alarm.put(JammingAlarm(rake_id=cmd.rake_id, x=stop[0], y=stop[1], z=-0.04, threshold=4.7, f_xy=3.0,
+            self.alarm.put(JammingAlarm(rake_id=cmd.rake_id, x=stop[0], y=stop[1], z_score=5.0, score=4.9, threshold=4.7, f_xy=3.0,
                                         mu=1.0, sigma=0.2, trigger_seq=1, sample_ns=0))
             outcome = RakeOutcome.STOPPED_BY_DETECTOR
         self.result.put(RakeResult(rake_id=cmd.rake_id, outcome=outcome, start=cmd.start,

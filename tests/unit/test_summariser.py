@@ -23,7 +23,7 @@ def _wrench(f, seq):
 
 
 def _alarm(i):
-    return JammingAlarm(rake_id=i, x=0.1, y=0.2, z=-0.04, threshold=3.0, f_xy=5.0, mu=1.0, sigma=0.5,
+    return JammingAlarm(rake_id=i, x=0.1, y=0.2, z_score=5.0, score=4.0, threshold=3.0, f_xy=5.0, mu=1.0, sigma=0.5,
                         trigger_seq=i, sample_ns=i)
 
 
