@@ -212,6 +212,7 @@ class ArmHwState(Message):
 # --- detection ------------------------------------------------------------------------------------
 class JammingAlarm(Message):
     SCHEMA: ClassVar[str] = "grains.JammingAlarm"
+    VERSION: ClassVar[int] = 2      # v2: z_score and score (v1 had an ambiguous z)
     rake_id: int | None
     x: float                        # probe position when the alarm fired
     y: float
