@@ -30,11 +30,13 @@ class FlowAcker:
             self.ack()
 
     def ack(self) -> None:
+        # Publish under the lock: two threads acking (the stream callback and the idle tick) must
+        # never put an older seq after a newer one, or the sim's gate reads it as a restart and
+        # stops waiting for this consumer.
         with self._lock:
             self._acked = self.last_seq
             self._last_wall = time.monotonic()
-            seq = self.last_seq
-        self._pub.put(FlowAck(consumer=self.consumer, stream=self.stream, last_seq=seq))
+            self._pub.put(FlowAck(consumer=self.consumer, stream=self.stream, last_seq=self.last_seq))
 
     def tick(self) -> None:
         if time.monotonic() - self._last_wall >= self.idle_s:

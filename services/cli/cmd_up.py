@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import importlib
-import sys
 
 
 def register(sub) -> None:

@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared import topics as T
 from shared.bus import ZenohBus
 from shared.clock import SimClock
 from shared.messages import (CalibrationUpload, ExploreCommand, Heartbeat, RakeCommand, RakeOutcome, RakeResult,

@@ -18,13 +18,13 @@ from __future__ import annotations
 import logging
 import math
 import sys
-import time
 
 import can
 
 from services.ft_reader.core import FrameDecoder, SensorTimeMap, StaleMonitor, Tare
 from shared.lifecycle import Service, run_service
-from shared.messages import FlowAck, RakeState, WrenchSample
+from shared.flow import FlowAcker
+from shared.messages import RakeState, WrenchSample
 
 log = logging.getLogger("grains.ft_reader")
 ACK_IDLE_S = 0.1    # FlowAck at least this often (wall), even without new samples
@@ -51,9 +51,8 @@ class FtReader(Service):
         self.rake_id: int | None = None
         self._raking = False
         self.last_seq = 0
-        self._last_ack_wall = 0.0
         self.pub_wrench = self.bus.publisher("wrench")
-        self.pub_ack = self.bus.publisher("flow_ack", consumer=self.name) if a.flow_ack else None
+        self.acker = FlowAcker(self.bus, self.name, every=a.ack_every, idle_s=ACK_IDLE_S) if a.flow_ack else None
         self.bus.subscribe("probe_state", self._on_probe_state)
         self.canbus = can.Bus(interface=a.can_interface, channel=a.can_channel)
         self.ready = False
@@ -78,12 +77,8 @@ class FtReader(Service):
                                          sample_ns=sample_ns, sensor_seq=raw.seq, tared=self.tare.tared,
                                          rake_id=self.rake_id), valid=not raw.overload)
         self.last_seq = raw.seq
-        if self.pub_ack is not None and raw.seq % self.args.ack_every == 0:
-            self._ack()
-
-    def _ack(self) -> None:
-        self.pub_ack.put(FlowAck(consumer=self.name, stream="wrench", last_seq=self.last_seq))
-        self._last_ack_wall = time.monotonic()
+        if self.acker is not None:
+            self.acker.processed(raw.seq)
 
     def _update_health(self) -> None:
         stale = self.stale.is_stale(self.clock.now_ns())
@@ -108,8 +103,8 @@ class FtReader(Service):
                 if raw is not None:
                     self._publish(raw)
             self._update_health()
-            if self.pub_ack is not None and time.monotonic() - self._last_ack_wall > ACK_IDLE_S:
-                self._ack()     # also when idle: the sim learns we are here (and where we are)
+            if self.acker is not None:
+                self.acker.tick()   # also when idle: the sim learns we are here (and where we are)
 
     def close(self) -> None:
         self.canbus.shutdown()

@@ -22,7 +22,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from shared.process_registry import ProcessSpec, Registry, RouterSpec, REPO_ROOT
+from shared.process_registry import ProcessSpec, Registry, REPO_ROOT
 from shared.zenoh_config import endpoint
 
 log = logging.getLogger("grains.supervisor")
@@ -101,7 +101,6 @@ class Supervisor:
         for rname in self.profile.routers:
             if rname == "rover" and connect:
                 continue
-            r: RouterSpec = registry.routers[rname]
             auth = ["--dictionary-file", self.credentials[rname]] if rname in self.credentials else []
             self.children.append(Managed(None, f"router_{rname}", python_cmd(
                 "router", "--port", str(self.ports[rname]), "--name", rname, *auth), is_router=True,
