@@ -8,7 +8,6 @@ import threading
 
 import pytest
 
-from shared import topics as T
 from shared.bus import ZenohBus
 from shared.messages import Heartbeat
 from shared.zenoh_config import client_config, endpoint

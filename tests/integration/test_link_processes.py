@@ -6,7 +6,6 @@ import time
 
 import pytest
 
-from shared import topics as T
 from shared.messages import DownlinkSummary
 from services.space_link.procs import LinkRig
 from tests.helpers import free_port_pair, wait_until
