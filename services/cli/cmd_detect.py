@@ -39,6 +39,16 @@ def register(sub) -> None:
     p.add_argument("--no-trend", dest="trend", action="store_false",
                    help="the paper's periodic + white kernel, without the linear drift term")
     p.add_argument("--margin", type=float, default=0.0, help="added to the calibrated threshold (default 0)")
+    p.add_argument("--threshold-rule", choices=("evt", "paper"), default="evt",
+                   help="evt: (1-alpha) quantile of a rake's max score (default); paper: max z at MV* (Table 2)")
+    p.add_argument("--mv-rule", choices=("tied_slowest", "paper"), default="tied_slowest",
+                   help="tied_slowest: slowest MV within one SE of the min RMSE (default); paper: argmin RMSE")
+    p.add_argument("--score-window", type=int, default=None,
+                   help="score = median of the last m z (default 5; 1 = the paper's raw z)")
+    p.add_argument("--alpha", type=float, default=None, help="evt rule: per-rake false-alarm rate (default 0.05)")
+    p.add_argument("--sample-windows", action="store_true",
+                   help="the paper's sample counts at every MV (window 2000, horizon 1000, skip 500) instead of "
+                        "periods of each rake (the default when no --train-window/--horizon/--refit-every is given)")
     p.add_argument("--out", default=None,
                    help="calibration JSON to write (simulator: default deploy/calibration/MATERIAL.json)")
     p.add_argument("--planet", default="earth", help="simulator gravity preset (without --csv)")
@@ -65,10 +75,10 @@ def register(sub) -> None:
 def _add_window_args(p, defaults: bool) -> None:
     src = "" if defaults else " (default: from the calibration file)"
     p.add_argument("--fs", type=float, default=62.5 if defaults else None, help=f"F/T sampling rate, Hz{src}")
-    p.add_argument("--train-window", type=int, default=2000 if defaults else None,
-                   help=f"GP training window, samples{src or ' (default 2000)'}")
-    p.add_argument("--horizon", type=int, default=1000 if defaults else None,
-                   help=f"prediction horizon, samples{src or ' (default 1000)'}")
+    p.add_argument("--train-window", type=int, default=None,
+                   help=f"GP training window, samples{src or ' (default 4.56 periods of the rake, 2000 at MV 0.2)'}")
+    p.add_argument("--horizon", type=int, default=None,
+                   help=f"prediction horizon, samples{src or ' (default 2.28 periods, 1000 at MV 0.2)'}")
     p.add_argument("--refit-every", type=int, default=None,
                    help=f"samples between refits{src or ' (default min(250, horizon))'}")
     p.add_argument("--engine", choices=ENGINE_CHOICES, default="fast" if defaults else None,
@@ -120,7 +130,7 @@ def run_calibrate(args) -> int:
                                    horizon=args.horizon, refit_every=args.refit_every,
                                    min_consecutive=args.min_consecutive or 2, two_sided=args.two_sided,
                                    threshold_margin=args.margin, trend=args.trend, engine=args.engine,
-                                   fs=args.fs, progress=_progress)
+                                   fs=args.fs, progress=_progress, **_rule_kwargs(args))
         except ValueError as exc:
             raise CliError(str(exc)) from None
         args.out = args.out or f"deploy/calibration/{args.material}.json"
@@ -138,6 +148,25 @@ def run_calibrate(args) -> int:
         from services.jamming_detector.calibration import format_table
         print(format_table(cal))
     return 0
+
+
+def _rule_kwargs(args) -> dict:
+    """The calibration rules the user chose (paper's Table 2: --threshold-rule paper --mv-rule paper
+    --score-window 1 --min-consecutive 1 --no-trend --sample-windows)."""
+    from services.cli.main import CliError
+
+    kw = {"threshold_rule": args.threshold_rule, "mv_rule": args.mv_rule}
+    if args.score_window is not None:
+        if args.score_window < 1:
+            raise CliError("--score-window must be >= 1")
+        kw["score_window"] = args.score_window
+    if args.alpha is not None:
+        if not 0.0 < args.alpha < 1.0:
+            raise CliError("--alpha must be in (0, 1)")
+        kw["alpha"] = args.alpha
+    if args.sample_windows:
+        kw["sizing"] = None
+    return kw
 
 
 def _calibrate_csv(args):
@@ -159,7 +188,8 @@ def _calibrate_csv(args):
                          refit_every=args.refit_every,
                          min_consecutive=args.min_consecutive or DEFAULT_MIN_CONSECUTIVE,
                          two_sided=args.two_sided, threshold_margin=args.margin, trend=args.trend,
-                         material=args.material or "unknown", engine=args.engine, progress=_progress)
+                         material=args.material or "unknown", engine=args.engine, progress=_progress,
+                         **_rule_kwargs(args))
     except ValueError as exc:
         raise CliError(str(exc)) from None
 

@@ -5,6 +5,12 @@ CR 0.02 m, AV 0.01 m). For each MV_i: T_i = eq. S2 prior; the trace is cut into 
 fitted on the `train_window` samples before a segment z-scores that segment; RMSE_i of all z-scores
 (sqrt(mean z^2): 1 for a perfectly calibrated GP).
 
+Window, horizon, refit cadence and start skip are counted in periods of each MV's prior T_i
+(`sizing`, core.PeriodSizing: the paper's 2000 / 1000 / 250 samples at MV 0.2, the same number of
+revolutions at every other MV, data-driven end of the start transient), and the file keeps the
+sizing, so an online rake at any CR/AV/MV gets the sample counts of its own period, exactly as its
+MV was scored here (`detector_config`); files without a sizing use their sample counts everywhere.
+
 The z-scores come from the online detector itself (`core.run_trace`, synchronous), so calibration
 and detection share every choice: start skip, despiking, one/two-sided score, score window,
 warm-started refits. Segments are `refit_every` samples long (default = the detector's cadence,
@@ -47,7 +53,8 @@ from typing import Callable
 
 import numpy as np
 
-from services.jamming_detector.core import (DEFAULT_HORIZON, DEFAULT_MIN_CONSECUTIVE, DEFAULT_TRAIN_WINDOW, DetectorConfig, default_refit_every, run_trace)
+from services.jamming_detector.core import (DEFAULT_HORIZON, DEFAULT_MIN_CONSECUTIVE, DEFAULT_TRAIN_WINDOW, DetectorConfig,
+                                            PeriodSizing, default_refit_every, run_trace)
 from services.jamming_detector.engines import make_engine
 
 CALIBRATION_VERSION = 1
@@ -86,6 +93,10 @@ class CalibrationRow:
     tail: dict | None = None            # peaks-over-threshold model: u, zeta, sigma, xi, theta, n_exceed, n
     block_exceed: float | None = None   # fraction of rake_span blocks of the calibration data above threshold_evt
     n_blocks: int = 0
+    train_window: int | None = None     # the sample counts this MV was scored with (None: the file's)
+    horizon: int | None = None
+    start_skip: int | None = None       # least samples skipped (data-driven rule: see skipped)
+    skipped: list[int] | None = None    # samples each run skipped before training
 
 
 @dataclass
@@ -116,6 +127,10 @@ class Calibration:
     mv_rule: str = "paper"
     alpha: float = DEFAULT_ALPHA
     rake_span: int = DEFAULT_RAKE_SPAN
+    # Window, horizon, refit cadence and skip in periods of each rake's prior T (core.PeriodSizing);
+    # the sample fields above are then those of MV* on the calibration spiral. None (files from
+    # before): the sample fields hold for every rake, as in the paper.
+    sizing: dict | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -143,11 +158,24 @@ class Calibration:
                         refit_every: int | None = None, engine: str | None = None) -> DetectorConfig:
         """Detector settings for a rake (CR, AV, MV may differ from the calibration rakes: the paper
         calibrates at CR 0.02 and senses at CR 0.01); window, cadence and rules from this file unless
-        overridden (a different window gets its own default start skip)."""
+        overridden (a different window gets its own default start skip). With a period sizing the
+        sample counts are those of this rake's prior period, as calibration computed them per MV."""
+        fs = fs or self.fs
+        if self.sizing is not None and train_window is None:
+            from shared.trajectory import period_prior_samples
+
+            n = PeriodSizing.from_dict(self.sizing).samples(period_prior_samples(cr, av, mv, fs))
+            if horizon is not None:
+                n["horizon"], n["refit_every"] = horizon, min(n["refit_every"], horizon)
+            if refit_every is not None:
+                n["refit_every"] = refit_every
+            return DetectorConfig.for_rake(self.threshold, cr, av, mv, fs, min_consecutive=self.min_consecutive,
+                                           two_sided=self.two_sided, trend=self.trend, engine=engine or self.engine,
+                                           score_window=self.score_window, **n)
         window = train_window or self.train_window
         horizon = horizon or self.horizon
         return DetectorConfig.for_rake(
-            self.threshold, cr, av, mv, fs or self.fs, train_window=window, horizon=horizon,
+            self.threshold, cr, av, mv, fs, train_window=window, horizon=horizon,
             refit_every=refit_every or min(self.refit_every, horizon),
             start_skip=self.start_skip if window == self.train_window else None,
             min_consecutive=self.min_consecutive, two_sided=self.two_sided, trend=self.trend,
@@ -162,16 +190,23 @@ class Calibration:
             + self.threshold_margin
 
 
+DEFAULT_SIZING = PeriodSizing()
+
+
 def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 62.5,
-              train_window: int = DEFAULT_TRAIN_WINDOW, horizon: int = DEFAULT_HORIZON,
+              train_window: int | None = None, horizon: int | None = None,
               refit_every: int | None = None, start_skip: int | None = None,
+              sizing: PeriodSizing | None = DEFAULT_SIZING,
               min_consecutive: int = DEFAULT_MIN_CONSECUTIVE, two_sided: bool = False,
               threshold_margin: float = 0.0, trend: bool = True, material: str = "unknown", engine: str = "fast",
               score_window: int = CALIBRATION_SCORE_WINDOW, threshold_rule: str = "evt",
               mv_rule: str = "tied_slowest",
               alpha: float = DEFAULT_ALPHA, rake_span: int = DEFAULT_RAKE_SPAN,
               progress: Callable[[str], None] | None = None) -> Calibration:
-    """Table 2 for one material. Raises ValueError for unusable input (no runs, a run too short)."""
+    """Table 2 for one material. Raises ValueError for unusable input (no runs, a run too short).
+    Window, horizon, refit cadence and skip: in periods of each MV's prior (`sizing`), unless one of
+    train_window, horizon, refit_every, start_skip is given or sizing is None: then sample counts
+    for every MV (defaults: the paper's 2000 / 1000, refit min(250, horizon), skip window // 4)."""
     from shared.trajectory import period_prior_samples
 
     if not runs:
@@ -182,26 +217,29 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
         raise ValueError(f"mv_rule must be one of {MV_RULES}, got {mv_rule!r}")
     if not 0.0 < alpha < 1.0 or rake_span < 1:
         raise ValueError("alpha must be in (0, 1) and rake_span >= 1")
+    if any(v is not None for v in (train_window, horizon, refit_every, start_skip)):
+        sizing = None
+    train_window = DEFAULT_TRAIN_WINDOW if train_window is None else train_window
+    horizon = DEFAULT_HORIZON if horizon is None else horizon
     refit_every = default_refit_every(horizon) if refit_every is None else refit_every
     by_mv: dict[float, list[CalibrationRun]] = {}
     for run in runs:
         by_mv.setdefault(round(float(run.mv), 6), []).append(run)
     rows: list[CalibrationRow] = []
-    skip = None
     for mv in sorted(by_mv):
         t_prior = period_prior_samples(cr, av, mv, fs)
-        cfg = DetectorConfig(threshold=math.inf, period_prior_s=t_prior / fs, fs=fs, train_window=train_window,
-                             horizon=horizon, refit_every=refit_every, start_skip=start_skip,
+        counts = sizing.samples(t_prior) if sizing is not None else dict(
+            train_window=train_window, horizon=horizon, refit_every=refit_every, start_skip=start_skip)
+        cfg = DetectorConfig(threshold=math.inf, period_prior_s=t_prior / fs, fs=fs,
                              min_consecutive=min_consecutive, two_sided=two_sided, trend=trend, engine=engine,
-                             score_window=score_window)
-        skip = cfg.skip
-        zs, held, periods, n_segments = [], [], [], 0
+                             score_window=score_window, **counts)
+        zs, held, periods, skipped, n_segments = [], [], [], [], 0
         for run in by_mv[mv]:
             valid = int(np.sum(np.isfinite(run.f_xy) & np.isfinite(run.t_s)))
             if valid < cfg.min_samples:
                 name = run.source or f"run at MV {mv}"
                 raise ValueError(f"{name}: {valid} valid samples, need at least {cfg.min_samples} "
-                                 f"(start skip {cfg.skip} + train window {train_window} + 1)")
+                                 f"(start skip {cfg.skip} + train window {cfg.train_window} + 1)")
             if progress:
                 progress(f"MV {mv:g}: T prior {t_prior:.1f} samples, {len(run.f_xy)} samples"
                          f"{' from ' + run.source if run.source else ''}")
@@ -211,6 +249,7 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
             held.append(held_statistic(res.stat, min_consecutive))
             n_segments += len(res.predictions)
             periods += [p.hyper.period_s * fs for p in res.predictions]
+            skipped.append(res.stats["skipped"])
         z_all = np.concatenate(zs)
         s_all = np.concatenate(held)
         tail = fit_tail(held)
@@ -219,25 +258,33 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
         rows.append(CalibrationRow(mv=mv, t_prior=t_prior, t_fit=float(np.median(periods)),
                                    rmse=float(np.sqrt(np.mean(z_all * z_all))), max_z=float(np.max(z_all)),
                                    max_z_sustained=float(np.max(s_all)), n_segments=n_segments,
-                                   n_scored=len(z_all), rmse_se=bootstrap_rmse_se(zs, refit_every),
-                                   threshold_evt=thr_evt, tail=tail, block_exceed=exceed, n_blocks=n_blocks))
+                                   n_scored=len(z_all), rmse_se=bootstrap_rmse_se(zs, cfg.refit_every),
+                                   threshold_evt=thr_evt, tail=tail, block_exceed=exceed, n_blocks=n_blocks,
+                                   train_window=cfg.train_window, horizon=cfg.horizon, start_skip=cfg.skip,
+                                   skipped=skipped))
         if progress:
             r = rows[-1]
             progress(f"MV {mv:g}: RMSE {r.rmse:.4f} +- {r.rmse_se or math.nan:.4f}  max z {r.max_z:.2f}  "
                      f"max s {r.max_z_sustained:.2f}  EVT threshold {r.threshold_evt or math.nan:.2f}  "
                      f"({r.n_segments} segments)")
     best = choose_mv_star(rows, mv_rule)
+    best_counts = sizing.samples(best.t_prior) if sizing is not None else dict(
+        train_window=train_window, horizon=horizon, refit_every=refit_every,
+        start_skip=DetectorConfig(1.0, 1.0, train_window=train_window, horizon=horizon, refit_every=refit_every,
+                                  start_skip=start_skip).skip)
     if threshold_rule == "evt" and best.threshold_evt is not None:
         threshold = best.threshold_evt + threshold_margin
     else:
         threshold, threshold_rule = best.max_z_sustained + threshold_margin, "paper"
     return Calibration(material=material, rows=rows, mv_star=best.mv, t_star=best.t_prior, t_star_fit=best.t_fit,
                        threshold=threshold, cr=cr, av=av, fs=fs,
-                       train_window=train_window, horizon=horizon, refit_every=refit_every, start_skip=skip,
+                       train_window=best_counts["train_window"], horizon=best_counts["horizon"],
+                       refit_every=best_counts["refit_every"], start_skip=best_counts["start_skip"],
                        min_consecutive=min_consecutive, two_sided=two_sided, threshold_margin=threshold_margin,
                        engine=engine, created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
                        sources=[r.source for r in runs], trend=trend, score_window=score_window,
-                       threshold_rule=threshold_rule, mv_rule=mv_rule, alpha=alpha, rake_span=rake_span)
+                       threshold_rule=threshold_rule, mv_rule=mv_rule, alpha=alpha, rake_span=rake_span,
+                       sizing=sizing.as_dict() if sizing is not None else None)
 
 
 def choose_mv_star(rows: list[CalibrationRow], rule: str = "tied_slowest") -> CalibrationRow:

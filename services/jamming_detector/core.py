@@ -26,7 +26,17 @@ over the next `horizon` samples (paper: 1000) at fit time. Choices where the pap
   likelihood kept.
 * Start transient (static friction, paper: the first ~500 of 2000 samples): the first `start_skip`
   valid samples of a rake (default train_window // 4) are neither trained on nor scored. Nothing is
-  scored before the first window is trained, so the transient can never alarm.
+  scored before the first window is trained, so the transient can never alarm. With
+  `transient_period` P > 0 (samples of the rake's prior period) the end of the transient is found
+  in the data instead of assumed: after start_skip, training begins once the mean of the last P
+  samples is no lower than the mean of the P before them, within two standard errors of the
+  difference under the measurement noise (a full-period mean cancels the periodic
+  pattern, so what is left is the level: it stops falling when the static-friction excess has
+  decayed into the noise), with those last P samples as the first training samples; at the latest
+  after `transient_cap` skipped samples. The rule holds whether the transient decays in time or in
+  distance (it looks at neither), and a transient-free start costs only one period of comparison.
+  A decaying level left in the window would be extrapolated by the trend term into a low
+  prediction and positive z (false alarms), which is why the skip is not simply made short.
 * Time, not index: the model uses t_s (seconds); the period prior is given in seconds; predictions
   are tabulated on a grid spaced by the window's median sample interval and linearly interpolated
   at the real sample time (exact on uniform sampling), so jitter and dropped samples are harmless.
@@ -52,10 +62,11 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from shared.trajectory import period_prior_samples
 from services.jamming_detector.engines import (GPEngine, Hyper, HyperBounds, initial_hyper, make_engine,
                                                scan_period_fold)
 
@@ -71,6 +82,66 @@ FIT_GUARD_RATIO = 1.5
 
 def default_refit_every(horizon: int) -> int:
     return max(1, min(DEFAULT_REFIT_EVERY, horizon))
+
+
+# The paper's window, horizon, refit cadence and skip were chosen at MV 0.2 on the CR 0.02 m,
+# AV 0.01 m calibration spiral, whose eq. S2 period is 438.6 samples (Table S2: 439).
+PAPER_PERIOD_SAMPLES = period_prior_samples(0.02, 0.01, 0.2, 62.5)
+
+
+@dataclass(frozen=True)
+class PeriodSizing:
+    """Window, horizon, refit cadence and start skip in periods of the current rake's prior T (eq. S2),
+    so the detector learns from, predicts over and is blind for the same number of revolutions --
+    the same cm of advance (periods x AV) -- at every MV and CR, instead of the paper's sample counts,
+    which are 4.6 / 2.3 / 1.1 periods only at MV 0.2 (11.4 cm of blind advance at MV 0.4, 20 cm at 0.7).
+    The GP learns a periodic mean: its uncertainty is set by how many cycles the window repeats, not
+    by how many samples. Defaults = the paper's counts at MV 0.2 (CR 0.02, AV 0.01). `transient`:
+    the skip ends where the one-period mean stops falling (core module docstring), at least one
+    period, at most `transient_cap` periods; otherwise a fixed `skip` periods. Floors keep a fit
+    well posed at fast rakes (few samples per period); ceilings bound the cost of slow ones."""
+    train: float = DEFAULT_TRAIN_WINDOW / PAPER_PERIOD_SAMPLES      # 4.56
+    horizon: float = DEFAULT_HORIZON / PAPER_PERIOD_SAMPLES         # 2.28
+    refit: float = DEFAULT_REFIT_EVERY / PAPER_PERIOD_SAMPLES       # 0.57
+    skip: float = 0.25 * DEFAULT_TRAIN_WINDOW / PAPER_PERIOD_SAMPLES  # 1.14 (fixed skip)
+    transient: bool = True
+    transient_cap: float = 5.0
+    min_train: int = 256
+    max_train: int = 4000
+    min_horizon: int = 64
+
+    def __post_init__(self):
+        for name in ("train", "horizon", "refit", "skip", "transient_cap"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                raise ValueError(f"sizing {name} must be a positive number of periods, got {v!r}")
+        if not (isinstance(self.min_train, int) and 10 <= self.min_train <= self.max_train):
+            raise ValueError("sizing needs integers 10 <= min_train <= max_train")
+        if not (isinstance(self.min_horizon, int) and self.min_horizon >= 1):
+            raise ValueError("sizing min_horizon must be an integer >= 1")
+
+    def samples(self, period_samples: float) -> dict:
+        """DetectorConfig sample counts for a rake whose prior period is `period_samples`
+        (the paper's 2000 / 1000 / 250 at MV 0.2 on the calibration spiral)."""
+        if not period_samples > 0:
+            raise ValueError("period must be positive")
+        window = int(min(max(round(self.train * period_samples), self.min_train), self.max_train))
+        horizon = int(max(round(self.horizon * period_samples), self.min_horizon))
+        refit = int(min(max(round(self.refit * period_samples), 1), horizon))
+        p = int(round(period_samples))
+        if self.transient:
+            p = min(p, window)
+            return dict(train_window=window, horizon=horizon, refit_every=refit, start_skip=p,
+                        transient_period=p, transient_cap=int(round(self.transient_cap * period_samples)))
+        return dict(train_window=window, horizon=horizon, refit_every=refit,
+                    start_skip=int(round(self.skip * period_samples)), transient_period=0, transient_cap=None)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PeriodSizing":
+        return cls(**d)
 
 
 @dataclass(frozen=True)
@@ -92,6 +163,8 @@ class DetectorConfig:
     engine: str = "fast"
     score_window: int = DEFAULT_SCORE_WINDOW   # m: score the median of the last m z (1: raw z, the paper)
     fit_guard: bool = True                # refit from the prior when a fit explains less than a fold
+    transient_period: int = 0             # P: data-driven end of the start transient (0: fixed start_skip)
+    transient_cap: int | None = None      # most samples skipped with P > 0 (None: start_skip + 4 P)
 
     def __post_init__(self):
         if self.train_window < 10:
@@ -110,10 +183,21 @@ class DetectorConfig:
             raise ValueError("start_skip must be >= 0")
         if not self.optimize and self.init_hyper is None:
             raise ValueError("optimize=False needs init_hyper")
+        if self.transient_period < 0 or (self.transient_period and self.transient_period > self.train_window):
+            raise ValueError("transient_period must be in 0..train_window")
+        if self.transient_cap is not None and self.transient_cap < self.skip:
+            raise ValueError("transient_cap must be >= start_skip")
 
     @property
     def skip(self) -> int:
         return self.train_window // 4 if self.start_skip is None else self.start_skip
+
+    @property
+    def max_skip(self) -> int:
+        """Most valid samples skipped before training (== skip without the data-driven rule)."""
+        if not self.transient_period:
+            return self.skip
+        return self.transient_cap if self.transient_cap is not None else self.skip + 4 * self.transient_period
 
     @property
     def min_samples(self) -> int:
@@ -224,6 +308,12 @@ class Detector:
         self._in_flight = False
         self._run = 0
         self._recent_z: list[float] = []   # the last score_window z-scores
+        self._training = False             # the start transient is over: valid samples train
+        self._pre_t: list[float] = []      # skipped samples kept for the transient rule
+        self._pre_y: list[float] = []
+        self._pre_cum: list[float] = [0.0]
+        self._level_tol = 0.0
+        self.skipped: int | None = None    # valid samples skipped before training (None: still in it)
         self.prediction: Prediction | None = None
         self.hyper: Hyper | None = None
         self.first_alarm: Decision | None = None
@@ -269,16 +359,55 @@ class Detector:
                     stat = abs(score) if cfg.two_sided else score
                     self._run = self._run + 1 if stat > cfg.threshold else 0
                     alarm = self._run >= cfg.min_consecutive
-        if self._n_valid > cfg.skip:
-            self._buf_t[self._pos] = t
-            self._buf_y[self._pos] = x
-            self._pos = (self._pos + 1) % cfg.train_window
-            self._filled = min(self._filled + 1, cfg.train_window)
-            self._seq += 1
+        if self._training:
+            self._append(t, x)
+        elif self._n_valid > cfg.skip:
+            self._end_of_transient(t, x)
         d = Decision(idx, t, x, z, mu, sigma, alarm, cfg.threshold, trained, score)
         if alarm and self.first_alarm is None:
             self.first_alarm = d
         return d
+
+    def _append(self, t: float, x: float) -> None:
+        n = self.config.train_window
+        self._buf_t[self._pos] = t
+        self._buf_y[self._pos] = x
+        self._pos = (self._pos + 1) % n
+        self._filled = min(self._filled + 1, n)
+        self._seq += 1
+
+    def _end_of_transient(self, t: float, x: float) -> None:
+        """Called for each valid sample after start_skip until training begins (see the module
+        docstring): fixed skip, or the first period whose mean no longer falls, or the cap."""
+        cfg = self.config
+        p = cfg.transient_period
+        if not p:
+            self._training, self.skipped = True, cfg.skip
+            self._append(t, x)
+            return
+        self._pre_t.append(t)
+        self._pre_y.append(x)
+        c = self._pre_cum
+        c.append(c[-1] + x)
+        k = len(self._pre_y)             # samples held since start_skip
+        if k == 2 * p:
+            self._level_tol = self._level_tolerance(p)
+        level_flat = k >= 2 * p and (c[k] - c[k - p]) - (c[k - p] - c[k - 2 * p]) >= -self._level_tol * p
+        if level_flat or cfg.skip + k >= self.config.max_skip + p:
+            start = k - p                # the last period (flat, or the cap reached) trains
+            self.skipped = cfg.skip + start
+            self._training = True
+            for i in range(start, k):
+                self._append(self._pre_t[i], self._pre_y[i])
+            self._pre_t, self._pre_y, self._pre_cum = [], [], [0.0]
+
+    def _level_tolerance(self, p: int) -> float:
+        """Two standard errors of the difference of two p-sample means under the white measurement
+        noise (its sigma from the robust spread of second differences, which the smooth periodic
+        pattern barely enters): a smaller fall of the level is not distinguishable from none."""
+        d2 = np.diff(np.asarray(self._pre_y), 2)
+        sigma = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / math.sqrt(6.0)
+        return 2.0 * sigma * math.sqrt(2.0 / p)
 
     def _score(self, z: float) -> float:
         """Median of the last m z-scores (m = score_window; NaN until m are scored in a row).
@@ -412,7 +541,7 @@ class Detector:
         self.n_refits += 1
 
     def stats(self) -> dict:
-        return {"samples": self._index, "valid": self._n_valid, "invalid": self.n_invalid,
+        return {"samples": self._index, "valid": self._n_valid, "skipped": self.skipped, "invalid": self.n_invalid,
                 "out_of_order": self.n_out_of_order, "unscored": self.n_unscored, "refits": self.n_refits,
                 "fit_failures": self.n_fit_failures, "cold_refits": self.n_cold_refits,
                 "hyper": self.hyper.as_dict() if self.hyper else None}

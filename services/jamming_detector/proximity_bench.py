@@ -15,16 +15,18 @@ sample the method alarms on. Methods:
                  alarm rate equals GRAINS' (k of N object-free rakes alarm), as the comparison asks
   grains_linear  GRAINS (MV*, calibrated threshold) on a straight rake
 Online rakes use CR 0.01 m, AV 0.01 m, 4 cm deep (paper Fig. 4); calibration was at CR 0.02.
-Geometry: the detector needs start skip + window samples (2500 = 40 s) before it scores, i.e.
-11 cm of spiral advance at MV 0.2, 39 cm at MV 0.7, 0.7-2.5 m of straight rake: the cylinder's near
-surface is placed that far + U(8, 16) cm from the start, the goal 5 cm past its far side, on a bed
+Geometry: the detector needs start skip + window samples before it scores (the blind stretch; with
+the calibration's period sizing ~5.6-9.6 periods of the rake = cm of spiral advance at AV 1 cm, with
+the paper's 2500 samples 11 cm at MV 0.2, 39 cm at MV 0.7 on this CR 1 cm spiral): the cylinder's
+near surface is placed the longest blind stretch (capped skip + window) + U(8, 16) cm from the start, the goal 5 cm past its far side, on a bed
 long enough to keep >= 12 cm from the walls (the simulator's wedge feels walls as obstacles).
 The F/T sensor is tared at the start of each rake, as ft_reader does.
 Figures: stop-before-contact rate, collisions (any contact, rod broken), stops with no jamming
 precursor at all (the sim's ground-truth wedge load was 0: a false alarm on an object rake, counted
 as a stop before contact but not in the range), sensing range (gap from rod surface to cylinder
 surface at the stop, over the other stops before contact: median, IQR), false-alarm rate on
-object-free rakes, detector time per sample and per refit.
+object-free rakes, blind stretch (cm of advance before the first scored sample: median, max over the
+rakes), detector time per sample and per refit.
 `--plots DIR`: one PNG per material of force, prediction band, z and threshold around the stop.
 """
 from __future__ import annotations
@@ -173,7 +175,7 @@ def run_task(task: Task) -> dict:
     from dataclasses import replace
 
     config = replace(config, threshold=task.threshold)
-    overhead = config.skip + config.train_window
+    overhead = config.max_skip + config.train_window      # the longest the detector can be blind
     rng = np.random.default_rng(task.seed)
     scene, start, goal, cyl = _scene(task, overhead, rng)
     if task.method.startswith("grains"):
@@ -204,6 +206,10 @@ def run_task(task: Task) -> dict:
            "jam_at_end": float(tr.jam_intensity[k]), "wall_s": wall_s, "object_distance_m": cyl.x - CYL_RADIUS_M - start[0],
            "first_scored": overhead}
     if isinstance(method, GrainsMethod):
+        skipped = method.det.skipped
+        if skipped is not None:          # the blind stretch this rake had: skip + first window
+            out["blind_samples"] = skipped + config.train_window
+            out["blind_cm"] = 100 * _train_advance_m(task.kind, task.mv, out["blind_samples"])
         out["observe_us"] = method.observe_s / max(method.n, 1) * 1e6
         out["refit_ms"] = [s * 1e3 for s in method.refit_s]
         if task.record:
@@ -253,6 +259,10 @@ def _summary(rows: list[dict]) -> dict:
         "false_alarm_rate": sum(r["stopped"] for r in free) / len(free) if free else None,
         "free_rake_collisions": sum(r["contact"] for r in free),
     }
+    blind = [r["blind_cm"] for r in rows if "blind_cm" in r]
+    if blind:
+        out["blind_cm_median"] = float(np.median(blind))
+        out["blind_cm_max"] = float(np.max(blind))
     if obs:
         out["observe_us_per_sample"] = float(np.mean(obs))
     if refits:
@@ -334,8 +344,13 @@ def bench_proximity(args) -> dict:
               "per_material": {}}
     for m in materials:
         cal = cals[m][0]
+        online = cal.detector_config(ONLINE_CR, ONLINE_AV, cal.mv_star)
         per = {"calibration": {"mv_star": cal.mv_star, "threshold": cal.threshold,
-                               "train_window": cal.train_window, "horizon": cal.horizon},
+                               "train_window": cal.train_window, "horizon": cal.horizon, "sizing": cal.sizing,
+                               "online": {"period_samples": online.period_prior_s * online.fs,
+                                          "train_window": online.train_window, "horizon": online.horizon,
+                                          "refit_every": online.refit_every, "start_skip": online.skip,
+                                          "max_skip": online.max_skip}},
                "adaptive_ratio": ratios[m]}
         for method in METHODS:
             per[method] = _summary([r for r in rows if r["material"] == m and r["method"] == method])

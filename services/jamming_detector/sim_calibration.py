@@ -26,9 +26,9 @@ from typing import Callable
 import numpy as np
 
 from services.jamming_detector.calibration import (CALIBRATION_SCORE_WINDOW, DEFAULT_ALPHA, DEFAULT_RAKE_SPAN,
-                                                   Calibration, CalibrationRun, calibrate)
-from services.jamming_detector.core import DEFAULT_HORIZON, DEFAULT_MIN_CONSECUTIVE, DEFAULT_TRAIN_WINDOW
-from shared.trajectory import FS_FT_HZ, revolution_length_m, speed_m_s
+                                                   DEFAULT_SIZING, Calibration, CalibrationRun, calibrate)
+from services.jamming_detector.core import DEFAULT_MIN_CONSECUTIVE, DetectorConfig, PeriodSizing
+from shared.trajectory import FS_FT_HZ, period_prior_samples, revolution_length_m, speed_m_s
 
 CALIBRATION_MVS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 CAL_CR_M = 0.02
@@ -92,8 +92,22 @@ def rake_container(material: str, mv: float, *, passes: int, length_m: float, pl
     return runs
 
 
+def calibration_overhead(mv: float, *, sizing: PeriodSizing | None = DEFAULT_SIZING, train_window: int | None = None,
+                         horizon: int | None = None, refit_every: int | None = None, fs: float = FS_FT_HZ) -> int:
+    """Most unscored samples at the start of a calibration pass at this MV (largest skip + window)."""
+    if sizing is not None and train_window is None and horizon is None and refit_every is None:
+        cfg = DetectorConfig(threshold=1.0, period_prior_s=1.0,
+                             **sizing.samples(period_prior_samples(CAL_CR_M, CAL_AV_M, mv, fs)))
+    else:
+        h = horizon or 1000
+        cfg = DetectorConfig(threshold=1.0, period_prior_s=1.0, train_window=train_window or 2000, horizon=h,
+                             refit_every=min(refit_every or h, h))
+    return cfg.max_skip + cfg.train_window
+
+
 def calibrate_in_sim(material: str, planet: str | float = "earth", seed: int = 0, *,
-                     train_window: int = DEFAULT_TRAIN_WINDOW, horizon: int = DEFAULT_HORIZON,
+                     train_window: int | None = None, horizon: int | None = None,
+                     sizing: PeriodSizing | None = DEFAULT_SIZING,
                      mvs: tuple[float, ...] = CALIBRATION_MVS, min_scored: int | None = None,
                      refit_every: int | None = None, min_consecutive: int = DEFAULT_MIN_CONSECUTIVE,
                      two_sided: bool = False, threshold_margin: float = 0.0, trend: bool = True,
@@ -102,24 +116,21 @@ def calibrate_in_sim(material: str, planet: str | float = "earth", seed: int = 0
                      rake_span: int = DEFAULT_RAKE_SPAN,
                      progress: Callable[[str], None] | None = None) -> Calibration:
     """Table 2 for `material` from simulated object-free rakes (see the module docstring)."""
-    from services.jamming_detector.core import DetectorConfig
-
     from services.sim.materials import get_material
 
     get_material(material)                  # unknown material: ValueError before any work
-    skip = DetectorConfig(threshold=1.0, period_prior_s=1.0, train_window=train_window, horizon=horizon,
-                          refit_every=min(refit_every or horizon, horizon)).skip
-    overhead = skip + train_window
     needed = min_scored if min_scored is not None else CALIBRATION_RAKE_SPANS * rake_span
     runs: list[CalibrationRun] = []
     for mv in mvs:
+        overhead = calibration_overhead(mv, sizing=sizing, train_window=train_window, horizon=horizon,
+                                        refit_every=refit_every, fs=fs)
         passes, length = plan_passes(mv, needed, overhead, fs)
         if progress:
             progress(f"{material} MV {mv:g}: raking {passes} pass(es) of {length:g} m "
                      f"(~{rake_samples(length, mv, fs=fs)} samples each)")
         runs += rake_container(material, mv, passes=passes, length_m=length, planet=planet, seed=seed, fs=fs)
     return calibrate(runs, CAL_CR_M, CAL_AV_M, fs=fs, train_window=train_window, horizon=horizon,
-                     refit_every=refit_every, min_consecutive=min_consecutive, two_sided=two_sided,
+                     refit_every=refit_every, sizing=sizing, min_consecutive=min_consecutive, two_sided=two_sided,
                      threshold_margin=threshold_margin, trend=trend, material=material, engine=engine,
                      score_window=score_window, threshold_rule=threshold_rule, mv_rule=mv_rule, alpha=alpha,
                      rake_span=rake_span, progress=progress)

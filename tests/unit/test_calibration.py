@@ -151,3 +151,36 @@ def test_repeated_mv_runs_are_pooled():
     a, b = object_free_run(0.5, 1, True), object_free_run(0.5, 2, True)
     cal = calibrate([a, b], CR, AV, train_window=N, horizon=M)
     assert len(cal.rows) == 1 and cal.rows[0].n_segments == 8
+
+
+def test_period_sizing_scores_every_mv_with_the_same_periods_and_rakes_get_their_own(tmp_path):
+    from services.jamming_detector.core import PeriodSizing
+
+    sizing = PeriodSizing(train=6.0, horizon=3.0, refit=1.0, min_train=64, min_horizon=16)
+    sized = calibrate([object_free_run(mv, seed=i, clean=True) for i, mv in enumerate((0.3, 0.6))], CR, AV,
+                      sizing=sizing, material="synthetic sand")
+    for r in sized.rows:
+        n = sizing.samples(r.t_prior)
+        assert (r.train_window, r.horizon, r.start_skip) == (n["train_window"], n["horizon"], n["start_skip"])
+        assert all(n["start_skip"] <= s <= n["transient_cap"] for s in r.skipped)
+    star = sizing.samples(sized.t_star)
+    assert (sized.train_window, sized.horizon, sized.start_skip) == (star["train_window"], star["horizon"],
+                                                                      star["start_skip"])
+    sized.save(tmp_path / "c.json")
+    back = Calibration.load(tmp_path / "c.json")
+    cfg = back.detector_config(2 * CR, AV, 0.6)           # another spiral: its own prior period
+    n = sizing.samples(period_prior_samples(2 * CR, AV, 0.6))
+    assert (cfg.train_window, cfg.horizon, cfg.transient_period) == (n["train_window"], n["horizon"],
+                                                                     n["transient_period"])
+
+
+def test_files_without_a_sizing_keep_their_sample_counts(cal, tmp_path):
+    d = cal.to_dict()
+    d.pop("sizing")
+    for r in d["rows"]:
+        for k in ("train_window", "horizon", "start_skip", "skipped"):
+            r.pop(k)
+    (tmp_path / "old.json").write_text(json.dumps(d))
+    old = Calibration.load(tmp_path / "old.json")
+    cfg = old.detector_config(0.01, 0.01, 0.7)
+    assert (cfg.train_window, cfg.horizon, cfg.skip, cfg.transient_period) == (N, M, N // 4, 0)

@@ -236,3 +236,46 @@ def test_fit_guard_refits_a_bad_warm_start_from_the_prior():
         good_period = abs(pred.hyper.period_s * FS / (PERIOD * 0.99) - 1) < 0.02
         assert good_period == fixed
         assert det.n_cold_refits == int(guard)
+
+
+def test_period_sizing_is_the_papers_counts_at_mv_02_and_the_same_periods_at_every_mv():
+    from services.jamming_detector.core import PAPER_PERIOD_SAMPLES, PeriodSizing
+    from shared.trajectory import period_prior_samples
+
+    fixed = PeriodSizing(transient=False)
+    assert fixed.samples(PAPER_PERIOD_SAMPLES) == dict(train_window=2000, horizon=1000, refit_every=250,
+                                                       start_skip=500, transient_period=0, transient_cap=None)
+    for mv in (0.3, 0.5, 0.7):
+        t = period_prior_samples(0.02, 0.01, mv)
+        n = PeriodSizing().samples(t)
+        assert n["train_window"] / t == pytest.approx(2000 / PAPER_PERIOD_SAMPLES, rel=0.01)
+        assert n["horizon"] / t == pytest.approx(1000 / PAPER_PERIOD_SAMPLES, rel=0.01)
+        assert n["transient_period"] == n["start_skip"] == round(t)
+    tiny = PeriodSizing().samples(20.0)                   # floors keep a fast rake's fit well posed
+    assert tiny["train_window"] == 256 and tiny["horizon"] == 64
+    with pytest.raises(ValueError):
+        PeriodSizing(train=0.0)
+
+
+@pytest.mark.parametrize("tau_periods", [0.5, 1.5])
+def test_data_driven_skip_waits_for_the_level_to_stop_falling(tau_periods):
+    # A transient decaying with advance (tau in periods of the rake) and one decaying in time give
+    # the detector the same kind of data: it only looks at the per-period mean level.
+    p = round(PERIOD)
+    cfg = config(start_skip=p, transient_period=p, transient_cap=12 * p)
+    tr = synthetic_trace(1800, PERIOD, FS, seed=21, transient=3.0, transient_tau=int(tau_periods * PERIOD))
+    res = run_trace(tr.t_s, tr.f_xy, cfg)
+    skipped = res.stats["skipped"]
+    left = 3.0 * math.exp(-skipped / (tau_periods * PERIOD))
+    assert p <= skipped < 12 * p
+    assert left < 0.1                                     # the excess left is near the noise (0.08 N)
+    assert res.alarm_index is None and np.all(np.isnan(res.z[: skipped + N]))
+    flat = run_trace(tr.t_s, synthetic_trace(1800, PERIOD, FS, seed=21).f_xy, cfg)
+    assert flat.stats["skipped"] < skipped and flat.stats["skipped"] <= 2 * p
+    capped = run_trace(tr.t_s, tr.f_xy, config(start_skip=p, transient_period=p, transient_cap=p + 5))
+    assert capped.stats["skipped"] == p + 5 if skipped > p + 5 else capped.stats["skipped"] == skipped
+
+
+def test_fixed_skip_is_reported_like_the_data_driven_one():
+    tr = synthetic_trace(900, PERIOD, FS, seed=22)
+    assert run_trace(tr.t_s, tr.f_xy, config()).stats["skipped"] == N // 4
