@@ -2,20 +2,16 @@
 from __future__ import annotations
 
 import os
-import signal
 import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
+
+from shared.procs import free_port, grains_cmd, grains_env, stop_process  # noqa: F401 (the tests import them from here)
 
 REPO = Path(__file__).resolve().parent.parent
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def free_port_pair() -> int:
@@ -43,15 +39,7 @@ def wait_until(cond, timeout_s: float, interval_s: float = 0.02, what: str = "co
         time.sleep(interval_s)   # polling interval of a deadline-bounded wait
 
 
-def env() -> dict:
-    e = dict(os.environ)
-    e["OPENBLAS_NUM_THREADS"] = "1"
-    e["PYTHONPATH"] = str(REPO) + os.pathsep + e.get("PYTHONPATH", "")
-    return e
-
-
-def grains_cmd(*args: str) -> list[str]:
-    return [sys.executable, "-m", "services.cli.main", *args]
+env = grains_env
 
 
 class Procs:
@@ -69,14 +57,7 @@ class Procs:
         return p
 
     def stop(self, p: subprocess.Popen, timeout_s: float = 5.0) -> int:
-        if p.poll() is None:
-            p.send_signal(signal.SIGINT)
-            try:
-                p.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
-        return p.returncode
+        return stop_process(p, timeout_s)
 
     def stop_all(self) -> None:
         for p in reversed(self.procs):

@@ -33,7 +33,8 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from services.cli.main import CliError
-    from services.demo.harness import GraphSession, MissionError, free_port_block
+    from services.demo.harness import GraphSession, MissionError
+    from shared.procs import free_port_block
     from services.explorer.bench import truth_shapes
     from services.explorer.plotting import plot_map
     from services.sim.scene import load_scene

@@ -12,7 +12,6 @@ sim clock stops moving for `stall_s` wall seconds, the step fails instead of wai
 from __future__ import annotations
 
 import logging
-import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -30,28 +29,6 @@ log = logging.getLogger("grains.harness")
 
 class MissionError(RuntimeError):
     """A mission step failed; the message says which and why."""
-
-
-def free_port_block(span: int = 14) -> int:
-    """A port P with P .. P+span free on loopback (rover router, ground router, sim CAN hub = P+13)."""
-    for _ in range(100):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + span >= 65535:
-            continue
-        if all(_port_free(base + k) for k in range(span)):
-            return base
-    raise MissionError("no free block of loopback ports")
-
-
-def _port_free(port: int) -> bool:
-    with socket.socket() as s:
-        try:
-            s.bind(("127.0.0.1", port))
-            return True
-        except OSError:
-            return False
 
 
 @dataclass

@@ -22,7 +22,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.demo.harness import GraphSession, MissionError, free_port_block
+from services.demo.harness import GraphSession, MissionError
+from shared.procs import free_port_block, port_free
 from shared.messages import RakeOutcome
 
 log = logging.getLogger("grains.demo")
@@ -65,10 +66,9 @@ def validate(opts: DemoOptions) -> None:
     if opts.speed < 0:
         raise MissionError("--speed must be >= 0 (0 = as fast as the graph keeps up)")
     if opts.port is not None:
-        from services.demo.harness import _port_free
         from services.supervisor.core import SIM_CAN_PORT_OFFSET
         for p in (opts.port, opts.port + 1, opts.port + SIM_CAN_PORT_OFFSET):
-            if not _port_free(p):
+            if not port_free(p):
                 raise MissionError(f"port {p} is in use (rover router {opts.port}, ground {opts.port + 1}, "
                                    f"sim CAN hub {opts.port + SIM_CAN_PORT_OFFSET}): choose another --port")
     if opts.calibration is not None:

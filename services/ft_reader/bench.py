@@ -8,17 +8,12 @@ received (after a drain of 1 s), and ft_reader's own counter-gap count.
 """
 from __future__ import annotations
 
-import os
-import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
 
 import numpy as np
 
-from shared.process_registry import REPO_ROOT
+from shared.procs import free_port, grains_cmd, spawn, stop_process
 
 
 def bench_sensor_arguments(p) -> None:
@@ -26,28 +21,12 @@ def bench_sensor_arguments(p) -> None:
     p.add_argument("--seconds", type=float, default=5.0, help="per rate")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def _start(argv: list[str]):
+    return spawn(grains_cmd(*argv))
 
 
-def _start(argv: list[str]) -> subprocess.Popen:
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1",
-               PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.Popen([sys.executable, "-m", "services.cli.main", *argv], env=env, cwd=str(REPO_ROOT),
-                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-
-
-def _stop(p: subprocess.Popen) -> int:
-    if p.poll() is None:
-        p.send_signal(signal.SIGINT)
-        try:
-            p.wait(10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(5)
-    return p.returncode
+def _stop(p) -> int:
+    return stop_process(p, 10.0)
 
 
 def bench_sensor(args) -> dict:
@@ -58,7 +37,7 @@ def bench_sensor(args) -> dict:
     from shared.zenoh_config import client_config, endpoint
 
     rates = [float(r) for r in args.rate.split(",")]
-    port, can_channel = _free_port(), f"tcp/127.0.0.1:{_free_port()}"
+    port, can_channel = free_port(), f"tcp/127.0.0.1:{free_port()}"
     ep = endpoint(port)
     canbus = can.Bus(interface="grains_loopback", channel=can_channel, hub=True)
     router = _start(["router", "--port", str(port)])

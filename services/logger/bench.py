@@ -18,6 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from shared.procs import stop_process
 from shared import topics as T
 from shared.messages import WrenchSample
 from services.logger.core import IngestQueue, McapRecorder
@@ -159,13 +160,7 @@ def bench_processes(rates: list[float], step_s: float, out_dir: Path) -> dict:
         if bus is not None:
             bus.close()
         for p in (logger, router):
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(5)
+            stop_process(p, 10.0)
 
 
 def bench_logger(args) -> dict:

@@ -7,9 +7,6 @@ pongs that come back (loss = sent - echoed).
 """
 from __future__ import annotations
 
-import os
-import socket
-import subprocess
 import sys
 import threading
 import time
@@ -19,13 +16,8 @@ import numpy as np
 from shared.bus import ZenohBus
 from shared.messages import WrenchSample
 from shared.topics import liveliness_key
+from shared.procs import free_port, grains_cmd, spawn, stop_process
 from shared.zenoh_config import client_config, endpoint
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _sample(i: int) -> WrenchSample:
@@ -55,13 +47,11 @@ def bench_bus_arguments(p) -> None:
 def bench_bus(args) -> dict:
     port = free_port()
     ep = endpoint(port)
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
-    router = subprocess.Popen([sys.executable, "-m", "services.cli.main", "router", "--port", str(port)],
-                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    router = spawn(grains_cmd("router", "--port", str(port)))
     echo = None
     try:
         bus = ZenohBus("bench-ping", client_config(ep), retry_s=10.0)
-        echo = subprocess.Popen([sys.executable, "-m", "services.router.bench", "--echo", ep], env=env)
+        echo = spawn([sys.executable, "-m", "services.router.bench", "--echo", ep], stdout=None, stderr=None)
         deadline = time.monotonic() + 15
         while not bus.liveliness_get(liveliness_key("bench-echo"), timeout_s=0.5):
             if time.monotonic() > deadline:
@@ -125,13 +115,7 @@ def bench_bus(args) -> dict:
         }
     finally:
         for p in (echo, router):
-            if p is not None and p.poll() is None:
-                p.send_signal(2)
-                try:
-                    p.wait(5)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+            stop_process(p)
 
 
 if __name__ == "__main__":

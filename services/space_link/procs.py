@@ -6,51 +6,20 @@ each router for the caller. Every process is stopped by PID on exit (SIGINT, the
 """
 from __future__ import annotations
 
-import os
-import signal
 import sqlite3
 import subprocess
-import sys
 import time
 from pathlib import Path
 
+from shared.procs import grains_cmd, port_open as _port_open, spawn, stop_process
 from shared import topics as T
 from shared.bus import ZenohBus
 from shared.credentials import load
 from shared.messages import DownlinkSummary
-from shared.process_registry import REPO_ROOT
 from shared.zenoh_config import client_config, endpoint
 
 
-def _port_open(port: int) -> bool:
-    import socket
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-            return True
-    except OSError:
-        return False
-
-
-def grains_cmd(*args: str) -> list[str]:
-    return [sys.executable, "-m", "services.cli.main", *args]
-
-
-def spawn(argv: list[str], log: Path) -> subprocess.Popen:
-    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), OPENBLAS_NUM_THREADS="1")
-    with open(log, "ab") as out:
-        return subprocess.Popen(argv, cwd=str(REPO_ROOT), env=env, stdin=subprocess.DEVNULL,
-                                stdout=out, stderr=subprocess.STDOUT)
-
-
-def stop(proc: subprocess.Popen | None, timeout_s: float = 5.0) -> None:
-    if proc is None or proc.poll() is not None:
-        return
-    proc.send_signal(signal.SIGINT)
-    try:
-        proc.wait(timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(5.0)
+stop = stop_process
 
 
 class LinkRig:

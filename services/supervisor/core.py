@@ -15,14 +15,13 @@ from __future__ import annotations
 import logging
 import os
 import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
 
 from shared.process_registry import ProcessSpec, Registry, REPO_ROOT
+from shared.procs import grains_cmd, port_open
 from shared.zenoh_config import endpoint
 
 log = logging.getLogger("grains.supervisor")
@@ -62,18 +61,6 @@ def _fill(arg: str, placeholders: dict[str, str]) -> str:
     return arg
 
 
-def python_cmd(*args: str) -> list[str]:
-    return [sys.executable, "-m", "services.cli.main", *args]
-
-
-def port_open(port: int, timeout_s: float = 0.2) -> bool:
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=timeout_s):
-            return True
-    except OSError:
-        return False
-
-
 class Supervisor:
     def __init__(self, registry: Registry, profile: str, *, rover_port: int | None = None,
                  ground_port: int | None = None, connect: str | None = None,
@@ -102,14 +89,14 @@ class Supervisor:
             if rname == "rover" and connect:
                 continue
             auth = ["--dictionary-file", self.credentials[rname]] if rname in self.credentials else []
-            self.children.append(Managed(None, f"router_{rname}", python_cmd(
+            self.children.append(Managed(None, f"router_{rname}", grains_cmd(
                 "router", "--port", str(self.ports[rname]), "--name", rname, *auth), is_router=True,
                 port=self.ports[rname]))
         for spec in registry.for_profile(profile):
             ep = self.endpoint_for(spec.segment)
             auth = ["--credentials", self.credentials[spec.segment]] if spec.segment in self.credentials else []
             own_args = [_fill(a, placeholders) for a in spec.args_for(profile)]
-            argv = python_cmd("service", "--registry", str(registry.path), spec.name, "--connect", ep, "--clock", self.profile.clock,
+            argv = grains_cmd("service", "--registry", str(registry.path), spec.name, "--connect", ep, "--clock", self.profile.clock,
                               "--profile", profile, *auth, *own_args, *env_extra.get(spec.name, []))
             self.children.append(Managed(spec, spec.name, argv))
 

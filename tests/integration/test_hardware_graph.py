@@ -94,7 +94,7 @@ def test_rake_without_a_driver_fails_clearly(tmp_path, procs):
     port = free_port()
     router = procs.start(grains_cmd("router", "--port", str(port)), stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL)
-    from services.supervisor.core import port_open
+    from shared.procs import port_open
     wait_until(lambda: port_open(port), 20.0, what="the router")
     rake = subprocess.run(grains_cmd("rake", "--connect", endpoint(port), "--start", "0.1,0.1", "--goal", "0.2,0.1",
                                      "--mv", "0.5"), capture_output=True, text=True, timeout=60)

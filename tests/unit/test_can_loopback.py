@@ -11,15 +11,9 @@ import pytest
 from services.ft_reader.core import FrameDecoder
 from services.sim.hardware import FtCanEncoder
 from shared.can_loopback import parse_channel
+from shared.procs import free_port
 
 N_FRAMES = 500
-
-
-def _free_port():
-    import socket
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_encode_decode_round_trip_with_quantisation():
@@ -50,7 +44,7 @@ def test_channel_must_be_loopback():
 
 
 def test_two_buses_in_one_process_first_opener_hosts():
-    ch = f"tcp/127.0.0.1:{_free_port()}"
+    ch = f"tcp/127.0.0.1:{free_port()}"
     with can.Bus(interface="grains_loopback", channel=ch) as a, \
             can.Bus(interface="grains_loopback", channel=ch) as b:
         assert a.hosts_hub and not b.hosts_hub
@@ -71,7 +65,7 @@ with can.Bus(interface="grains_loopback", channel=sys.argv[1], hub=False) as bus
 
 
 def test_frames_cross_processes_in_order_without_loss():
-    ch = f"tcp/127.0.0.1:{_free_port()}"
+    ch = f"tcp/127.0.0.1:{free_port()}"
     with can.Bus(interface="grains_loopback", channel=ch, hub=True) as rx:
         proc = subprocess.Popen([sys.executable, "-c", SENDER, ch, str(N_FRAMES)], stdin=subprocess.PIPE,
                                 stdout=subprocess.PIPE, text=True)

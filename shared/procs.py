@@ -1,0 +1,93 @@
+"""Starting and stopping the project's own processes, and finding loopback ports for them.
+
+One place for what the supervisor, the benchmarks, the harness and the tests all do: build a
+`grains` command line, find free loopback ports, stop a process by PID (SIGINT, wait, SIGKILL).
+"""
+from __future__ import annotations
+
+import signal
+import socket
+import subprocess
+import sys
+
+
+def grains_cmd(*args: str) -> list[str]:
+    """`grains ARGS` as this interpreter runs it (no dependence on PATH or on a console script)."""
+    return [sys.executable, "-m", "services.cli.main", *args]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def port_free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+            return True
+        except OSError:
+            return False
+
+
+def port_open(port: int, timeout_s: float = 0.2) -> bool:
+    """Something accepts connections on loopback `port`."""
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
+def free_port_block(span: int = 14, attempts: int = 100) -> int:
+    """A port P with P .. P+span-1 all free (rover router P, ground router P+1, sim CAN hub P+13)."""
+    for _ in range(attempts):
+        base = free_port()
+        if base + span < 65535 and all(port_free(base + k) for k in range(span)):
+            return base
+    raise RuntimeError("no free block of loopback ports")
+
+
+def stop_process(proc: subprocess.Popen | None, timeout_s: float = 5.0) -> int | None:
+    """SIGINT (the one shutdown path of every service), then SIGKILL after `timeout_s`."""
+    if proc is None:
+        return None
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5.0)
+    return proc.returncode
+
+
+def grains_env(**extra: str) -> dict:
+    """The environment of a project process: one BLAS thread each (2 cores, many processes), the
+    repository importable."""
+    import os
+
+    from shared.process_registry import REPO_ROOT
+
+    env = dict(os.environ)
+    env["OPENBLAS_NUM_THREADS"] = "1"
+    env["OMP_NUM_THREADS"] = "1"
+    env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env.update(extra)
+    return env
+
+
+def spawn(argv: list[str], log=None, **popen_kw) -> subprocess.Popen:
+    """Start a project process from the repository root; output to `log` (a path) or discarded."""
+    from shared.process_registry import REPO_ROOT
+
+    popen_kw.setdefault("env", grains_env())
+    popen_kw.setdefault("cwd", str(REPO_ROOT))
+    popen_kw.setdefault("stdin", subprocess.DEVNULL)
+    if log is None:
+        popen_kw.setdefault("stdout", subprocess.DEVNULL)
+        popen_kw.setdefault("stderr", subprocess.DEVNULL)
+        return subprocess.Popen(argv, **popen_kw)
+    with open(log, "ab") as out:
+        return subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, **popen_kw)
