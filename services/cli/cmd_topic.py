@@ -156,33 +156,42 @@ def run_status(args) -> int:
     from shared.process_registry import load_registry
     from shared.zenoh_config import endpoint
 
-    bus = _bus(args, "grains-status")
+    from services.cli.main import CliError
+
+    registry = load_registry()
+    rover_ep = args.connect or endpoint(registry.routers["rover"].port)
+    ground_ep = args.ground_connect or (None if args.connect else endpoint(registry.routers["ground"].port))
     beats: dict[str, list] = {}
     lock = threading.Lock()
 
     def on_hb(hb, _key):
         with lock:
             beats.setdefault(hb.service, []).append((time.monotonic(), hb))
-    bus.subscribe("heartbeat", on_hb)
-    sup = None
-    replies = bus.query(T.topic("supervisor_status").key(), timeout_s=1.0)
-    if replies:
-        sup = bus.decode(T.topic("supervisor_status"), replies[0][1])
-    alive = {k.rsplit("/", 1)[-1] for k in bus.liveliness_get(f"{T.LIVELINESS_PREFIX}/*")}
-    # The ground segment's services live behind the other router: look there too, if it answers.
-    ground_ep = args.ground_connect or (None if args.connect else endpoint(load_registry().routers["ground"].port))
-    ground = None
-    if ground_ep:
+    # A deployment may have the rover segment, the ground segment or both (sim): look at each that answers.
+    buses = []
+    for ep, hb_topic, prefix in ((rover_ep, "heartbeat", T.LIVELINESS_PREFIX),
+                                 (ground_ep, "ground_heartbeat", T.GROUND_LIVELINESS_PREFIX)):
+        if ep is None:
+            continue
         try:
-            ground = open_cli_bus("grains-status", ground_ep, args.credentials, retry_s=0.3)
-            ground.subscribe("ground_heartbeat", on_hb)
-            alive |= {k.rsplit("/", 1)[-1] for k in ground.liveliness_get(f"{T.GROUND_LIVELINESS_PREFIX}/*")}
+            b = open_cli_bus("grains-status", ep, args.credentials, retry_s=0.5)
         except ConnectionError:
-            ground = None
+            continue
+        b.subscribe(hb_topic, on_hb)
+        buses.append((b, prefix))
+    if not buses:
+        raise CliError(f"no router answers at {rover_ep}" + (f" or {ground_ep}" if ground_ep else "")
+                       + ": is the graph running (grains up)?")
+    sup = None
+    alive: set[str] = set()
+    for b, prefix in buses:
+        if sup is None:
+            replies = b.query(T.topic("supervisor_status").key(), timeout_s=1.0)
+            sup = b.decode(T.topic("supervisor_status"), replies[0][1]) if replies else None
+        alive |= {k.rsplit("/", 1)[-1] for k in b.liveliness_get(f"{prefix}/*")}
     time.sleep(args.window)   # measuring window
-    bus.close()
-    if ground is not None:
-        ground.close()
+    for b, _prefix in buses:
+        b.close()
     procs = {p.name: p for p in sup.processes} if isinstance(sup, SupervisorStatus) else {}
     rows = []
     for name in sorted(set(beats) | alive | {n for n in procs if not n.startswith("router_")}):
