@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import importlib
+import sys
 
 
 def register(sub) -> None:
@@ -57,7 +58,16 @@ def run_service_cmd(args) -> int:
     rest = list(args.rest)
     if "--instance" not in rest:
         rest = ["--instance", spec.name, *rest]
-    return int(module.main(rest) or 0)
+    rc = int(module.main(rest) or 0)
+    # The service has undeclared everything, closed its session and flushed its files: leave now.
+    # Interpreter teardown with native zenoh threads around can hang (zenoh-python #434), and a
+    # service that hangs on exit gets SIGKILLed by the supervisor, which looks like a crash.
+    import logging
+    import os
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
 
 
 def run_router(args) -> int:
