@@ -248,6 +248,9 @@ class CalibrationInfo(Message):
     train_window: int
     horizon: int
     rows: list[CalibrationRow] = []
+    # Most revolutions of a rake before the detector scores (skip cap + window), at any MV/CR:
+    # blind advance = blind_periods x AV. None: a sample-count calibration (start_skip + window samples).
+    blind_periods: float | None = None
 
 
 class DetectorStatus(Message):

@@ -181,6 +181,11 @@ class Calibration:
             min_consecutive=self.min_consecutive, two_sided=self.two_sided, trend=self.trend,
             engine=engine or self.engine, score_window=self.score_window)
 
+    @property
+    def blind_periods(self) -> float | None:
+        """Most revolutions of any rake before the first scored sample; None for sample counts."""
+        return PeriodSizing.from_dict(self.sizing).blind_periods if self.sizing is not None else None
+
     def threshold_for(self, mv: float, rake_span: int | None = None, alpha: float | None = None) -> float:
         """The threshold of the MV row for another rake length / false-alarm rate (same rule)."""
         row = next(r for r in self.rows if abs(r.mv - mv) < 1e-9)
@@ -268,7 +273,9 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
                      f"max s {r.max_z_sustained:.2f}  EVT threshold {r.threshold_evt or math.nan:.2f}  "
                      f"({r.n_segments} segments)")
     best = choose_mv_star(rows, mv_rule)
-    best_counts = sizing.samples(best.t_prior) if sizing is not None else dict(
+    # With a sizing, start_skip is the most the data-driven rule may skip at MV* on this spiral, so
+    # start_skip + train_window stays what a planner must treat as blind (explorer, demo).
+    best_counts = _blind_counts(sizing.samples(best.t_prior)) if sizing is not None else dict(
         train_window=train_window, horizon=horizon, refit_every=refit_every,
         start_skip=DetectorConfig(1.0, 1.0, train_window=train_window, horizon=horizon, refit_every=refit_every,
                                   start_skip=start_skip).skip)
@@ -285,6 +292,10 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
                        sources=[r.source for r in runs], trend=trend, score_window=score_window,
                        threshold_rule=threshold_rule, mv_rule=mv_rule, alpha=alpha, rake_span=rake_span,
                        sizing=sizing.as_dict() if sizing is not None else None)
+
+
+def _blind_counts(counts: dict) -> dict:
+    return {**counts, "start_skip": DetectorConfig(1.0, 1.0, **counts).max_skip}
 
 
 def choose_mv_star(rows: list[CalibrationRow], rule: str = "tied_slowest") -> CalibrationRow:
@@ -380,6 +391,13 @@ def bootstrap_rmse_se(zs: list[np.ndarray], block: int, n_boot: int = BOOTSTRAP_
     return float(np.std(np.sqrt(sums[idx].sum(axis=1) / counts[idx].sum(axis=1)), ddof=1))
 
 
+def _skipped(row: CalibrationRow, cal: Calibration) -> str:
+    """Median samples skipped by the runs of a row (the data-driven start transient)."""
+    if not row.skipped:
+        return str(cal.start_skip)
+    return f"{int(np.median(row.skipped))}"
+
+
 def format_table(cal: Calibration) -> str:
     """Table-2-style text: one line per MV, the chosen MV* marked with '*'."""
     score = "|z|" if cal.two_sided else "z"
@@ -391,14 +409,22 @@ def format_table(cal: Calibration) -> str:
              f"{', trend' if cal.trend else ''}, score window {cal.score_window}, "
              f"MV rule {cal.mv_rule}, threshold rule {cal.threshold_rule}",
              f"{'':2}{'MV':>5} {'T_prior':>8} {'T_fit':>8} {'RMSE':>8} {'+-SE':>7} {'max ' + score:>8} {held:>12} "
-             f"{evt:>16} {'blocks>':>9} {'segments':>9}"]
+             f"{evt:>16} {'blocks>':>9} {'segments':>9} {'window':>7} {'skipped':>8}"]
     for r in cal.rows:
         mark = "*" if r.mv == cal.mv_star else " "
         blocks = f"{r.block_exceed:.2f}/{r.n_blocks}" if r.block_exceed is not None else "-"
         se = f"{r.rmse_se:7.4f}" if r.rmse_se is not None else f"{'-':>7}"
         evt_thr = f"{r.threshold_evt:16.2f}" if r.threshold_evt is not None else f"{'-':>16}"
         lines.append(f"{mark:2}{r.mv:5.2f} {r.t_prior:8.0f} {r.t_fit:8.1f} {r.rmse:8.4f} {se} "
-                     f"{r.max_z:8.2f} {r.max_z_sustained:12.2f} {evt_thr} {blocks:>9} {r.n_segments:9d}")
+                     f"{r.max_z:8.2f} {r.max_z_sustained:12.2f} {evt_thr} {blocks:>9} {r.n_segments:9d} "
+                     f"{r.train_window or cal.train_window:7d} {_skipped(r, cal):>8}")
     lines.append(f"MV* = {cal.mv_star:g}   T* = {cal.t_star:.0f} samples (fitted {cal.t_star_fit:.1f})   "
                  f"threshold = {cal.threshold:.2f}")
+    if cal.sizing is not None:
+        z = cal.sizing
+        lines.append(f"sizing (periods of each rake): window {z['train']:.2f}, horizon {z['horizon']:.2f}, refit "
+                     f"{z['refit']:.2f}, skip " + (f"data-driven 1..{z['transient_cap']:g}" if z['transient'] else
+                                                    f"{z['skip']:.2f}")
+                     + f"; blind <= {cal.blind_periods:.2f} revolutions = {100 * cal.blind_periods * cal.av:.1f} cm "
+                       f"at AV {cal.av:g} m")
     return "\n".join(lines)

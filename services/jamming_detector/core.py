@@ -97,8 +97,9 @@ class PeriodSizing:
     which are 4.6 / 2.3 / 1.1 periods only at MV 0.2 (11.4 cm of blind advance at MV 0.4, 20 cm at 0.7).
     The GP learns a periodic mean: its uncertainty is set by how many cycles the window repeats, not
     by how many samples. Defaults = the paper's counts at MV 0.2 (CR 0.02, AV 0.01). `transient`:
-    the skip ends where the one-period mean stops falling (core module docstring), at least one
-    period, at most `transient_cap` periods; otherwise a fixed `skip` periods. Floors keep a fit
+    the skip ends where the one-period mean stops falling (core module docstring): at least one
+    period (the first of the two compared), at most `transient_cap` periods; otherwise a fixed
+    `skip` periods (1.14: the paper's 500 samples at MV 0.2). Floors keep a fit
     well posed at fast rakes (few samples per period); ceilings bound the cost of slow ones."""
     train: float = DEFAULT_TRAIN_WINDOW / PAPER_PERIOD_SAMPLES      # 4.56
     horizon: float = DEFAULT_HORIZON / PAPER_PERIOD_SAMPLES         # 2.28
@@ -130,11 +131,18 @@ class PeriodSizing:
         refit = int(min(max(round(self.refit * period_samples), 1), horizon))
         p = int(round(period_samples))
         if self.transient:
+            # No fixed skip: the rule compares the first two periods already, so at least one is skipped.
             p = min(p, window)
-            return dict(train_window=window, horizon=horizon, refit_every=refit, start_skip=p,
+            return dict(train_window=window, horizon=horizon, refit_every=refit, start_skip=0,
                         transient_period=p, transient_cap=int(round(self.transient_cap * period_samples)))
         return dict(train_window=window, horizon=horizon, refit_every=refit,
                     start_skip=int(round(self.skip * period_samples)), transient_period=0, transient_cap=None)
+
+    @property
+    def blind_periods(self) -> float:
+        """Most revolutions before the first scored sample (capped skip + window; a rake short
+        enough per period to hit the min_train floor trains on more)."""
+        return (self.transient_cap if self.transient else self.skip) + self.train
 
     def as_dict(self) -> dict:
         return asdict(self)

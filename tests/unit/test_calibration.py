@@ -165,7 +165,8 @@ def test_period_sizing_scores_every_mv_with_the_same_periods_and_rakes_get_their
         assert all(n["start_skip"] <= s <= n["transient_cap"] for s in r.skipped)
     star = sizing.samples(sized.t_star)
     assert (sized.train_window, sized.horizon, sized.start_skip) == (star["train_window"], star["horizon"],
-                                                                      star["start_skip"])
+                                                                      star["transient_cap"])   # most skipped
+    assert sized.blind_periods == pytest.approx(sizing.transient_cap + sizing.train)
     sized.save(tmp_path / "c.json")
     back = Calibration.load(tmp_path / "c.json")
     cfg = back.detector_config(2 * CR, AV, 0.6)           # another spiral: its own prior period
@@ -184,3 +185,14 @@ def test_files_without_a_sizing_keep_their_sample_counts(cal, tmp_path):
     old = Calibration.load(tmp_path / "old.json")
     cfg = old.detector_config(0.01, 0.01, 0.7)
     assert (cfg.train_window, cfg.horizon, cfg.skip, cfg.transient_period) == (N, M, N // 4, 0)
+
+
+def test_an_upload_with_a_broken_sizing_is_rejected(cal):
+    from services.jamming_detector.calibration_store import CalibrationRejected, validate_calibration
+    from services.jamming_detector.core import PeriodSizing
+
+    good = {**cal.to_dict(), "material": "sand", "sizing": PeriodSizing().as_dict()}
+    assert validate_calibration(good, "sand").blind_periods == pytest.approx(PeriodSizing().blind_periods)
+    for bad in ({**PeriodSizing().as_dict(), "train": -1.0}, {"windows": 3}):
+        with pytest.raises(CalibrationRejected, match="unusable detector settings"):
+            validate_calibration({**good, "sizing": bad}, "sand")

@@ -146,3 +146,17 @@ def test_sim_calibration_hook(capsys):
         _assert_one_line_error(*run_cli(capsys, "calibrate", "--material", "sand"), "sim calibration not available")
     else:
         pytest.skip("sim calibration exists; its own tests cover it")
+
+
+def test_calibrate_reaches_the_papers_table_2_rules(tmp_path, capsys):
+    spec = f"{write_trace(tmp_path / 'a.csv', 0.4, seed=1)}:0.4"
+    out = tmp_path / "paper.json"
+    code, _, _ = run_cli(capsys, "calibrate", "--csv", spec, "--cr", str(CR), "--av", str(AV), *WINDOW_ARGS,
+                         "--out", str(out), "--threshold-rule", "paper", "--mv-rule", "paper", "--score-window", "1",
+                         "--alpha", "0.01", "--min-consecutive", "1")
+    cal = json.loads(out.read_text())
+    assert code == 0 and (cal["threshold_rule"], cal["mv_rule"], cal["score_window"], cal["alpha"]) == \
+        ("paper", "paper", 1, 0.01)
+    assert cal["threshold"] == max(r["max_z_sustained"] for r in cal["rows"] if r["mv"] == cal["mv_star"])
+    _assert_one_line_error(*run_cli(capsys, "calibrate", "--csv", spec, "--cr", "0.01", "--av", "0.01",
+                                    "--out", str(out), "--alpha", "2"), "--alpha must be in (0, 1)")

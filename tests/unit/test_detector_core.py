@@ -250,7 +250,7 @@ def test_period_sizing_is_the_papers_counts_at_mv_02_and_the_same_periods_at_eve
         n = PeriodSizing().samples(t)
         assert n["train_window"] / t == pytest.approx(2000 / PAPER_PERIOD_SAMPLES, rel=0.01)
         assert n["horizon"] / t == pytest.approx(1000 / PAPER_PERIOD_SAMPLES, rel=0.01)
-        assert n["transient_period"] == n["start_skip"] == round(t)
+        assert n["transient_period"] == round(t) and n["start_skip"] == 0
     tiny = PeriodSizing().samples(20.0)                   # floors keep a fast rake's fit well posed
     assert tiny["train_window"] == 256 and tiny["horizon"] == 64
     with pytest.raises(ValueError):
