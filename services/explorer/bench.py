@@ -89,10 +89,11 @@ def run_job(job: dict) -> dict:
     safety = SafetyPolicy(blind_m=blind_advance_m(dc.skip + dc.train_window, "spiral", CR, AV, MV, dc.fs))
     config = ExplorerConfig(bounds=bounds, x_init=(bounds[0][0] + 0.01, bounds[1][0] + 0.01), max_slides=budget,
                             cr=CR, seed=job["seed"], presence_offset_m=PRESENCE_OFFSET_M.get(scene.material.name, 0.0),
-                            map=MapConfig(max_zero_obs=300))
+                            map=MapConfig(max_zero_obs=300),
+                            container=((scene.bed.x_min, scene.bed.x_max), (scene.bed.y_min, scene.bed.y_max)))
     planner = (Explorer if job["planner"] == "bpes" else RasterPlanner)(config, safety)
     truth = rasterize(truth_shapes(scene), planner.map.grid)
-    ious, first_alarm, done = {}, None, "step cap"
+    ious, first_alarm, done, trace = {}, None, "step cap", []
     for _ in range(config.max_slides * config.max_actions_per_slide + 1):
         action = planner.next_action()
         if isinstance(action, Done):
@@ -104,6 +105,8 @@ def run_job(job: dict) -> dict:
         before = planner.slides_done
         outcome = world.rake(action.start, action.goal, action.kind)
         planner.report(outcome)
+        if job.get("trace"):
+            trace.append(_trace_row(planner, action, outcome, world))
         if planner.slides_done > before:
             if outcome.alarm and first_alarm is None:
                 first_alarm = planner.slides_done
@@ -124,7 +127,22 @@ def run_job(job: dict) -> dict:
             "iou": {str(k): v for k, v in sorted(ious.items())}, "collisions": world.collisions,
             "first_alarm_slide": first_alarm, "alarms": len(planner.map.presence_points), "done": done,
             "median_gap_at_alarm_near_object_m": round(float(sorted(gaps)[len(gaps) // 2]), 4) if gaps else None,
-            "sim_time_s": round(world.sim_time_s, 1), "wall_s": round(time.perf_counter() - t0, 1)}
+            "sim_time_s": round(world.sim_time_s, 1), "wall_s": round(time.perf_counter() - t0, 1),
+            **({"trace": trace} if job.get("trace") else {})}
+
+
+def _trace_row(planner, action, outcome, world) -> dict:
+    """Ground-truth diagnostics of one rake (job["trace"]: development only, never fed back)."""
+    rec = world.records[-1]
+    stop = outcome.stop_xy
+    return {"slide": planner.slides_done, "reason": action.reason, "start": _r(action.start), "goal": _r(action.goal),
+            "alarm": outcome.alarm, "stop": _r(stop), "collided": outcome.collided,
+            "gap_at_stop_m": round(rec.gap_at_stop_m, 4), "wall_m": round(world.scene.bed.wall_distance(*stop), 4),
+            "scored_from_m": rec.scored_from_m, "contact_at_m": rec.contact_at_m}
+
+
+def _r(p) -> list:
+    return [round(float(p[0]), 3), round(float(p[1]), 3)]
 
 
 def bench_explore(args) -> dict:

@@ -216,13 +216,12 @@ class ExplorerService(Service):
     def check_safe(self, ex: Explorer, action: Rake) -> str:
         """'' if the core's safety rule admits the action now, else why not."""
         c = ex.config
-        first = ex.slides_done == 0 and action.start == c.x_init
-        exempt = action.start == c.x_init       # x_init and its blind stretch are assumed free (core rule)
+        first = ex.slides_done == 0 and action.start == c.x_init   # x_init and its blind stretch: assumed free
         if action.penetrate_at is not None and not first:
             v = ex.safety.check_penetration(action.penetrate_at)
             if not v.ok:
                 return f"penetration at {action.penetrate_at}: {v.reason}"
-        safe_goal = ex.safety.clip_rake(action.start, action.goal, action.kind, c.cr, blind_rule=not exempt)
+        safe_goal = ex.safety.clip_rake(action.start, action.goal, action.kind, c.cr, blind_rule=not first)
         if safe_goal is None or math.dist(safe_goal, action.goal) > GOAL_TOLERANCE_M:
             return f"rake {action.start} -> {action.goal} leaves the safe clip ({safe_goal})"
         return ""

@@ -30,7 +30,8 @@ def _truth_ring(shape) -> np.ndarray:
 
 
 def plot_map(state: dict, truth_shapes=(), path=None, title: str = "") -> bytes:
-    """PNG bytes: [mean | variance], true outline dashed white, estimate solid, path dotted."""
+    """PNG bytes: [mean | variance], true outline dashed white, estimate solid, path dotted; presence
+    points filled when confirmed (the outline's evidence), hollow otherwise."""
     g = state["grid"]
     extent = (g["x0"] - g["dx"] / 2, g["x0"] + g["dx"] * (g["nx"] - 0.5),
               g["y0"] - g["dx"] / 2, g["y0"] + g["dx"] * (g["ny"] - 0.5))
@@ -50,7 +51,10 @@ def plot_map(state: dict, truth_shapes=(), path=None, title: str = "") -> bytes:
             seg = np.asarray(segment, dtype=float).reshape(-1, 2)
             ax.plot(seg[:, 0], seg[:, 1], ":", color="0.85", lw=0.6)
         pp = np.asarray(state.get("presence_points", []), dtype=float).reshape(-1, 2)
-        ax.plot(pp[:, 0], pp[:, 1], "k^", ms=4)
+        confirmed = np.zeros(len(pp), dtype=bool)
+        confirmed[list(state.get("confirmed_presence", range(len(pp))))] = True
+        ax.plot(pp[confirmed, 0], pp[confirmed, 1], "k^", ms=4)             # outline evidence
+        ax.plot(pp[~confirmed, 0], pp[~confirmed, 1], "^", mfc="none", mec="k", ms=4)   # unconfirmed / wall
         ax.set_xlim(extent[0], extent[1])
         ax.set_ylim(extent[2], extent[3])
         ax.set_aspect("equal")

@@ -18,6 +18,9 @@ Choices (why):
   than `max_zero_obs` remain the cell is coarsened (1.5, 2, 3 cm) so fit and suggest stay bounded.
   Presence points (7) are never thinned. The optimiser is rebuilt from the thinned set at every
   update (bayes_opt cannot forget points), seeded with `seed + update_index` for determinism.
+- Estimate mean (`estimate_mean`): the same GP posterior mean (same kernel, same thinned zeros)
+  with only a chosen subset of the presence points, in closed form with numpy. The explorer
+  drives EI and safety with every alarm (conservative) but outlines from confirmed ones only.
 """
 from __future__ import annotations
 
@@ -173,6 +176,22 @@ class PresenceMap:
         self.mean = np.asarray(mean).reshape(shape)
         self.var = (np.asarray(std) ** 2).reshape(shape)
 
+    def estimate_mean(self, keep_presence) -> np.ndarray:
+        """[ny, nx] posterior mean fitted on the thinned zeros and the presence points whose
+        index (in `presence_points`) is in keep_presence; the kernel and noise of the map."""
+        pts, y = self.observations()
+        n_zero = int((y == ABSENCE).sum())
+        keep = set(int(k) for k in keep_presence)
+        rows = np.r_[np.arange(n_zero), [n_zero + k for k in range(len(self._presence)) if k in keep]].astype(int)
+        pts, y = pts[rows], y[rows]
+        if len(y) == 0 or not (y > 0).any():
+            return np.zeros((self.grid.ny, self.grid.nx))
+        c = self.config
+        k_xx = c.signal_var * np.exp(-_sq_dist(pts, pts) / (2 * c.length_scale_m ** 2))
+        alpha = np.linalg.solve(k_xx + (c.noise_var + 1e-8) * np.eye(len(y)), y)
+        k_gx = c.signal_var * np.exp(-_sq_dist(self._grid_points, pts) / (2 * c.length_scale_m ** 2))
+        return (k_gx @ alpha).reshape(self.grid.ny, self.grid.nx)
+
     # -- queries on the cached grids ----------------------------------------------------------
     def mean_at(self, xy) -> np.ndarray:
         j, i = self.grid.index_of(xy)
@@ -197,3 +216,7 @@ class PresenceMap:
     def in_bounds(self, xy, margin: float = 0.0) -> bool:
         (xmin, xmax), (ymin, ymax) = self.bounds
         return bool(xmin - margin <= xy[0] <= xmax + margin and ymin - margin <= xy[1] <= ymax + margin)
+
+
+def _sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)

@@ -13,7 +13,10 @@ Rule (onboard autonomy must never hit what it looks for):
   that has been raked is known free even if it is behind an alarm).
 - A rake (always run with the detector armed) may explore TOWARD a likely region but not through
   it: its goal is clipped to the last axis point whose swept area (the spiral's circle of radius
-  CR beside the axis, or the line itself) is still below the likely threshold. A rake starting in
+  CR beside the axis, or the line itself) is still below the likely threshold and inside the
+  search area. The search area is kept away from the container walls on purpose (text S8: the
+  walls load the failure wedge like an object), so a band leaving it counts as a likely region:
+  the rod stays where an alarm means an object. A rake starting in
   a likely region (right after an alarm) is allowed only if it leaves it within sensing_radius of
   travel. Rakes shorter than `min_rake_m` after clipping are denied.
 - Blind stretch: the GRAINS detector scores nothing before its first training window is full
@@ -21,8 +24,10 @@ Rule (onboard autonomy must never hit what it looks for):
   AV 1 cm spiral at MV 0.3). A rake may therefore only begin on ground already known free: the
   band its first `blind_m` sweeps must be explored (GP variance below `explored_var_fraction` of
   the prior) and not near a likely object, and the rake must reach `min_rake_m` past the blind
-  stretch. The explorer's first rake from x_init is exempt (the paper's assumption that x_init
-  is free, extended to its blind stretch); `blind_m` = 0 turns the rule off (an oracle detector).
+  stretch. Only the explorer's very first rake from x_init is exempt (the paper's assumption that
+  x_init is free, extended to that one rake's blind stretch); later rakes from x_init are not (in
+  the cassia bench a restart fan from x_init swept its box, 9 cm away, blind and hit it).
+  `blind_m` = 0 turns the rule off (an oracle detector).
 """
 from __future__ import annotations
 
@@ -116,10 +121,13 @@ class SafetyPolicy:
                                for a in np.linspace(0.0, 2 * np.pi, 8, endpoint=False)]
         else:
             probes = [axis]
+        (xmin, xmax), (ymin, ymax) = self._map.bounds
+        tol = grid.dx / 2
         hit = np.zeros(n_pts, dtype=bool)
         for p in probes:
             j, i = grid.index_of(p)
-            hit |= self._likely[j, i]
+            outside = (p[:, 0] < xmin - tol) | (p[:, 0] > xmax + tol) | (p[:, 1] < ymin - tol) | (p[:, 1] > ymax + tol)
+            hit |= self._likely[j, i] | outside
         return axis, hit
 
     def blind_stretch_free(self, start, goal, kind: str, cr: float) -> bool:

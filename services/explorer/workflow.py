@@ -49,6 +49,12 @@ XY = tuple[float, float]
 # 2.7 cm, + the rod radius 0.5 cm, rounded to 3 cm; the others scaled by their jamming length
 # against sand's (services/sim/materials.py). The value of ExplorerConfig.presence_offset_m.
 PRESENCE_OFFSET_M = {"sand": 0.03, "cat_litter": 0.032, "cassia_seed": 0.02, "soybean": 0.013}
+# Restart candidates scanned (nearest first) for `restart_pool` that admit a rake: with a blind
+# stretch only points deep inside raked ground do, often far from the probe.
+RESTART_SCAN = 60
+# With a blind stretch a rake must start along raked ground: besides random cells, goals on the
+# area's edge every 360/N_EDGE_DIRECTIONS degrees around the start (the admissible cone is narrow).
+N_EDGE_DIRECTIONS = 24
 MIN_PATH_EI = 1e-3     # EI summed along a rake (target units x m) below which it explores nothing new
 
 
@@ -108,12 +114,23 @@ class ExplorerConfig:
     restart: Literal["nearest", "init"] = "nearest"
     n_goal_candidates: int = 96
     keep_fraction: float = 0.5       # BO goal kept if the safety clip leaves this much of it
-    restart_pool: int = 8            # safe restart points scored (nearest first)
+    restart_pool: int = 8            # restart points with an admissible rake scored (nearest first)
     max_actions_per_slide: int = 4
     # Where a 7 goes: the stop point advanced by this much along the heading at the stop (the
     # expected sensing range: rod centre to object surface, see PRESENCE_OFFSET_M), so presence
     # marks the object, not the probe's stop several cm before it. 0 = at the stop (the paper).
     presence_offset_m: float = 0.0
+    # Outline evidence (EI and safety use every alarm; the outline only alarms that pass these):
+    # an alarm is confirmed when another alarm, from a rake approaching at least
+    # confirm_angle_deg away from its heading, put its 7 within confirm_radius_m (one object's
+    # size: bench objects are 4-8 cm). A false alarm (fresh wake, a grain-collision burst) is not
+    # repeated from another direction; an object is. Alarms raised with the rod within
+    # wall_influence_m of the container (`container`, the sandbox's inner walls, None = unknown)
+    # are the wall's (its failure wedge reaches ~2 rake depths) and never outline anything.
+    confirm_radius_m: float = 0.08
+    confirm_angle_deg: float = 20.0
+    container: tuple[tuple[float, float], tuple[float, float]] | None = None
+    wall_influence_m: float = 0.08
     seed: int = 0
     map: MapConfig = MapConfig()
 
@@ -139,6 +156,8 @@ class _Planner:
         self.collisions = 0
         self.failed_penetrations: list[XY] = []
         self.paths: list[list[XY]] = []
+        self.alarm_headings: list[XY] = []       # unit approach direction of each presence point
+        self.alarm_stops: list[XY] = []
         self._refresh()
         self._pending: Action | None = None
 
@@ -169,6 +188,10 @@ class _Planner:
         self.map.add_absence(samples if samples else np.zeros((0, 2)))
         if outcome.alarm:
             self.map.add_presence(self.presence_point(action, outcome))
+            u = outcome.heading if outcome.heading is not None else np.subtract(action.goal, action.start)
+            n = max(float(np.hypot(*u)), 1e-12)
+            self.alarm_headings.append((float(u[0] / n), float(u[1] / n)))
+            self.alarm_stops.append(_xy(outcome.stop_xy))
             self.safety.add_shadow(outcome.stop_xy, np.subtract(action.goal, action.start))
         self._refresh()
 
@@ -198,11 +221,36 @@ class _Planner:
         self._pending = self._after_rake(action, outcome)
 
     # -- estimate and serialisation -----------------------------------------------------------
+    def near_wall(self, xy) -> bool:
+        box = self.config.container
+        if box is None:
+            return False
+        (x0, x1), (y0, y1) = box
+        return min(xy[0] - x0, x1 - xy[0], xy[1] - y0, y1 - xy[1]) < self.config.wall_influence_m
+
+    def confirmed_presence(self) -> list[int]:
+        """Indices of the presence points the outline uses (see ExplorerConfig: confirmation)."""
+        c = self.config
+        pts = self.map.presence_points
+        ok = [not self.near_wall(s) for s in self.alarm_stops]
+        cos_min = math.cos(math.radians(c.confirm_angle_deg))
+        out = []
+        for k, p in enumerate(pts):
+            if ok[k] and any(ok[j] and j != k and _dist(p, pts[j]) <= c.confirm_radius_m
+                             and float(np.dot(self.alarm_headings[k], self.alarm_headings[j])) <= cos_min
+                             for j in range(len(pts))):
+                out.append(k)
+        return out
+
+    def estimate_mean(self) -> np.ndarray:
+        """The outline's posterior mean: every zero, confirmed presence points only."""
+        return self.map.estimate_mean(self.confirmed_presence())
+
     def outlines(self) -> list[np.ndarray]:
-        return outlines(self.map.mean, self.map.grid)
+        return outlines(self.estimate_mean(), self.map.grid)
 
     def object_mask(self) -> np.ndarray:
-        return object_mask(self.map.mean)
+        return object_mask(self.estimate_mean())
 
     def map_update(self, encoding: Literal["list", "f16"] = "list") -> dict:
         """Plain-dict map message (the service wraps it in a pydantic model)."""
@@ -225,6 +273,7 @@ class _Planner:
             "outline_threshold": OUTLINE_FRACTION * PRESENCE,
             "observations": int(len(y)),
             "presence_points": [list(p) for p in self.map.presence_points],
+            "confirmed_presence": self.confirmed_presence(),
             "collisions": self.collisions,
         }
 
@@ -283,7 +332,7 @@ class Explorer(_Planner):
         pts = self.map.grid.points()
         goals = list(pts[self.rng.choice(len(pts), size=min(c.n_goal_candidates, len(pts)), replace=False)])
         if self.safety.blind_m > 0:
-            goals += self._along_path_goals(start)
+            goals += self._along_path_goals(start) + self._edge_goals(start)
         best, best_score = None, -np.inf
         for g in goals:
             clipped = self.safety.clip_rake(start, g, c.kind, c.cr, blind_rule)
@@ -309,6 +358,18 @@ class Explorer(_Planner):
                         ((start[0], u[0], xmin, xmax), (start[1], u[1], ymin, ymax)) if abs(du) > 1e-12)
                 if t > self.safety.min_rake_m:
                     out.append(_xy(np.asarray(start) + t * u))
+        return out
+
+    def _edge_goals(self, start: XY) -> list[XY]:
+        """Points where rays from start, N_EDGE_DIRECTIONS evenly spaced, leave the search area."""
+        (xmin, xmax), (ymin, ymax) = self.config.bounds
+        out = []
+        for a in np.linspace(0.0, 2 * np.pi, N_EDGE_DIRECTIONS, endpoint=False):
+            u = (math.cos(a), math.sin(a))
+            t = min(((hi - p) / du if du > 0 else (lo - p) / du) for p, du, lo, hi in
+                    ((start[0], u[0], xmin, xmax), (start[1], u[1], ymin, ymax)) if abs(du) > 1e-12)
+            if t > self.safety.min_rake_m:
+                out.append(_xy(np.asarray(start) + t * np.asarray(u)))
         return out
 
     def _path_ei(self, ei: np.ndarray, start: XY, goal: XY) -> float:
@@ -406,30 +467,28 @@ class Explorer(_Planner):
             order = [c.x_init] + self.penetrations[:1]
         else:
             here = self.paths[-1][-1] if self.paths else c.x_init
-            # every 3rd raked sample (~3 cm apart) is enough candidates and keeps the sort cheap
-            order = sorted(visited[::3], key=lambda p: _dist(p, here))
+            # one raked point per 2 cm cell (first visited) is enough candidates and spreads them
+            # over all raked ground, so the far ones that admit a blind stretch are scanned too
+            cells: dict[tuple[int, int], XY] = {}
+            for p in visited:
+                cells.setdefault((int(p[0] // 0.02), int(p[1] // 0.02)), p)
+            order = sorted(cells.values(), key=lambda p: _dist(p, here))
         return [_xy(p) for p in order]
 
     def _restart(self, why: str) -> Action:
         """Leave the GM; penetrate at the best of the first `restart_pool` safe candidates."""
         self.position = None
         best, best_score = None, -np.inf
-        tried = 0
-        for p in self.restart_candidates():
-            if tried >= self.config.restart_pool:
+        admissible = 0
+        for p in self.restart_candidates()[:RESTART_SCAN]:
+            if admissible >= self.config.restart_pool:
                 break
             if self._failed_near(p) or not self.safety.check_penetration(p).ok:
                 continue
-            tried += 1
             goal, score = self._goal_from(p)
+            admissible += int(goal is not None)
             if goal is not None and score > best_score:
                 best, best_score = (p, goal), score
-        if self.safety.blind_m > 0 and self.safety.check_penetration(self.config.x_init).ok:
-            # With a blind stretch few raked points admit a rake: x_init's neighbourhood (blind_m
-            # around it) is assumed free, as for the first rake, so rakes may also fan out from it.
-            goal, score = self._goal_from(self.config.x_init, blind_rule=False)
-            if goal is not None and score > best_score:
-                best, best_score = (self.config.x_init, goal), score
         if best is None:
             return Done(f"no safe restart ({why})")
         return Rake(best[0], best[1], self.config.kind, penetrate_at=best[0], reason=f"restart: {why}")

@@ -10,6 +10,7 @@ import pytest
 from services.explorer.main import ExplorerService
 from shared.bus import FakeNetwork
 from shared.clock import ManualClock
+from shared.trajectory import TrajectorySpec, waypoints
 from shared.messages import (CalibrationInfo, DetectorStatus, ExploreCommand, JammingAlarm, ProbeState, RakeCommand,
                              RakeOutcome, RakeResult, RakeState)
 
@@ -26,6 +27,7 @@ class FakeArm:
         self.result = self.bus.publisher("rake_result")
         self.alarm = self.bus.publisher("alarm")
         self.commands: list[RakeCommand] = []
+        self.results: list[tuple[float, float]] = []   # stop of each answered rake
         self.alarm_on, self.fault_on = set(alarm_on), set(fault_on)
         self.bus.subscribe("rake_cmd", lambda c, _k: threading.Thread(target=self._run, args=(c,)).start())
 
@@ -35,21 +37,22 @@ class FakeArm:
         if k in self.fault_on:
             self.result.put(RakeResult(rake_id=cmd.rake_id, outcome=RakeOutcome.STALE_FORCE, reason="no force"))
             return
-        s, g = np.asarray(cmd.start), np.asarray(cmd.goal)
-        length = float(np.hypot(*(g - s)))
+        # the commanded path (the spiral sweeps its band, as the explorer's safety rule expects)
+        wp = waypoints(TrajectorySpec(cmd.kind, cmd.start, cmd.goal, cmd.mv, cmd.cr, cmd.av), rate_hz=20.0)
         stop_at = 0.5 if k in self.alarm_on else 1.0
-        n = max(2, int(length * stop_at / 0.005))
-        u = (g - s) / length
-        for i in range(n + 1):
-            p = s + (g - s) * stop_at * i / n
-            self.state.put(ProbeState(x=p[0], y=p[1], z=-cmd.depth, vx=u[0] * 0.02, vy=u[1] * 0.02,
-                                      state=RakeState.RAKING, rake_id=cmd.rake_id, path_s_m=length * stop_at * i / n))
-        stop = s + (g - s) * stop_at
+        n = max(2, int(np.searchsorted(wp.s_m, wp.s_m[-1] * stop_at)))
+        for i in range(0, n, 2):
+            vx, vy = wp.x_m[i + 1] - wp.x_m[i], wp.y_m[i + 1] - wp.y_m[i]
+            self.state.put(ProbeState(x=wp.x_m[i], y=wp.y_m[i], z=-cmd.depth, vx=vx, vy=vy,
+                                      state=RakeState.RAKING, rake_id=cmd.rake_id, path_s_m=wp.s_m[i]))
+        stop = np.array([wp.x_m[n], wp.y_m[n]])
+        length = float(wp.s_m[n]) / stop_at
         outcome = RakeOutcome.REACHED_GOAL
         if k in self.alarm_on:
             self.alarm.put(JammingAlarm(rake_id=cmd.rake_id, x=stop[0], y=stop[1], z_score=5.0, score=4.9, threshold=4.7, f_xy=3.0,
                                         mu=1.0, sigma=0.2, trigger_seq=1, sample_ns=0))
             outcome = RakeOutcome.STOPPED_BY_DETECTOR
+        self.results.append((float(stop[0]), float(stop[1])))
         self.result.put(RakeResult(rake_id=cmd.rake_id, outcome=outcome, start=cmd.start,
                                    stop_xy=(float(stop[0]), float(stop[1])), path_s_m=length * stop_at))
 
@@ -75,7 +78,7 @@ def explore(net, svc, slides=3):
 
 def test_fake_rake_sequence_updates_the_map_with_zeros_every_cm_and_a_seven_at_the_alarm():
     net = FakeNetwork()
-    arm = FakeArm(net, alarm_on={0})
+    arm = FakeArm(net, alarm_on={1})   # the second rake: the first, cut short, leaves no admissible next one
     svc = service(net)
     statuses = explore(net, svc, slides=3)
     assert statuses[-1].state == "done" and statuses[-1].slides_done == 3
@@ -83,14 +86,15 @@ def test_fake_rake_sequence_updates_the_map_with_zeros_every_cm_and_a_seven_at_t
     assert [m.slides_done for m in maps] == [1, 2, 3]
     assert all(len(m.mean) == m.nx * m.ny == len(m.var) for m in maps)
     obs = net.messages("observation")
-    first = [o for o in obs if o.slide == 1]
-    zeros = [o for o in first if o.value == 0.0]
-    sevens = [o for o in first if o.value == 7.0]
+    second = [o for o in obs if o.slide == 2]
+    zeros = [o for o in second if o.value == 0.0]
+    sevens = [o for o in second if o.value == 7.0]
     assert len(sevens) == 1
     steps = np.hypot(*np.diff([(o.x, o.y) for o in zeros], axis=0).T)
-    assert np.all(steps > 0.009) and np.all(steps < 0.0125)       # one 0 per cm of raked path
-    cmd0 = arm.commands[0]
-    stop = np.add(cmd0.start, np.subtract(cmd0.goal, cmd0.start) * 0.5)
+    # one 0 per cm of raked path (chords of the spiral, sampled at the fake arm's coarse states)
+    assert np.all(steps > 0.007) and np.all(steps < 0.0125)
+    assert not [o for o in obs if o.slide == 1 and o.value == 7.0]
+    stop = np.asarray(arm.results[1])
     # the 7 sits past the stop by the sand sensing range, along the heading
     assert math.dist((sevens[0].x, sevens[0].y), stop) == pytest.approx(0.03, abs=1e-6)
     assert all(c.mv == 0.3 and c.cr == 0.02 and c.requester == "explorer" for c in arm.commands)
