@@ -102,6 +102,7 @@ class PresenceMap:
         self._grid_points = self.grid.points()
         self._zeros: dict[tuple[int, int], tuple[float, float]] = {}   # 1 cm cell -> first point
         self._presence: list[tuple[float, float]] = []
+        self._raked: list[tuple[float, float]] = []   # every zero, unthinned: where the rod has been
         self.updates = 0
         self.mean = np.zeros((self.grid.ny, self.grid.nx))
         self.var = np.full((self.grid.ny, self.grid.nx), config.signal_var + config.noise_var)
@@ -113,11 +114,17 @@ class PresenceMap:
     def add_absence(self, points) -> None:
         """Zeros at raked positions (one per 1 cm cell is kept; later ones in a cell are dropped)."""
         for x, y in np.atleast_2d(np.asarray(points, dtype=float)).reshape(-1, 2):
+            self._raked.append((float(x), float(y)))
             key = (int(np.floor(x / ZERO_CELLS_M[0])), int(np.floor(y / ZERO_CELLS_M[0])))
             self._zeros.setdefault(key, (float(x), float(y)))
 
     def add_presence(self, xy) -> None:
         self._presence.append((float(xy[0]), float(xy[1])))
+
+    @property
+    def raked_points(self) -> np.ndarray:
+        """Every raked (zero) position, unthinned, shape (n, 2)."""
+        return np.array(self._raked, dtype=float).reshape(-1, 2)
 
     @property
     def presence_points(self) -> list[tuple[float, float]]:

@@ -23,7 +23,8 @@ Rule (onboard autonomy must never hit what it looks for):
   (start skip + window samples: 40 s, i.e. `blind_m` of axis advance, 8.6 cm for a CR 2 cm,
   AV 1 cm spiral at MV 0.3). A rake may therefore only begin on ground already known free: the
   band its first `blind_m` sweeps must be explored (GP variance below `explored_var_fraction` of
-  the prior) and not near a likely object, and the rake must reach `min_rake_m` past the blind
+  the prior) and not on a likely object (next to one is fine: the rod only occupies its band), and
+  the rake must reach `min_rake_m` past the blind
   stretch. Only the explorer's very first rake from x_init is exempt (the paper's assumption that
   x_init is free, extended to that one rake's blind stretch); later rakes from x_init are not (in
   the cassia bench a restart fan from x_init swept its box, 9 cm away, blind and hit it).
@@ -35,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from .presence_map import PRESENCE, PresenceMap
 
@@ -63,6 +65,10 @@ class SafetyPolicy:
     min_rake_m: float = 0.02
     axis_step_m: float = 0.005
     blind_m: float = 0.0
+    # A blind band point is explored if a raked sample lies this close: samples are ~1 cm apart
+    # along loops ~1 cm apart, so a swept band has one within ~0.9 cm of every probe point, while
+    # ground beside a band (which a GP variance threshold would still call explored) has none.
+    swept_radius_m: float = 0.01
     shadows: list[Shadow] = field(default_factory=list)
 
     # -- per-update precomputation --------------------------------------------------------------
@@ -72,7 +78,8 @@ class SafetyPolicy:
         likely = ndimage.binary_fill_holes(pmap.mean > self.likely_fraction * PRESENCE)
         self._likely = likely
         self._near_likely = ndimage.binary_dilation(likely, structure=_disc(self.sensing_radius, pmap.grid.dx))
-        self._known_free = (pmap.var < self.explored_var_fraction * pmap.prior_var) & ~self._near_likely
+        raked = pmap.raked_points
+        self._raked_tree = cKDTree(raked) if len(raked) else None
 
     @property
     def likely_mask(self) -> np.ndarray:
@@ -105,45 +112,45 @@ class SafetyPolicy:
             return Verdict(False, "unexplored shadow of a proximity point")
         return Verdict(True)
 
-    def swept_likely(self, start, goal, kind: str, cr: float) -> tuple[np.ndarray, np.ndarray]:
-        """Axis points start->goal and whether each one's swept area touches a likely cell."""
+    def _axis(self, start, goal) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         s, g = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
         length = float(np.hypot(*(g - s)))
         n_pts = max(2, int(np.ceil(length / self.axis_step_m)) + 1)
-        axis = s + np.linspace(0.0, 1.0, n_pts)[:, None] * (g - s)
+        return s, g, s + np.linspace(0.0, 1.0, n_pts)[:, None] * (g - s)
+
+    def swept_likely(self, start, goal, kind: str, cr: float) -> tuple[np.ndarray, np.ndarray]:
+        """Axis points start->goal and whether each one's swept area touches a likely cell or
+        leaves the search area."""
+        s, g, axis = self._axis(start, goal)
         grid = self._map.grid
-        if kind == "spiral" and length > 0:
-            u = (g - s) / length
-            left = np.array([-u[1], u[0]])
-            # The trochoid sweeps a circle of radius CR centred CR to the left of the axis.
-            centre = axis + left * cr
-            probes = [axis] + [centre + cr * (np.cos(a) * u + np.sin(a) * left)
-                               for a in np.linspace(0.0, 2 * np.pi, 8, endpoint=False)]
-        else:
-            probes = [axis]
         (xmin, xmax), (ymin, ymax) = self._map.bounds
         tol = grid.dx / 2
-        hit = np.zeros(n_pts, dtype=bool)
-        for p in probes:
+        hit = np.zeros(len(axis), dtype=bool)
+        for p in _probes(axis, s, g, kind, cr):
             j, i = grid.index_of(p)
             outside = (p[:, 0] < xmin - tol) | (p[:, 0] > xmax + tol) | (p[:, 1] < ymin - tol) | (p[:, 1] > ymax + tol)
             hit |= self._likely[j, i] | outside
         return axis, hit
 
     def blind_stretch_free(self, start, goal, kind: str, cr: float) -> bool:
-        """True if the band swept by the first blind_m of start->goal is explored and free."""
+        """True if the band swept by the first blind_m of start->goal is explored (a raked sample
+        within swept_radius_m of every probe point) and free (no probe on a likely cell). Next to
+        a likely region is fine: the rod only occupies its band. Raked ground just outside the
+        search area counts: the first rake from x_init may sweep such a band, and the detector
+        raises nothing (no wall alarm) while blind."""
         s, g = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
         length = float(np.hypot(*(g - s)))
         if self.blind_m <= 0 or length == 0:
             return True
-        end = s + (g - s) * min(1.0, self.blind_m / length)
-        known = self._known_free
-        saved, self._likely = self._likely, ~known     # reuse the swept-band geometry on "not known free"
-        try:
-            _axis, hit = self.swept_likely(s, end, kind, cr)
-        finally:
-            self._likely = saved
-        return not hit.any()
+        if self._raked_tree is None:
+            return False
+        s, g, axis = self._axis(s, s + (g - s) * min(1.0, self.blind_m / length))
+        for p in _probes(axis, s, g, kind, cr):
+            near, _ = self._raked_tree.query(p, distance_upper_bound=self.swept_radius_m)
+            j, i = self._map.grid.index_of(p)
+            if np.isinf(near).any() or self._likely[j, i].any():
+                return False
+        return True
 
     def clip_rake(self, start, goal, kind: str = "spiral", cr: float = 0.02,
                   blind_rule: bool = True) -> tuple[float, float] | None:
@@ -177,6 +184,19 @@ def blind_advance_m(unscored_samples: int, kind: str, cr: float, av: float, mv: 
     if kind == "spiral":
         return unscored_samples / period_prior_samples(cr, av, mv, fs) * av
     return unscored_samples / fs * speed_m_s(mv)
+
+
+def _probes(axis: np.ndarray, s: np.ndarray, g: np.ndarray, kind: str, cr: float) -> list[np.ndarray]:
+    """Points standing for the area swept beside each axis point: the axis, and for a spiral
+    8 points of the circle it sweeps (radius CR, centred CR to the left of the axis)."""
+    length = float(np.hypot(*(g - s)))
+    if kind != "spiral" or length == 0:
+        return [axis]
+    u = (g - s) / length
+    left = np.array([-u[1], u[0]])
+    centre = axis + left * cr
+    return [axis] + [centre + cr * (np.cos(a) * u + np.sin(a) * left)
+                     for a in np.linspace(0.0, 2 * np.pi, 8, endpoint=False)]
 
 
 def _disc(radius: float, dx: float) -> np.ndarray:

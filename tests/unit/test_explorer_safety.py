@@ -117,3 +117,59 @@ def test_swap_candidate_inside_the_shadow_is_pushed_out_of_it():
     assert isinstance(b, Rake)
     assert math.dist(b.penetrate_at, (0.22, 0.02)) >= ex.safety.shadow_length
     assert ex.safety.check_penetration(b.penetrate_at).ok
+
+
+def spiral_samples(start, goal, cr=0.02, av=0.01, spacing=0.01) -> list[tuple[float, float]]:
+    """Rod positions every ~`spacing` of path of a spiral rake (circle of radius cr, centred cr left
+    of the axis, advancing av per turn), like SimWorld's path_xy_samples."""
+    s, g = np.asarray(start, float), np.asarray(goal, float)
+    length = float(np.hypot(*(g - s)))
+    u = (g - s) / length
+    left = np.array([-u[1], u[0]])
+    dphi = spacing / cr
+    phis = np.arange(0.0, 2 * np.pi * length / av, dphi)
+    centres = s + left * cr + np.outer(phis / (2 * np.pi) * av, u)
+    # phase pi: the rod starts on the axis
+    rod = centres + cr * (np.outer(np.cos(phis + np.pi), u) + np.outer(np.sin(phis + np.pi), left))
+    return [(float(x), float(y)) for x, y in rod]
+
+
+def test_blind_stretch_free_on_a_raked_band_even_beside_a_likely_region_not_beside_the_band():
+    m = PresenceMap(BOUNDS, MapConfig(max_zero_obs=400))
+    m.add_absence(spiral_samples((0.05, 0.10), (0.30, 0.10)))    # band y 0.10..0.14
+    m.add_presence((0.20, 0.175))                                 # an object just above the band
+    m.update()
+    s = policy(m, blind_m=0.10)
+    assert s.check_penetration((0.05, 0.10)).ok
+    # re-raking the band: explored and free along its blind stretch, though within sensing range
+    # of the likely region (the rod only occupies its band)
+    assert s.blind_stretch_free((0.05, 0.10), (0.30, 0.10), "spiral", 0.02)
+    assert s.blind_stretch_free((0.30, 0.14), (0.05, 0.14), "spiral", 0.02)     # reversed, same band
+    # beside the band: the GP variance is low there, but the rod has never been there
+    assert not s.blind_stretch_free((0.05, 0.135), (0.30, 0.135), "spiral", 0.02)
+    assert not s.blind_stretch_free((0.05, 0.08), (0.30, 0.08), "spiral", 0.02)
+
+
+def test_after_a_first_rake_alarm_the_explorer_rakes_again_along_the_explored_first_band():
+    """cassia stall: the swap candidates all begin on unexplored ground, so the restart must find
+    the rake whose blind stretch lies on the first rake's band."""
+    x_init, goal = (0.02, 0.05), (0.38, 0.05)
+    ex = Explorer(ExplorerConfig(bounds=BOUNDS, x_init=x_init, seed=3, map=MapConfig(max_zero_obs=300)),
+                  SafetyPolicy(blind_m=0.06))
+    first = ex.next_action()
+    stop = (0.25, 0.05)
+    samples = spiral_samples(x_init, stop)
+    ex._pending = Rake(x_init, goal, "spiral", penetrate_at=x_init, reason="first goal (test)")
+    ex.report(RakeOutcome(penetrated=True, alarm=True, stop_xy=stop, path_xy_samples=samples, heading=(1.0, 0.0)))
+    assert isinstance(first, Rake)
+    for _ in range(10):          # failed swap penetrations would step; none may end the run
+        action = ex.next_action()
+        assert isinstance(action, Rake), action
+        if ex.safety.blind_stretch_free(action.start, action.goal, action.kind, ex.config.cr):
+            break
+        ex.report(RakeOutcome(penetrated=False, alarm=False, stop_xy=action.penetrate_at))
+    else:
+        raise AssertionError("no rake with its blind stretch on explored ground")
+    assert ex.safety.check_penetration(action.penetrate_at).ok
+    assert ex.safety.clip_rake(action.start, action.goal, action.kind, ex.config.cr) is not None
+    assert math.hypot(action.start[1] - x_init[1], 0) < 0.04      # starts on the first band
