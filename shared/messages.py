@@ -248,9 +248,10 @@ class CalibrationInfo(Message):
     train_window: int
     horizon: int
     rows: list[CalibrationRow] = []
-    # Most revolutions of a rake before the detector scores (skip cap + window), at any MV/CR:
-    # blind advance = blind_periods x AV. None: a sample-count calibration (start_skip + window samples).
-    blind_periods: float | None = None
+    # Most revolutions of the rake the detector may skip (data-driven start transient): a rake at MV*
+    # is blind for train_window + skip_cap_periods x T(rake) samples. None: a sample-count
+    # calibration (skip = train_window // 4 samples).
+    skip_cap_periods: float | None = None
 
 
 class DetectorStatus(Message):

@@ -46,9 +46,10 @@ def register(sub) -> None:
     p.add_argument("--score-window", type=int, default=None,
                    help="score = median of the last m z (default 5; 1 = the paper's raw z)")
     p.add_argument("--alpha", type=float, default=None, help="evt rule: per-rake false-alarm rate (default 0.05)")
-    p.add_argument("--sample-windows", action="store_true",
-                   help="the paper's sample counts at every MV (window 2000, horizon 1000, skip 500) instead of "
-                        "periods of each rake (the default when no --train-window/--horizon/--refit-every is given)")
+    p.add_argument("--period-windows", action="store_true",
+                   help="window, horizon, refit cadence in periods of each MV's prior (the paper's 2000/1000/250 at "
+                        "MV 0.2) and a data-driven start skip, instead of the paper's sample counts at every MV "
+                        "(shorter blind stretch; see docs/blind_stretch.md)")
     p.add_argument("--out", default=None,
                    help="calibration JSON to write (simulator: default deploy/calibration/MATERIAL.json)")
     p.add_argument("--planet", default="earth", help="simulator gravity preset (without --csv)")
@@ -76,9 +77,9 @@ def _add_window_args(p, defaults: bool) -> None:
     src = "" if defaults else " (default: from the calibration file)"
     p.add_argument("--fs", type=float, default=62.5 if defaults else None, help=f"F/T sampling rate, Hz{src}")
     p.add_argument("--train-window", type=int, default=None,
-                   help=f"GP training window, samples{src or ' (default 4.56 periods of the rake, 2000 at MV 0.2)'}")
+                   help=f"GP training window, samples{src or ' (default 2000)'}")
     p.add_argument("--horizon", type=int, default=None,
-                   help=f"prediction horizon, samples{src or ' (default 2.28 periods, 1000 at MV 0.2)'}")
+                   help=f"prediction horizon, samples{src or ' (default 1000)'}")
     p.add_argument("--refit-every", type=int, default=None,
                    help=f"samples between refits{src or ' (default min(250, horizon))'}")
     p.add_argument("--engine", choices=ENGINE_CHOICES, default="fast" if defaults else None,
@@ -152,7 +153,7 @@ def run_calibrate(args) -> int:
 
 def _rule_kwargs(args) -> dict:
     """The calibration rules the user chose (paper's Table 2: --threshold-rule paper --mv-rule paper
-    --score-window 1 --min-consecutive 1 --no-trend --sample-windows)."""
+    --score-window 1 --min-consecutive 1 --no-trend)."""
     from services.cli.main import CliError
 
     kw = {"threshold_rule": args.threshold_rule, "mv_rule": args.mv_rule}
@@ -164,8 +165,11 @@ def _rule_kwargs(args) -> dict:
         if not 0.0 < args.alpha < 1.0:
             raise CliError("--alpha must be in (0, 1)")
         kw["alpha"] = args.alpha
-    if args.sample_windows:
-        kw["sizing"] = None
+    if args.period_windows:
+        if args.train_window or args.horizon or args.refit_every:
+            raise CliError("--period-windows sizes the window itself: drop --train-window/--horizon/--refit-every")
+        from services.jamming_detector.calibration import DEFAULT_SIZING
+        kw["sizing"] = DEFAULT_SIZING
     return kw
 
 

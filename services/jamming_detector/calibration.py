@@ -8,8 +8,9 @@ fitted on the `train_window` samples before a segment z-scores that segment; RMS
 Window, horizon, refit cadence and start skip are counted in periods of each MV's prior T_i
 (`sizing`, core.PeriodSizing: the paper's 2000 / 1000 / 250 samples at MV 0.2, the same number of
 revolutions at every other MV, data-driven end of the start transient), and the file keeps the
-sizing, so an online rake at any CR/AV/MV gets the sample counts of its own period, exactly as its
-MV was scored here (`detector_config`); files without a sizing use their sample counts everywhere.
+sizing, so an online rake at MV gets exactly the sample counts its MV was scored with here (on
+another CR the window then spans another number of revolutions) and the transient rule runs on the
+rake's own period (`detector_config`); files without a sizing use their sample counts everywhere.
 
 The z-scores come from the online detector itself (`core.run_trace`, synchronous), so calibration
 and detection share every choice: start skip, despiking, one/two-sided score, score window,
@@ -159,12 +160,23 @@ class Calibration:
         """Detector settings for a rake (CR, AV, MV may differ from the calibration rakes: the paper
         calibrates at CR 0.02 and senses at CR 0.01); window, cadence and rules from this file unless
         overridden (a different window gets its own default start skip). With a period sizing the
-        sample counts are those of this rake's prior period, as calibration computed them per MV."""
+        window sample counts are those calibration scored this MV with (its spiral's period), the
+        transient rule uses this rake's own period."""
         fs = fs or self.fs
         if self.sizing is not None and train_window is None:
             from shared.trajectory import period_prior_samples
 
-            n = PeriodSizing.from_dict(self.sizing).samples(period_prior_samples(cr, av, mv, fs))
+            # Window, horizon and cadence: the sample counts this MV was calibrated with (periods of
+            # the calibration spiral at this MV): the z statistics depend on the samples a window
+            # holds, not only on its revolutions (measured: the same periods at half the samples,
+            # CR 0.01 vs 0.02, doubled to sextupled the false alarms of the calibrated threshold).
+            # The transient rule compares revolutions of this rake: its own period.
+            sizing = PeriodSizing.from_dict(self.sizing)
+            n = sizing.samples(period_prior_samples(self.cr, self.av, mv, fs))
+            own = period_prior_samples(cr, av, mv, fs)
+            if n["transient_period"]:
+                n["transient_period"] = min(int(round(own)), n["train_window"])
+                n["transient_cap"] = int(round(sizing.transient_cap * own))
             if horizon is not None:
                 n["horizon"], n["refit_every"] = horizon, min(n["refit_every"], horizon)
             if refit_every is not None:
@@ -182,9 +194,17 @@ class Calibration:
             engine=engine or self.engine, score_window=self.score_window)
 
     @property
-    def blind_periods(self) -> float | None:
-        """Most revolutions of any rake before the first scored sample; None for sample counts."""
-        return PeriodSizing.from_dict(self.sizing).blind_periods if self.sizing is not None else None
+    def skip_cap_periods(self) -> float | None:
+        """Most revolutions of a rake the data-driven skip may take; None without it."""
+        if self.sizing is None:
+            return None
+        z = PeriodSizing.from_dict(self.sizing)
+        return z.transient_cap if z.transient else None
+
+    def blind_samples(self, cr: float, av: float, mv: float) -> int:
+        """Most samples of a rake before its first scored sample (skip at its cap + window)."""
+        cfg = self.detector_config(cr, av, mv)
+        return cfg.max_skip + cfg.train_window
 
     def threshold_for(self, mv: float, rake_span: int | None = None, alpha: float | None = None) -> float:
         """The threshold of the MV row for another rake length / false-alarm rate (same rule)."""
@@ -201,7 +221,7 @@ DEFAULT_SIZING = PeriodSizing()
 def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 62.5,
               train_window: int | None = None, horizon: int | None = None,
               refit_every: int | None = None, start_skip: int | None = None,
-              sizing: PeriodSizing | None = DEFAULT_SIZING,
+              sizing: PeriodSizing | None = None,
               min_consecutive: int = DEFAULT_MIN_CONSECUTIVE, two_sided: bool = False,
               threshold_margin: float = 0.0, trend: bool = True, material: str = "unknown", engine: str = "fast",
               score_window: int = CALIBRATION_SCORE_WINDOW, threshold_rule: str = "evt",
@@ -209,9 +229,10 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
               alpha: float = DEFAULT_ALPHA, rake_span: int = DEFAULT_RAKE_SPAN,
               progress: Callable[[str], None] | None = None) -> Calibration:
     """Table 2 for one material. Raises ValueError for unusable input (no runs, a run too short).
-    Window, horizon, refit cadence and skip: in periods of each MV's prior (`sizing`), unless one of
-    train_window, horizon, refit_every, start_skip is given or sizing is None: then sample counts
-    for every MV (defaults: the paper's 2000 / 1000, refit min(250, horizon), skip window // 4)."""
+    Window, horizon, refit cadence and skip: sample counts for every MV (defaults: the paper's
+    2000 / 1000, refit min(250, horizon), skip window // 4), or with `sizing` (e.g. DEFAULT_SIZING)
+    in periods of each MV's prior, unless one of train_window, horizon, refit_every, start_skip is
+    given. Sizing is not the default yet: docs/blind_stretch.md has the measurements."""
     from shared.trajectory import period_prior_samples
 
     if not runs:
@@ -425,6 +446,6 @@ def format_table(cal: Calibration) -> str:
         lines.append(f"sizing (periods of each rake): window {z['train']:.2f}, horizon {z['horizon']:.2f}, refit "
                      f"{z['refit']:.2f}, skip " + (f"data-driven 1..{z['transient_cap']:g}" if z['transient'] else
                                                     f"{z['skip']:.2f}")
-                     + f"; blind <= {cal.blind_periods:.2f} revolutions = {100 * cal.blind_periods * cal.av:.1f} cm "
-                       f"at AV {cal.av:g} m")
+                     + f"; blind at MV* <= {cal.blind_samples(cal.cr, cal.av, cal.mv_star)} samples "
+                       f"(start_skip + train_window)")
     return "\n".join(lines)

@@ -91,12 +91,14 @@ PAPER_PERIOD_SAMPLES = period_prior_samples(0.02, 0.01, 0.2, 62.5)
 
 @dataclass(frozen=True)
 class PeriodSizing:
-    """Window, horizon, refit cadence and start skip in periods of the current rake's prior T (eq. S2),
-    so the detector learns from, predicts over and is blind for the same number of revolutions --
-    the same cm of advance (periods x AV) -- at every MV and CR, instead of the paper's sample counts,
-    which are 4.6 / 2.3 / 1.1 periods only at MV 0.2 (11.4 cm of blind advance at MV 0.4, 20 cm at 0.7).
-    The GP learns a periodic mean: its uncertainty is set by how many cycles the window repeats, not
-    by how many samples. Defaults = the paper's counts at MV 0.2 (CR 0.02, AV 0.01). `transient`:
+    """Window, horizon, refit cadence and start skip in periods of a prior T (eq. S2), so the detector
+    learns from, predicts over and is blind for the same number of revolutions -- the same cm of
+    advance (periods x AV) -- at every MV, instead of the paper's sample counts, which are
+    4.6 / 2.3 / 1.1 periods only at MV 0.2 (11.4 cm of blind advance at MV 0.4, 20 cm at 0.7 on the
+    calibration spiral). The GP learns a periodic mean, repeated once per revolution. The calibration
+    sizes the window with its own spiral's period at each MV and an online rake reuses those sample
+    counts (calibration.Calibration.detector_config: the z statistics also depend on the samples a
+    window holds), while the transient rule uses the rake's own period. Defaults = the paper's counts at MV 0.2 (CR 0.02, AV 0.01). `transient`:
     the skip ends where the one-period mean stops falling (core module docstring): at least one
     period (the first of the two compared), at most `transient_cap` periods; otherwise a fixed
     `skip` periods (1.14: the paper's 500 samples at MV 0.2). Floors keep a fit
@@ -137,12 +139,6 @@ class PeriodSizing:
                         transient_period=p, transient_cap=int(round(self.transient_cap * period_samples)))
         return dict(train_window=window, horizon=horizon, refit_every=refit,
                     start_skip=int(round(self.skip * period_samples)), transient_period=0, transient_cap=None)
-
-    @property
-    def blind_periods(self) -> float:
-        """Most revolutions before the first scored sample (capped skip + window; a rake short
-        enough per period to hit the min_train floor trains on more)."""
-        return (self.transient_cap if self.transient else self.skip) + self.train
 
     def as_dict(self) -> dict:
         return asdict(self)

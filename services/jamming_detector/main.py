@@ -182,7 +182,7 @@ class JammingDetector(Service):
         c = self.calibration
         return CalibrationInfo(material=c.material, mv_star=c.mv_star, t_star=c.t_star, threshold=c.threshold,
                                cr=c.cr, av=c.av, fs=c.fs, train_window=c.train_window, horizon=c.horizon,
-                               blind_periods=c.blind_periods,
+                               skip_cap_periods=c.skip_cap_periods,
                                rows=[CalibrationRow(mv=r.mv, period_prior=r.t_prior, rmse=r.rmse,
                                                     max_z=r.max_z_sustained, n_segments=r.n_segments)
                                      for r in c.rows])

@@ -26,7 +26,7 @@ from typing import Callable
 import numpy as np
 
 from services.jamming_detector.calibration import (CALIBRATION_SCORE_WINDOW, DEFAULT_ALPHA, DEFAULT_RAKE_SPAN,
-                                                   DEFAULT_SIZING, Calibration, CalibrationRun, calibrate)
+                                                   Calibration, CalibrationRun, calibrate)
 from services.jamming_detector.core import DEFAULT_MIN_CONSECUTIVE, DetectorConfig, PeriodSizing
 from shared.trajectory import FS_FT_HZ, period_prior_samples, revolution_length_m, speed_m_s
 
@@ -92,7 +92,7 @@ def rake_container(material: str, mv: float, *, passes: int, length_m: float, pl
     return runs
 
 
-def calibration_overhead(mv: float, *, sizing: PeriodSizing | None = DEFAULT_SIZING, train_window: int | None = None,
+def calibration_overhead(mv: float, *, sizing: PeriodSizing | None = None, train_window: int | None = None,
                          horizon: int | None = None, refit_every: int | None = None, fs: float = FS_FT_HZ) -> int:
     """Most unscored samples at the start of a calibration pass at this MV (largest skip + window)."""
     if sizing is not None and train_window is None and horizon is None and refit_every is None:
@@ -107,7 +107,7 @@ def calibration_overhead(mv: float, *, sizing: PeriodSizing | None = DEFAULT_SIZ
 
 def calibrate_in_sim(material: str, planet: str | float = "earth", seed: int = 0, *,
                      train_window: int | None = None, horizon: int | None = None,
-                     sizing: PeriodSizing | None = DEFAULT_SIZING,
+                     sizing: PeriodSizing | None = None,
                      mvs: tuple[float, ...] = CALIBRATION_MVS, min_scored: int | None = None,
                      refit_every: int | None = None, min_consecutive: int = DEFAULT_MIN_CONSECUTIVE,
                      two_sided: bool = False, threshold_margin: float = 0.0, trend: bool = True,

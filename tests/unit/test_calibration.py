@@ -166,13 +166,15 @@ def test_period_sizing_scores_every_mv_with_the_same_periods_and_rakes_get_their
     star = sizing.samples(sized.t_star)
     assert (sized.train_window, sized.horizon, sized.start_skip) == (star["train_window"], star["horizon"],
                                                                       star["transient_cap"])   # most skipped
-    assert sized.blind_periods == pytest.approx(sizing.transient_cap + sizing.train)
+    assert sized.skip_cap_periods == sizing.transient_cap
+    assert sized.blind_samples(CR, AV, sized.mv_star) == sized.start_skip + sized.train_window
     sized.save(tmp_path / "c.json")
     back = Calibration.load(tmp_path / "c.json")
-    cfg = back.detector_config(2 * CR, AV, 0.6)           # another spiral: its own prior period
-    n = sizing.samples(period_prior_samples(2 * CR, AV, 0.6))
-    assert (cfg.train_window, cfg.horizon, cfg.transient_period) == (n["train_window"], n["horizon"],
-                                                                     n["transient_period"])
+    cfg = back.detector_config(2 * CR, AV, 0.6)           # another spiral: the window calibrated at MV 0.6,
+    n = sizing.samples(period_prior_samples(CR, AV, 0.6))  # the transient rule on its own period
+    own = sizing.samples(period_prior_samples(2 * CR, AV, 0.6))
+    assert (cfg.train_window, cfg.horizon, cfg.refit_every) == (n["train_window"], n["horizon"], n["refit_every"])
+    assert (cfg.transient_period, cfg.transient_cap) == (own["transient_period"], own["transient_cap"])
 
 
 def test_files_without_a_sizing_keep_their_sample_counts(cal, tmp_path):
@@ -192,7 +194,7 @@ def test_an_upload_with_a_broken_sizing_is_rejected(cal):
     from services.jamming_detector.core import PeriodSizing
 
     good = {**cal.to_dict(), "material": "sand", "sizing": PeriodSizing().as_dict()}
-    assert validate_calibration(good, "sand").blind_periods == pytest.approx(PeriodSizing().blind_periods)
+    assert validate_calibration(good, "sand").skip_cap_periods == PeriodSizing().transient_cap
     for bad in ({**PeriodSizing().as_dict(), "train": -1.0}, {"windows": 3}):
         with pytest.raises(CalibrationRejected, match="unusable detector settings"):
             validate_calibration({**good, "sizing": bad}, "sand")
