@@ -35,6 +35,7 @@ PRESENCE = 7.0   # observation value where jamming was detected (paper, text S7/
 ABSENCE = 0.0    # observation value every 1 cm of raking without jamming
 
 ZERO_CELLS_M = (0.01, 0.015, 0.02, 0.03)
+RAKED_PATH_STEP_M = 0.002
 
 
 @dataclass(frozen=True)
@@ -102,7 +103,7 @@ class PresenceMap:
         self._grid_points = self.grid.points()
         self._zeros: dict[tuple[int, int], tuple[float, float]] = {}   # 1 cm cell -> first point
         self._presence: list[tuple[float, float]] = []
-        self._raked: list[tuple[float, float]] = []   # every zero, unthinned: where the rod has been
+        self._raked: list[np.ndarray] = []   # raked paths, densified: where the rod has been
         self.updates = 0
         self.mean = np.zeros((self.grid.ny, self.grid.nx))
         self.var = np.full((self.grid.ny, self.grid.nx), config.signal_var + config.noise_var)
@@ -114,17 +115,28 @@ class PresenceMap:
     def add_absence(self, points) -> None:
         """Zeros at raked positions (one per 1 cm cell is kept; later ones in a cell are dropped)."""
         for x, y in np.atleast_2d(np.asarray(points, dtype=float)).reshape(-1, 2):
-            self._raked.append((float(x), float(y)))
             key = (int(np.floor(x / ZERO_CELLS_M[0])), int(np.floor(y / ZERO_CELLS_M[0])))
             self._zeros.setdefault(key, (float(x), float(y)))
 
     def add_presence(self, xy) -> None:
         self._presence.append((float(xy[0]), float(xy[1])))
 
+    def add_raked_path(self, samples, step_m: float = RAKED_PATH_STEP_M) -> None:
+        """Record where the rod went: one rake's samples in order, densified to step_m along the
+        path so a distance to these points is (within step_m / 2) a distance to the path."""
+        p = np.asarray(samples, dtype=float).reshape(-1, 2)
+        if len(p) < 2:
+            self._raked.append(p)
+            return
+        seg = np.hypot(*np.diff(p, axis=0).T)
+        s = np.concatenate([[0.0], np.cumsum(seg)])
+        marks = np.arange(0.0, s[-1] + 1e-12, step_m)
+        self._raked.append(np.column_stack([np.interp(marks, s, p[:, 0]), np.interp(marks, s, p[:, 1])]))
+
     @property
     def raked_points(self) -> np.ndarray:
-        """Every raked (zero) position, unthinned, shape (n, 2)."""
-        return np.array(self._raked, dtype=float).reshape(-1, 2)
+        """Points along every raked path (add_raked_path), shape (n, 2)."""
+        return np.vstack(self._raked) if self._raked else np.zeros((0, 2))
 
     @property
     def presence_points(self) -> list[tuple[float, float]]:

@@ -65,10 +65,12 @@ class SafetyPolicy:
     min_rake_m: float = 0.02
     axis_step_m: float = 0.005
     blind_m: float = 0.0
-    # A blind band point is explored if a raked sample lies this close: samples are ~1 cm apart
-    # along loops ~1 cm apart, so a swept band has one within ~0.9 cm of every probe point, while
-    # ground beside a band (which a GP variance threshold would still call explored) has none.
-    swept_radius_m: float = 0.01
+    # A blind band point is explored if a raked path passes this close: spiral loops are 1 cm
+    # (AV) apart, so every point of a raked band is within 0.5 cm of one, and a band shifted
+    # sideways by more than that (onto ground a GP variance threshold still calls explored) fails.
+    # At 0.5 cm (the rod radius) the rod stays within the old rod's swept disc.
+    swept_radius_m: float = 0.005
+    av: float = 0.01                 # spiral advance per turn (the blind rod path)
     shadows: list[Shadow] = field(default_factory=list)
 
     # -- per-update precomputation --------------------------------------------------------------
@@ -133,8 +135,9 @@ class SafetyPolicy:
         return axis, hit
 
     def blind_stretch_free(self, start, goal, kind: str, cr: float) -> bool:
-        """True if the band swept by the first blind_m of start->goal is explored (a raked sample
-        within swept_radius_m of every probe point) and free (no probe on a likely cell). Next to
+        """True if the band swept by the first blind_m of start->goal is explored (a raked path
+        within swept_radius_m of every rod position of the trochoid) and free (none on a likely
+        cell). Next to
         a likely region is fine: the rod only occupies its band. Raked ground just outside the
         search area counts: the first rake from x_init may sweep such a band, and the detector
         raises nothing (no wall alarm) while blind."""
@@ -144,13 +147,10 @@ class SafetyPolicy:
             return True
         if self._raked_tree is None:
             return False
-        s, g, axis = self._axis(s, s + (g - s) * min(1.0, self.blind_m / length))
-        for p in _probes(axis, s, g, kind, cr):
-            near, _ = self._raked_tree.query(p, distance_upper_bound=self.swept_radius_m)
-            j, i = self._map.grid.index_of(p)
-            if np.isinf(near).any() or self._likely[j, i].any():
-                return False
-        return True
+        p = _rod_path(s, g, min(length, self.blind_m), kind, cr, self.av)
+        near, _ = self._raked_tree.query(p, distance_upper_bound=self.swept_radius_m)
+        j, i = self._map.grid.index_of(p)
+        return not (np.isinf(near).any() or self._likely[j, i].any())
 
     def clip_rake(self, start, goal, kind: str = "spiral", cr: float = 0.02,
                   blind_rule: bool = True) -> tuple[float, float] | None:
@@ -197,6 +197,22 @@ def _probes(axis: np.ndarray, s: np.ndarray, g: np.ndarray, kind: str, cr: float
     centre = axis + left * cr
     return [axis] + [centre + cr * (np.cos(a) * u + np.sin(a) * left)
                      for a in np.linspace(0.0, 2 * np.pi, 8, endpoint=False)]
+
+
+def _rod_path(s: np.ndarray, g: np.ndarray, advance_m: float, kind: str, cr: float,
+              av: float = 0.01, step_m: float = 0.002) -> np.ndarray:
+    """Rod positions (every ~step_m) over the first advance_m of a rake: the spiral's trochoid
+    (shared.trajectory: along = av/2pi theta + CR sin theta, across = CR (1 - cos theta), to the
+    left), or the axis."""
+    u = (g - s) / float(np.hypot(*(g - s)))
+    left = np.array([-u[1], u[0]])
+    if kind != "spiral":
+        t = np.linspace(0.0, advance_m, max(2, int(advance_m / step_m) + 1))
+        return s + np.outer(t, u)
+    theta = np.arange(0.0, 2 * np.pi * advance_m / av + 1e-12, step_m / cr)
+    along = av / (2 * np.pi) * theta + cr * np.sin(theta)
+    across = cr * (1.0 - np.cos(theta))
+    return s + np.outer(along, u) + np.outer(across, left)
 
 
 def _disc(radius: float, dx: float) -> np.ndarray:

@@ -186,6 +186,7 @@ class _Planner:
                    if not outcome.alarm or _dist(s, outcome.stop_xy) > 0.005]
         self.paths.append([_xy(p) for p in outcome.path_xy_samples] + [_xy(outcome.stop_xy)])
         self.map.add_absence(samples if samples else np.zeros((0, 2)))
+        self.map.add_raked_path(samples)
         if outcome.alarm:
             self.map.add_presence(self.presence_point(action, outcome))
             u = outcome.heading if outcome.heading is not None else np.subtract(action.goal, action.start)

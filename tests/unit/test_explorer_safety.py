@@ -120,23 +120,23 @@ def test_swap_candidate_inside_the_shadow_is_pushed_out_of_it():
 
 
 def spiral_samples(start, goal, cr=0.02, av=0.01, spacing=0.01) -> list[tuple[float, float]]:
-    """Rod positions every ~`spacing` of path of a spiral rake (circle of radius cr, centred cr left
-    of the axis, advancing av per turn), like SimWorld's path_xy_samples."""
+    """Rod positions every ~`spacing` of path of a spiral rake (shared.trajectory's trochoid:
+    circle of radius cr, centred cr left of the axis, advancing av per turn), like SimWorld's."""
     s, g = np.asarray(start, float), np.asarray(goal, float)
     length = float(np.hypot(*(g - s)))
     u = (g - s) / length
     left = np.array([-u[1], u[0]])
-    dphi = spacing / cr
-    phis = np.arange(0.0, 2 * np.pi * length / av, dphi)
-    centres = s + left * cr + np.outer(phis / (2 * np.pi) * av, u)
-    # phase pi: the rod starts on the axis
-    rod = centres + cr * (np.outer(np.cos(phis + np.pi), u) + np.outer(np.sin(phis + np.pi), left))
+    theta = np.arange(0.0, 2 * np.pi * length / av, spacing / cr)
+    along = av / (2 * np.pi) * theta + cr * np.sin(theta)
+    rod = s + np.outer(along, u) + np.outer(cr * (1 - np.cos(theta)), left)
     return [(float(x), float(y)) for x, y in rod]
 
 
 def test_blind_stretch_free_on_a_raked_band_even_beside_a_likely_region_not_beside_the_band():
     m = PresenceMap(BOUNDS, MapConfig(max_zero_obs=400))
-    m.add_absence(spiral_samples((0.05, 0.10), (0.30, 0.10)))    # band y 0.10..0.14
+    band = spiral_samples((0.05, 0.10), (0.30, 0.10))     # band y 0.10..0.14
+    m.add_absence(band)
+    m.add_raked_path(band)
     m.add_presence((0.20, 0.175))                                 # an object just above the band
     m.update()
     s = policy(m, blind_m=0.10)
