@@ -220,7 +220,7 @@ class Mission:
         s.switch_world(scene_name, material=o.material, seed=o.seed)
         sa = load_scene(scene_name).search_area
         bounds = (sa["x_min"], sa["x_max"], sa["y_min"], sa["y_max"])
-        slides = min(o.slides, 3) if o.quick else o.slides
+        slides = min(o.slides, 4) if o.quick else o.slides
         _say(f"exploring {scene_name}: {slides} slides in x {bounds[0]:g}..{bounds[1]:g}, y {bounds[2]:g}..{bounds[3]:g}")
         final = s.explore(explore_id=int(time.time()) % 1_000_000, slides=slides, bounds=bounds,
                           x_init=(bounds[0] + 0.01, bounds[2] + 0.01), seed=o.seed,
