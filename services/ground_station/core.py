@@ -16,13 +16,13 @@ read-only `grains ground` viewer.
 """
 from __future__ import annotations
 
-import sqlite3
 import threading
 import time
 from dataclasses import dataclass, field
 
 from pydantic import ValidationError
 
+from shared.durable import open_durable
 from shared.messages import DownlinkSummary
 
 NS = 1_000_000_000
@@ -45,16 +45,13 @@ def validate(payload: bytes) -> tuple[DownlinkSummary | None, str]:
 
 class GroundLedger:
     def __init__(self, path: str = ":memory:"):
-        self._db = sqlite3.connect(path, check_same_thread=False, isolation_level=None)
         self._lock = threading.Lock()
-        with self._lock:
-            self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute("PRAGMA synchronous=FULL")
-            self._db.execute("CREATE TABLE IF NOT EXISTS watermark (epoch TEXT PRIMARY KEY, upto INTEGER NOT NULL)")
-            self._db.execute("CREATE TABLE IF NOT EXISTS held (epoch TEXT, seq INTEGER, payload BLOB, "
-                             "PRIMARY KEY (epoch, seq))")
-            self._db.execute("CREATE TABLE IF NOT EXISTS delivered (epoch TEXT, seq INTEGER, payload BLOB, "
-                             "arrived_wall_ns INTEGER, PRIMARY KEY (epoch, seq))")
+        self._db = open_durable(
+            path,
+            "CREATE TABLE IF NOT EXISTS watermark (epoch TEXT PRIMARY KEY, upto INTEGER NOT NULL)",
+            "CREATE TABLE IF NOT EXISTS held (epoch TEXT, seq INTEGER, payload BLOB, PRIMARY KEY (epoch, seq))",
+            "CREATE TABLE IF NOT EXISTS delivered (epoch TEXT, seq INTEGER, payload BLOB, "
+            "arrived_wall_ns INTEGER, PRIMARY KEY (epoch, seq))")
         self.duplicates = 0
         self.held_back = 0
 

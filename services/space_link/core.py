@@ -31,12 +31,12 @@ from __future__ import annotations
 import hashlib
 import heapq
 import secrets
-import sqlite3
 import threading
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from shared.durable import open_durable
 from shared.messages import DownlinkSummary, LinkAck
 
 NS = 1_000_000_000
@@ -133,15 +133,14 @@ class Outbox:
     """The rover's persistent queue of summaries not yet acknowledged by the ground."""
 
     def __init__(self, path: str = ":memory:"):
-        self._db = sqlite3.connect(path, check_same_thread=False, isolation_level=None)
         self._lock = threading.Lock()
+        # payload is cleared once acked; the row (seq, digest) stays so a late re-offer is no new summary
+        self._db = open_durable(
+            path,
+            "CREATE TABLE IF NOT EXISTS meta (k TEXT PRIMARY KEY, v TEXT)",
+            "CREATE TABLE IF NOT EXISTS outbox (seq INTEGER PRIMARY KEY AUTOINCREMENT, "
+            "digest TEXT UNIQUE NOT NULL, payload BLOB, acked INTEGER NOT NULL DEFAULT 0)")
         with self._lock:
-            self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute("PRAGMA synchronous=FULL")
-            self._db.execute("CREATE TABLE IF NOT EXISTS meta (k TEXT PRIMARY KEY, v TEXT)")
-            # payload is cleared once acked; the row (seq, digest) stays so a late re-offer is no new summary
-            self._db.execute("CREATE TABLE IF NOT EXISTS outbox (seq INTEGER PRIMARY KEY AUTOINCREMENT, "
-                             "digest TEXT UNIQUE NOT NULL, payload BLOB, acked INTEGER NOT NULL DEFAULT 0)")
             self._db.execute("INSERT OR IGNORE INTO meta VALUES ('epoch', ?)", (secrets.token_hex(4),))
             self.epoch: str = self._db.execute("SELECT v FROM meta WHERE k='epoch'").fetchone()[0]
             # in-memory mirror of the unacked rows: the link scans it every step
