@@ -175,7 +175,15 @@ class ExplorerService(Service):
         cal = self.calibration
         window, fs, material = (cal.train_window, cal.fs, cal.material) if cal else (2000, 62.5, a.material)
         mv = cmd.mv or a.mv
-        unscored = window + window // 4       # the detector's default start skip + window
+        # The detector scores nothing for its start skip + window: with a period-sized calibration the
+        # data-driven skip may reach skip_cap_periods revolutions of this rake; otherwise the fixed
+        # default skip (window // 4, the calibration's own).
+        cap = getattr(cal, "skip_cap_periods", None) if cal else None
+        if cap:
+            from shared.trajectory import period_prior_samples
+            unscored = window + int(math.ceil(cap * period_prior_samples(a.cr, a.av, mv, fs)))
+        else:
+            unscored = window + window // 4
         safety = SafetyPolicy(blind_m=blind_advance_m(unscored, cmd.kind, a.cr, a.av, mv, fs))
         offset = a.presence_offset if a.presence_offset is not None else PRESENCE_OFFSET_M.get(material, 0.0)
         x0, x1, y0, y1 = cmd.bounds
