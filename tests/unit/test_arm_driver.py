@@ -156,8 +156,10 @@ def test_stop_mid_rake_halts_the_arm(rig):
     _rake(rig, 2)
     _wait_raking(rig, 2)
     rig.stop_pub.put(StopCommand(reason="operator test", rake_id=2))
-    # The stop acted in the subscriber's thread: the controller has already frozen.
-    assert rig.world.arm.mode == "halted"
+    # The stop acted in the subscriber's thread: the controller has already frozen (the driver's
+    # worker may already have gone on to retract, straight up, by the time we look).
+    assert rig.world.arm.halt_cmd_id is not None
+    assert rig.world.arm.mode in ("halted", "retracting", "idle")
     assert rig.world.arm.vx == 0 and rig.world.arm.vy == 0
     res = _result(rig, 2)
     assert res.outcome == RakeOutcome.STOPPED_BY_OPERATOR
