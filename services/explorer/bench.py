@@ -71,11 +71,11 @@ def _scene(name: str):
 
 def run_job(job: dict) -> dict:
     """One exploration (planner "bpes" or "raster") of one scene; IoU at each checkpoint."""
-    from services.explorer import Explorer, ExplorerConfig, MapConfig, RakeOutcome, RasterPlanner, iou, rasterize
+    from services.explorer import Explorer, ExplorerConfig, MapConfig, RasterPlanner, iou, rasterize
     from services.explorer.plotting import plot_map
     from services.explorer.safety import SafetyPolicy, blind_advance_m
     from services.explorer.sim_world import SimWorld
-    from services.explorer.workflow import PRESENCE_OFFSET_M, Done
+    from services.explorer.workflow import PRESENCE_OFFSET_M, run_exploration
     from services.jamming_detector.calibration import Calibration
 
     t0 = time.perf_counter()
@@ -95,18 +95,10 @@ def run_job(job: dict) -> dict:
                             container=((scene.bed.x_min, scene.bed.x_max), (scene.bed.y_min, scene.bed.y_max)))
     planner = (Explorer if job["planner"] == "bpes" else RasterPlanner)(config, safety)
     truth = rasterize(truth_shapes(scene), planner.map.grid)
-    ious, first_alarm, done, trace = {}, None, "step cap", []
-    for _ in range(config.max_slides * config.max_actions_per_slide + 1):
-        action = planner.next_action()
-        if isinstance(action, Done):
-            done = action.reason
-            break
-        if action.penetrate_at is not None and not world.penetrate(action.penetrate_at):
-            planner.report(RakeOutcome(penetrated=False, alarm=False, stop_xy=action.penetrate_at))
-            continue
-        before = planner.slides_done
-        outcome = world.rake(action.start, action.goal, action.kind)
-        planner.report(outcome)
+    ious, first_alarm, trace = {}, None, []
+
+    def on_rake(action, outcome, before):
+        nonlocal first_alarm
         if job.get("trace"):
             trace.append(_trace_row(planner, action, outcome, world))
         if planner.slides_done > before:
@@ -114,6 +106,7 @@ def run_job(job: dict) -> dict:
                 first_alarm = planner.slides_done
             if planner.slides_done in job["checkpoints"]:
                 ious[planner.slides_done] = round(iou(planner.object_mask(), truth), 3)
+    done = run_exploration(planner, world, config.max_slides * config.max_actions_per_slide + 1, on_rake)["done"]
     final_iou = round(iou(planner.object_mask(), truth), 3)
     for n in job["checkpoints"]:          # ended early (Done): the map stays as it was
         ious.setdefault(n, final_iou if n >= planner.slides_done else None)

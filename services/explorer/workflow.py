@@ -543,8 +543,9 @@ class RasterPlanner(_Planner):
         return self._plan_line()
 
 
-def run_exploration(planner: _Planner, world: RakeWorld, max_steps: int = 1000) -> dict:
-    """Drive a planner against an in-process world until Done; returns a small summary."""
+def run_exploration(planner: _Planner, world: RakeWorld, max_steps: int = 1000, on_rake=None) -> dict:
+    """Drive a planner against an in-process world until Done; returns a small summary.
+    `on_rake(action, outcome, slides_before)` is called after every rake is reported (benchmarks)."""
     reason = "step cap"
     for _ in range(max_steps):
         action = planner.next_action()
@@ -554,6 +555,10 @@ def run_exploration(planner: _Planner, world: RakeWorld, max_steps: int = 1000) 
         if action.penetrate_at is not None and not world.penetrate(action.penetrate_at):
             planner.report(RakeOutcome(penetrated=False, alarm=False, stop_xy=action.penetrate_at))
             continue
-        planner.report(world.rake(action.start, action.goal, action.kind))
+        before = planner.slides_done
+        outcome = world.rake(action.start, action.goal, action.kind)
+        planner.report(outcome)
+        if on_rake is not None:
+            on_rake(action, outcome, before)
     return {"slides": planner.slides_done, "actions": planner.actions_done, "done": reason,
             "alarms": len(planner.map.presence_points), "failed_penetrations": len(planner.failed_penetrations)}
