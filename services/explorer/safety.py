@@ -29,6 +29,15 @@ Rule (onboard autonomy must never hit what it looks for):
   x_init is free, extended to that one rake's blind stretch); later rakes from x_init are not (in
   the cassia bench a restart fan from x_init swept its box, 9 cm away, blind and hit it).
   `blind_m` = 0 turns the rule off (an oracle detector).
+- Free margin (`free_frame`): the paper sets the search area inside the sandbox, away from its
+  walls, and states that the buried objects lie in the search area (text S8). Ground outside the
+  search area but inside `free_frame` (the container's inner walls moved in by a wall clearance)
+  is therefore assumed object-free, like x_init: a rake may penetrate there and run its blind
+  stretch there, so that the detector is scoring when the rod enters the search area. This is
+  what lets a rake approach an object from any side (with straight spiral rakes of one width, a
+  blind stretch on raked ground only admits continuations of earlier rakes). Once a rake has
+  entered the search area, leaving it again still counts as a likely region (the walls' wedge).
+  `free_frame` None: nothing outside the search area is assumed free.
 """
 from __future__ import annotations
 
@@ -71,6 +80,7 @@ class SafetyPolicy:
     # At 0.5 cm (the rod radius) the rod stays within the old rod's swept disc.
     swept_radius_m: float = 0.005
     av: float = 0.01                 # spiral advance per turn (the blind rod path)
+    free_frame: tuple[tuple[float, float], tuple[float, float]] | None = None
     shadows: list[Shadow] = field(default_factory=list)
 
     # -- per-update precomputation --------------------------------------------------------------
@@ -82,6 +92,14 @@ class SafetyPolicy:
         self._near_likely = ndimage.binary_dilation(likely, structure=_disc(self.sensing_radius, pmap.grid.dx))
         raked = pmap.raked_points
         self._raked_tree = cKDTree(raked) if len(raked) else None
+
+    def near_raked(self, pts, radius: float) -> np.ndarray:
+        """Per point: an already raked path (as of the last refresh) passes within radius."""
+        p = np.atleast_2d(np.asarray(pts, dtype=float))
+        if self._raked_tree is None:
+            return np.zeros(len(p), dtype=bool)
+        d, _ = self._raked_tree.query(p, distance_upper_bound=radius)
+        return np.isfinite(d)
 
     @property
     def likely_mask(self) -> np.ndarray:
@@ -103,10 +121,24 @@ class SafetyPolicy:
         return False
 
     # -- checks -------------------------------------------------------------------------------
+    def in_free_margin(self, pts) -> np.ndarray:
+        """Per point: outside the search area but inside `free_frame` (assumed object-free)."""
+        p = np.atleast_2d(np.asarray(pts, dtype=float))
+        if self.free_frame is None:
+            return np.zeros(len(p), dtype=bool)
+        (fx0, fx1), (fy0, fy1) = self.free_frame
+        in_frame = (p[:, 0] >= fx0) & (p[:, 0] <= fx1) & (p[:, 1] >= fy0) & (p[:, 1] <= fy1)
+        return in_frame & ~self._in_area(p)
+
+    def _in_area(self, p: np.ndarray) -> np.ndarray:
+        (xmin, xmax), (ymin, ymax) = self._map.bounds
+        tol = self._map.grid.dx / 2
+        return (p[:, 0] >= xmin - tol) & (p[:, 0] <= xmax + tol) & (p[:, 1] >= ymin - tol) & (p[:, 1] <= ymax + tol)
+
     def check_penetration(self, xy) -> Verdict:
         pmap = self._map
-        if not pmap.in_bounds(xy):
-            return Verdict(False, "outside the search area")
+        if not pmap.in_bounds(xy) and not self.in_free_margin(xy)[0]:
+            return Verdict(False, "outside the search area and its free margin")
         j, i = pmap.grid.index_of(xy)
         if self._near_likely[j[0], i[0]]:
             return Verdict(False, "object likely within sensing radius")
@@ -122,16 +154,22 @@ class SafetyPolicy:
 
     def swept_likely(self, start, goal, kind: str, cr: float) -> tuple[np.ndarray, np.ndarray]:
         """Axis points start->goal and whether each one's swept area touches a likely cell or
-        leaves the search area."""
+        leaves the search area (before the band first lies wholly inside the area, the free
+        margin does not count as leaving it: the approach from outside)."""
         s, g, axis = self._axis(start, goal)
         grid = self._map.grid
-        (xmin, xmax), (ymin, ymax) = self._map.bounds
-        tol = grid.dx / 2
-        hit = np.zeros(len(axis), dtype=bool)
+        likely = np.zeros(len(axis), dtype=bool)
+        inside = np.ones(len(axis), dtype=bool)
+        in_margin = np.ones(len(axis), dtype=bool)
         for p in _probes(axis, s, g, kind, cr):
             j, i = grid.index_of(p)
-            outside = (p[:, 0] < xmin - tol) | (p[:, 0] > xmax + tol) | (p[:, 1] < ymin - tol) | (p[:, 1] > ymax + tol)
-            hit |= self._likely[j, i] | outside
+            area = self._in_area(p)
+            likely |= self._likely[j, i] & area
+            inside &= area
+            in_margin &= area | self.in_free_margin(p)
+        # a rake from inside the area has entered it at once; one from the margin once its band is in
+        entered = np.maximum.accumulate(inside) | bool(self._in_area(axis[:1])[0])
+        hit = likely | ~inside & (entered | ~in_margin)
         return axis, hit
 
     def blind_stretch_free(self, start, goal, kind: str, cr: float) -> bool:
@@ -140,17 +178,20 @@ class SafetyPolicy:
         cell). Next to
         a likely region is fine: the rod only occupies its band. Raked ground just outside the
         search area counts: the first rake from x_init may sweep such a band, and the detector
-        raises nothing (no wall alarm) while blind."""
+        raises nothing (no wall alarm) while blind. So does the free margin (`free_frame`)."""
         s, g = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
         length = float(np.hypot(*(g - s)))
         if self.blind_m <= 0 or length == 0:
             return True
-        if self._raked_tree is None:
-            return False
         p = _rod_path(s, g, min(length, self.blind_m), kind, cr, self.av)
-        near, _ = self._raked_tree.query(p, distance_upper_bound=self.swept_radius_m)
+        margin = self.in_free_margin(p)
+        if self._raked_tree is None:
+            raked = np.zeros(len(p), dtype=bool)
+        else:
+            near, _ = self._raked_tree.query(p, distance_upper_bound=self.swept_radius_m)
+            raked = np.isfinite(near)
         j, i = self._map.grid.index_of(p)
-        return not (np.isinf(near).any() or self._likely[j, i].any())
+        return bool((raked | margin).all() and not (self._likely[j, i] & ~margin).any())
 
     def clip_rake(self, start, goal, kind: str = "spiral", cr: float = 0.02,
                   blind_rule: bool = True) -> tuple[float, float] | None:

@@ -127,12 +127,36 @@ class ExplorerConfig:
     # repeated from another direction; an object is. Alarms raised with the rod within
     # wall_influence_m of the container (`container`, the sandbox's inner walls, None = unknown)
     # are the wall's (its failure wedge reaches ~2 rake depths) and never outline anything.
+    # Wake exits: loosened (raked) ground drags ~35 % less than undisturbed ground, so a rod leaving
+    # an earlier rake's band sees its force step up by half within a revolution, which the detector
+    # cannot tell from jamming (measured: 8 of 15 object-free rakes crossing a band alarmed, most
+    # just past it). An alarm whose rod was on earlier raked ground (within wake_radius_m of it)
+    # during the last wake_lookback_m of axis advance is a "wake alarm": its 7 enters the map
+    # (safety and EI treat it as any alarm: it may be an object) but two wake alarms never confirm
+    # each other for the outline. 0 turns it off.
+    wake_lookback_m: float = 0.03
+    wake_radius_m: float = 0.01
     confirm_radius_m: float = 0.08
     confirm_angle_deg: float = 20.0
     container: tuple[tuple[float, float], tuple[float, float]] | None = None
     wall_influence_m: float = 0.08
+    # Free margin (safety.py): with `container` known, the ground between the search area and the
+    # walls moved in by wall_clearance_m is assumed object-free (the paper puts the objects inside
+    # the search area). The rod centre keeps wall_clearance_m from the walls (its surface 5 mm).
+    free_margin: bool = True
+    wall_clearance_m: float = 0.01
+    margin_spacing_m: float = 0.02   # restart candidates along the free margin, this far apart
     seed: int = 0
     map: MapConfig = MapConfig()
+
+
+def free_frame(config: ExplorerConfig) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    """The container moved in by the wall clearance, if the free margin is in use."""
+    if not config.free_margin or config.container is None:
+        return None
+    (x0, x1), (y0, y1) = config.container
+    c = config.wall_clearance_m
+    return ((x0 + c, x1 - c), (y0 + c, y1 - c))
 
 
 def _dist(a, b) -> float:
@@ -150,6 +174,8 @@ class _Planner:
         self.config = config
         self.map = PresenceMap(config.bounds, config.map, seed=config.seed)
         self.safety = safety if safety is not None else SafetyPolicy()
+        if self.safety.free_frame is None:     # the config says where the free margin is
+            self.safety.free_frame = free_frame(config)
         self.rng = np.random.default_rng(config.seed)
         self.slides_done = 0
         self.actions_done = 0
@@ -158,6 +184,7 @@ class _Planner:
         self.paths: list[list[XY]] = []
         self.alarm_headings: list[XY] = []       # unit approach direction of each presence point
         self.alarm_stops: list[XY] = []
+        self.wake_alarm: list[bool] = []         # per presence point: raised just after raked ground
         self._refresh()
         self._pending: Action | None = None
 
@@ -185,9 +212,11 @@ class _Planner:
         samples = [s for s in outcome.path_xy_samples
                    if not outcome.alarm or _dist(s, outcome.stop_xy) > 0.005]
         self.paths.append([_xy(p) for p in outcome.path_xy_samples] + [_xy(outcome.stop_xy)])
+        wake = outcome.alarm and self.left_raked_ground(action, outcome)
         self.map.add_absence(samples if samples else np.zeros((0, 2)))
         self.map.add_raked_path(samples)
         if outcome.alarm:
+            self.wake_alarm.append(bool(wake))
             self.map.add_presence(self.presence_point(action, outcome))
             u = outcome.heading if outcome.heading is not None else np.subtract(action.goal, action.start)
             n = max(float(np.hypot(*u)), 1e-12)
@@ -195,6 +224,19 @@ class _Planner:
             self.alarm_stops.append(_xy(outcome.stop_xy))
             self.safety.add_shadow(outcome.stop_xy, np.subtract(action.goal, action.start))
         self._refresh()
+
+    def left_raked_ground(self, action: Rake, outcome: RakeOutcome) -> bool:
+        """The rod was on earlier rakes' ground within the last wake_lookback_m of axis advance
+        before the alarm (call before this rake's own path is added)."""
+        c = self.config
+        if c.wake_lookback_m <= 0 or not outcome.path_xy_samples:
+            return False
+        u = np.subtract(action.goal, action.start)
+        u = u / max(float(np.hypot(*u)), 1e-12)
+        path = np.asarray(outcome.path_xy_samples + [outcome.stop_xy], dtype=float)
+        along = (path - np.asarray(action.start)) @ u
+        recent = path[along >= along[-1] - c.wake_lookback_m]
+        return bool(self.safety.near_raked(recent, c.wake_radius_m).any())
 
     def presence_point(self, action: Rake, outcome: RakeOutcome) -> XY:
         """Where an alarm's 7 is recorded: the stop advanced by presence_offset_m along the heading
@@ -237,7 +279,8 @@ class _Planner:
         cos_min = math.cos(math.radians(c.confirm_angle_deg))
         out = []
         for k, p in enumerate(pts):
-            if ok[k] and any(ok[j] and j != k and _dist(p, pts[j]) <= c.confirm_radius_m
+            if ok[k] and any(ok[j] and j != k and not (self.wake_alarm[k] and self.wake_alarm[j])
+                             and _dist(p, pts[j]) <= c.confirm_radius_m
                              and float(np.dot(self.alarm_headings[k], self.alarm_headings[j])) <= cos_min
                              for j in range(len(pts))):
                 out.append(k)
@@ -327,9 +370,10 @@ class Explorer(_Planner):
         if s is not None and _dist(start, s) >= self.safety.min_rake_m:
             clipped = self.safety.clip_rake(start, s, c.kind, c.cr, blind_rule)
             # kept unless the clip leaves a rake that buys nothing (over already explored ground)
+            score = self._path_ei(ei, start, clipped) if clipped is not None else 0.0
             if (clipped is not None and _dist(start, clipped) >= c.keep_fraction * _dist(start, s)
-                    and self._path_ei(ei, start, clipped) > MIN_PATH_EI):
-                return clipped, np.inf
+                    and score > MIN_PATH_EI):
+                return clipped, score
         pts = self.map.grid.points()
         goals = list(pts[self.rng.choice(len(pts), size=min(c.n_goal_candidates, len(pts)), replace=False)])
         if self.safety.blind_m > 0:
@@ -379,8 +423,13 @@ class Explorer(_Planner):
         if self.config.kind == "spiral":   # the swept circle's centre, CR left of the axis
             u = np.subtract(goal, start) / max(_dist(start, goal), 1e-12)
             axis = axis + np.array([-u[1], u[0]]) * self.config.cr
+        axis = axis[self._inside(axis)]    # the free margin is not mapped: nothing to learn there
         j, i = self.map.grid.index_of(axis)
         return float(ei[j, i].sum() * self.safety.axis_step_m)
+
+    def _inside(self, pts: np.ndarray) -> np.ndarray:
+        (xmin, xmax), (ymin, ymax) = self.config.bounds
+        return (pts[:, 0] >= xmin) & (pts[:, 0] <= xmax) & (pts[:, 1] >= ymin) & (pts[:, 1] <= ymax)
 
     def _plan_first(self) -> Action:
         c = self.config
@@ -428,6 +477,11 @@ class Explorer(_Planner):
         u = u / n
         reach = max(n, self.safety.shadow_length + self.safety.sensing_radius + 0.01)   # 1 cm clear of it
         (xmin, xmax), (ymin, ymax) = self.config.bounds
+        frame = self.safety.free_frame
+        if frame is not None:   # out into the free margin: the rake back starts scored at the area
+            cr = self.config.cr if self.config.kind == "spiral" else 0.0
+            (xmin, xmax), (ymin, ymax) = ((frame[0][0] + cr, frame[0][1] - cr), (frame[1][0] + cr, frame[1][1] - cr))
+            reach = np.inf
         t_max = np.inf
         for p, d, lo, hi in ((x_p[0], u[0], xmin, xmax), (x_p[1], u[1], ymin, ymax)):
             if d > 0:
@@ -457,6 +511,63 @@ class Explorer(_Planner):
         self.phase = "explore"
         return self._restart("no penetration candidate on the swap line")
 
+    def margin_points(self) -> list[XY]:
+        """Restart candidates in the free margin: every `margin_spacing_m` along two rings, the
+        free frame's edge moved in by CR (the spiral sweeps CR around its start) and half-way
+        between it and the search area (a longer run-up is not always admissible)."""
+        frame = self.safety.free_frame
+        if frame is None:
+            return []
+        (fx0, fx1), (fy0, fy1) = frame
+        (xmin, xmax), (ymin, ymax) = self.config.bounds
+        cr = self.config.cr if self.config.kind == "spiral" else 0.0
+        out: list[XY] = []
+        outer = (fx0 + cr, fx1 - cr, fy0 + cr, fy1 - cr)
+        mid = tuple((a + b) / 2 for a, b in zip(outer, (xmin, xmax, ymin, ymax)))
+        for x0, x1, y0, y1 in (outer, mid):
+            if not (x1 > x0 and y1 > y0):
+                continue
+            for a, b in (((x0, y0), (x1, y0)), ((x1, y0), (x1, y1)), ((x1, y1), (x0, y1)), ((x0, y1), (x0, y0))):
+                n = max(1, int(_dist(a, b) / self.config.margin_spacing_m))
+                out += [_xy(np.asarray(a) + (np.asarray(b) - np.asarray(a)) * k / n) for k in range(n)]
+        return [p for p in out if self.safety.in_free_margin(p)[0]]
+
+    def target_points(self, k: int = 6, separation_m: float = 0.03) -> list[XY]:
+        """Where the next slide should go: the bayes_opt EI suggestion and the `k` largest EI
+        cells at least `separation_m` apart."""
+        ei = self.ei_grid().ravel()
+        pts = self.map.grid.points()
+        out = [] if self.map.suggestion is None else [_xy(self.map.suggestion)]
+        for idx in np.argsort(-ei):
+            if len(out) > k or ei[idx] <= 0:
+                break
+            if all(_dist(pts[idx], q) >= separation_m for q in out):
+                out.append(_xy(pts[idx]))
+        return out
+
+    def _through_goals(self, start: XY, targets: list[XY]) -> list[XY]:
+        """Goals of rakes from start at each target: the target, and where the ray start->target
+        leaves the search area (one slide explores as far as the safety clip lets it)."""
+        (xmin, xmax), (ymin, ymax) = self.config.bounds
+        out = []
+        for t in targets:
+            d = np.subtract(t, start)
+            n = float(np.hypot(*d))
+            if n < self.safety.min_rake_m:
+                continue
+            u = d / n
+            far = min(((hi - p) / du if du > 0 else (lo - p) / du) for p, du, lo, hi in
+                      ((start[0], u[0], xmin, xmax), (start[1], u[1], ymin, ymax)) if abs(du) > 1e-12)
+            out.append(t)
+            if far > n:
+                out.append(_xy(np.asarray(start) + far * u))
+        return out
+
+    def _repeats(self, start: XY, goal: XY, tol_m: float = 0.01) -> bool:
+        """A rake like one already raked (start and end within tol_m): a slide that learns nothing
+        new (the EI at a clipped goal next to a likely region does not fall by raking up to it)."""
+        return any(_dist(start, path[0]) <= tol_m and _dist(goal, path[-1]) <= 2 * tol_m for path in self.paths)
+
     def _failed_near(self, xy: XY, radius: float = 0.01) -> bool:
         return any(_dist(xy, f) < radius for f in self.failed_penetrations)
 
@@ -477,9 +588,25 @@ class Explorer(_Planner):
         return [_xy(p) for p in order]
 
     def _restart(self, why: str) -> Action:
-        """Leave the GM; penetrate at the best of the first `restart_pool` safe candidates."""
+        """Leave the GM; penetrate at the best safe candidate: the free margin's points, aimed at
+        the EI targets (target_points), and the first `restart_pool` admissible raked points."""
         self.position = None
         best, best_score = None, -np.inf
+        c = self.config
+        margin = self.margin_points()
+        if margin:
+            ei = self.ei_grid()
+            targets = self.target_points()
+            for p in margin:
+                if self._failed_near(p) or not self.safety.check_penetration(p).ok:
+                    continue
+                for g in self._through_goals(p, targets):
+                    clipped = self.safety.clip_rake(p, g, c.kind, c.cr)
+                    if clipped is None or self._repeats(p, clipped):
+                        continue
+                    score = self._path_ei(ei, p, clipped)
+                    if score > best_score:
+                        best, best_score = (p, clipped), score
         admissible = 0
         for p in self.restart_candidates()[:RESTART_SCAN]:
             if admissible >= self.config.restart_pool:
@@ -488,7 +615,7 @@ class Explorer(_Planner):
                 continue
             goal, score = self._goal_from(p)
             admissible += int(goal is not None)
-            if goal is not None and score > best_score:
+            if goal is not None and score > best_score and not self._repeats(p, goal):
                 best, best_score = (p, goal), score
         if best is None:
             return Done(f"no safe restart ({why})")

@@ -173,3 +173,62 @@ def test_after_a_first_rake_alarm_the_explorer_rakes_again_along_the_explored_fi
     assert ex.safety.check_penetration(action.penetrate_at).ok
     assert ex.safety.clip_rake(action.start, action.goal, action.kind, ex.config.cr) is not None
     assert math.hypot(action.start[1] - x_init[1], 0) < 0.04      # starts on the first band
+
+
+# -- the free margin (ground between the search area and the container walls) ---------------------
+AREA = ((0.09, 0.40), (0.09, 0.38))
+FRAME = ((0.01, 0.48), (0.01, 0.46))      # a 49 x 47 cm container, 1 cm wall clearance
+
+
+def test_free_margin_admits_penetration_and_a_blind_run_up_outside_the_search_area_only():
+    m = PresenceMap(AREA, MapConfig(max_zero_obs=300))
+    m.update()
+    blind = 0.035
+    s = policy(m, blind_m=blind, free_frame=FRAME)
+    without = policy(m, blind_m=blind)
+    assert s.check_penetration((0.03, 0.20)).ok and not without.check_penetration((0.03, 0.20)).ok
+    assert not s.check_penetration((0.005, 0.20)).ok           # beyond the wall clearance
+    # 6 cm of run-up in the margin covers the blind stretch (3.5 cm of advance, the rod's loops
+    # reaching CR = 2 cm further): the rake is scored when the rod enters the area
+    goal = s.clip_rake((0.03, 0.20), (0.35, 0.20), "spiral", 0.02)
+    assert goal is not None and math.dist(goal, (0.35, 0.20)) < 0.006
+    assert without.clip_rake((0.03, 0.20), (0.35, 0.20), "spiral", 0.02) is None
+    # a run-up shorter than the blind stretch is denied: the detector would be blind in the area
+    assert s.clip_rake((0.05, 0.20), (0.35, 0.20), "spiral", 0.02) is None
+
+
+def test_a_rake_that_entered_the_search_area_may_not_leave_it_into_the_margin():
+    m = PresenceMap(AREA, MapConfig(max_zero_obs=300))
+    m.update()
+    s = policy(m, free_frame=FRAME)
+    goal = s.clip_rake((0.20, 0.20), (0.20, 0.45), "spiral", 0.02)   # heading for the wall
+    assert goal is not None and goal[1] <= AREA[1][1] + 1e-9
+
+
+def test_explorer_restarts_from_the_free_margin_towards_unexplored_ground():
+    cfg = ExplorerConfig(bounds=AREA, x_init=(0.10, 0.10), max_slides=6, seed=1,
+                         container=((0.0, 0.49), (0.0, 0.47)), map=MapConfig(max_zero_obs=300))
+    ex = Explorer(cfg, SafetyPolicy(blind_m=0.035))
+    assert np.allclose(ex.safety.free_frame, ((0.01, 0.48), (0.01, 0.46)))
+    first = ex.next_action()
+    ex.report(RakeOutcome(penetrated=True, alarm=True, stop_xy=_towards(first.start, first.goal, 0.08),
+                          path_xy_samples=[_towards(first.start, first.goal, d) for d in np.arange(0.0, 0.08, 0.01)]))
+    starts = []
+    for _ in range(6):
+        a = ex.next_action()
+        if not isinstance(a, Rake):
+            break
+        starts.append(a.penetrate_at or a.start)
+        assert ex.safety.check_penetration(a.penetrate_at).ok if a.penetrate_at else True
+        ex.report(RakeOutcome(penetrated=True, alarm=False, stop_xy=a.goal,
+                              path_xy_samples=[_towards(a.start, a.goal, d)
+                                               for d in np.arange(0.0, math.dist(a.start, a.goal), 0.01)]))
+    assert any(not (AREA[0][0] <= p[0] <= AREA[0][1] and AREA[1][0] <= p[1] <= AREA[1][1]) for p in starts)
+    # no rake is planned twice
+    ends = [(tuple(np.round(p[0], 3)), tuple(np.round(p[-1], 3))) for p in ex.paths]
+    assert len(set(ends)) == len(ends)
+
+
+def _towards(a, b, d):
+    u = np.subtract(b, a) / math.dist(a, b)
+    return (float(a[0] + d * u[0]), float(a[1] + d * u[1]))

@@ -169,3 +169,26 @@ def test_report_without_pending_rake_is_an_error():
     assert isinstance(ex.next_action(), Done)
     with pytest.raises(RuntimeError):
         ex.report(RakeOutcome(True, False, (0.1, 0.1)))
+
+
+def test_an_alarm_just_past_raked_ground_is_a_wake_alarm_and_two_never_confirm_each_other():
+    ex = make()
+    first = ex.next_action()
+    out, _ = alarm_at(first, 0.5)
+    ex.report(out)
+    assert ex.wake_alarm == [False]
+    # a rake whose rod ran along the first band in its last 3 cm: wake; one on fresh ground: not
+    along_band = Rake(first.start, first.goal)
+    stop = tuple(np.add(first.start, 0.3 * np.subtract(first.goal, first.start)))
+    assert ex.left_raked_ground(along_band, RakeOutcome(True, True, stop, samples(first.start, stop)))
+    fresh = Rake((0.40, 0.40), (0.40, 0.30))
+    assert not ex.left_raked_ground(fresh, RakeOutcome(True, True, (0.40, 0.32), samples((0.40, 0.40), (0.40, 0.32))))
+    # confirmation: two alarms 90 degrees apart and 3 cm apart confirm, unless both are wake alarms
+    ex.map.add_presence((0.30, 0.30))
+    ex.map.add_presence((0.33, 0.30))
+    ex.alarm_stops += [(0.27, 0.30), (0.33, 0.27)]
+    ex.alarm_headings += [(1.0, 0.0), (0.0, 1.0)]
+    ex.wake_alarm += [True, True]
+    assert 1 not in ex.confirmed_presence() and 2 not in ex.confirmed_presence()
+    ex.wake_alarm[2] = False
+    assert {1, 2} <= set(ex.confirmed_presence())
