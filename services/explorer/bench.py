@@ -7,7 +7,9 @@ the IoU of its outline mask with the true footprints is taken after each of --sl
 The raster baseline runs once per slide count (its line spacing depends on the budget). Figures
 per run: IoU at each checkpoint, collisions (ground truth: must be 0), slides to the first alarm,
 alarms, wall time. Jobs run in a spawn pool (one per core); `--quick` = sandbox only, 10 slides.
-Rake settings: MV 0.3, CR 2 cm, AV 1 cm, 4 cm deep (see services/explorer/main.py for why not MV*).
+Rake settings: MV 0.3 (`--mv`), CR 2 cm, AV 1 cm, 4 cm deep (see services/explorer/main.py for why
+not MV*); each rake's threshold keeps the calibrated per-rake false-alarm rate over its planned length
+(Calibration.detector_config(scored_span=...), as the detector service sets it).
 `--plots DIR` writes one Fig. 5-like PNG per run (final map, true outline dashed, paths dotted).
 """
 from __future__ import annotations
@@ -28,6 +30,8 @@ def bench_explore_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--calibration-dir", default="deploy/calibration")
+    parser.add_argument("--mv", type=float, default=MV,
+                        help=f"rake motion velocity (default {MV}; a calibrated row of the material's file)")
 
 
 def random_scene(seed: int):
@@ -84,11 +88,12 @@ def run_job(job: dict) -> dict:
     sa = scene.search_area
     bounds = ((sa["x_min"], sa["x_max"]), (sa["y_min"], sa["y_max"]))
     budget = max(job["checkpoints"])
-    world = SimWorld(scene, cal, mv=MV, cr=CR, av=AV, seed=job["seed"])
+    mv = job.get("mv", MV)
+    world = SimWorld(scene, cal, mv=mv, cr=CR, av=AV, seed=job["seed"])
     dc = world.detector_config
     # the most the detector may leave unscored: with the data-driven start transient it skips up
     # to max_skip (not skip, the least) before training its window
-    safety = SafetyPolicy(blind_m=blind_advance_m(dc.max_skip + dc.train_window, "spiral", CR, AV, MV, dc.fs))
+    safety = SafetyPolicy(blind_m=blind_advance_m(dc.max_skip + dc.train_window, "spiral", CR, AV, mv, dc.fs))
     config = ExplorerConfig(bounds=bounds, x_init=(bounds[0][0] + 0.01, bounds[1][0] + 0.01), max_slides=budget,
                             cr=CR, seed=job["seed"], presence_offset_m=PRESENCE_OFFSET_M.get(scene.material.name, 0.0),
                             map=MapConfig(max_zero_obs=300),
@@ -132,6 +137,7 @@ def _trace_row(planner, action, outcome, world) -> dict:
     stop = outcome.stop_xy
     return {"slide": planner.slides_done, "reason": action.reason, "start": _r(action.start), "goal": _r(action.goal),
             "alarm": outcome.alarm, "stop": _r(stop), "collided": outcome.collided,
+            "wake": bool(outcome.alarm and getattr(planner, "wake_alarm", None) and planner.wake_alarm[-1]),
             "gap_at_stop_m": round(rec.gap_at_stop_m, 4), "wall_m": round(world.scene.bed.wall_distance(*stop), 4),
             "scored_from_m": rec.scored_from_m, "contact_at_m": rec.contact_at_m}
 
@@ -148,7 +154,7 @@ def bench_explore(args) -> dict:
     scenes = list(SCENES) + [f"random{args.seed + k + 1}" for k in range(args.random)]
     if args.quick:
         scenes, checkpoints = ["sandbox_square"], [10]
-    base = {"seed": args.seed, "calibration_dir": args.calibration_dir, "plots": args.plots}
+    base = {"seed": args.seed, "calibration_dir": args.calibration_dir, "plots": args.plots, "mv": args.mv}
     jobs = []
     for sc in scenes:
         jobs.append({**base, "scene": sc, "planner": "bpes", "checkpoints": checkpoints})
@@ -169,7 +175,7 @@ def bench_explore(args) -> dict:
             row["bpes"] = {"iou": r["iou"], "collisions": r["collisions"], "first_alarm_slide": r["first_alarm_slide"]}
         else:
             row["raster"][str(r["budget"])] = {"iou": r["iou"][str(r["budget"])], "collisions": r["collisions"]}
-    return {"checkpoints": checkpoints, "mv": MV, "cr": CR, "av": AV, "table": table,
+    return {"checkpoints": checkpoints, "mv": args.mv, "cr": CR, "av": AV, "table": table,
             "collisions_total": sum(r["collisions"] for r in runs),
             "bpes_collisions": sum(r["collisions"] for r in runs if r["planner"] == "bpes"),
             "runs": runs, "wall_s": round(time.perf_counter() - t0, 1)}

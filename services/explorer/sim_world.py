@@ -59,7 +59,7 @@ class SimWorld:
 
     def __init__(self, scene: Scene, calibration: Calibration, *, mv: float | None = None, cr: float = 0.02,
                  av: float = 0.01, depth_m: float = 0.04, seed: int = 0, sample_spacing_m: float = 0.01,
-                 planet: str | float = "earth"):
+                 planet: str | float = "earth", length_scaled_threshold: bool = True):
         if calibration.material != scene.material.name:
             raise ValueError(f"calibration is for {calibration.material!r}, the scene is {scene.material.name!r}")
         self.scene = scene
@@ -70,6 +70,7 @@ class SimWorld:
         self.sample_spacing_m = sample_spacing_m
         self.bed = GranularBed(scene, seed=seed, planet=planet)
         self.detector_config = calibration.detector_config(cr, av, self.mv)
+        self.length_scaled_threshold = length_scaled_threshold
         self.collisions = 0
         self.rakes = 0
         self.penetrations = 0
@@ -97,7 +98,9 @@ class SimWorld:
             # not in the GM at the start (a continuation after the arm lifted): penetrate there
             if not self.penetrate(start):
                 return RakeOutcome(penetrated=False, alarm=False, stop_xy=start)
-        det = Detector(self.detector_config)
+        span = self.calibration.scored_span(kind, math.dist(start, goal), self.cr, self.av, self.mv) \
+            if self.length_scaled_threshold else None
+        det = Detector(self.calibration.detector_config(self.cr, self.av, self.mv, scored_span=span))
         sensor = FTSensorModel(rate_hz=self.detector_config.fs, seed=self.seed * 100_003 + 7919 + self.rakes)
         tare = sensor.offset.copy()       # the held rod's reading before the rake
         first_scored: list[int] = []

@@ -182,6 +182,7 @@ class _Planner:
         self.collisions = 0
         self.failed_penetrations: list[XY] = []
         self.paths: list[list[XY]] = []
+        self.planned: list[tuple[XY, XY]] = []   # (start, goal) of every slide, as planned
         self.alarm_headings: list[XY] = []       # unit approach direction of each presence point
         self.alarm_stops: list[XY] = []
         self.wake_alarm: list[bool] = []         # per presence point: raised just after raked ground
@@ -208,6 +209,7 @@ class _Planner:
     def _record(self, action: Rake, outcome: RakeOutcome) -> None:
         """Observations of a penetrated rake: 0 every ~1 cm raked, 7 at an alarm stop."""
         self.slides_done += 1
+        self.planned.append((_xy(action.start), _xy(action.goal)))
         self.collisions += int(outcome.collided)
         samples = [s for s in outcome.path_xy_samples
                    if not outcome.alarm or _dist(s, outcome.stop_xy) > 0.005]
@@ -530,7 +532,11 @@ class Explorer(_Planner):
             for a, b in (((x0, y0), (x1, y0)), ((x1, y0), (x1, y1)), ((x1, y1), (x0, y1)), ((x0, y1), (x0, y0))):
                 n = max(1, int(_dist(a, b) / self.config.margin_spacing_m))
                 out += [_xy(np.asarray(a) + (np.asarray(b) - np.asarray(a)) * k / n) for k in range(n)]
-        return [p for p in out if self.safety.in_free_margin(p)[0]]
+        # not in the margin's corners: a rod circling near two walls trains the detector on their
+        # wedge load, and its inflated sigma let two corner starts reach an object undetected
+        def corner(p):
+            return not (xmin <= p[0] <= xmax) and not (ymin <= p[1] <= ymax)
+        return [p for p in out if self.safety.in_free_margin(p)[0] and not corner(p)]
 
     def target_points(self, k: int = 6, separation_m: float = 0.03) -> list[XY]:
         """Where the next slide should go: the bayes_opt EI suggestion and the `k` largest EI
@@ -566,7 +572,7 @@ class Explorer(_Planner):
     def _repeats(self, start: XY, goal: XY, tol_m: float = 0.01) -> bool:
         """A rake like one already raked (start and end within tol_m): a slide that learns nothing
         new (the EI at a clipped goal next to a likely region does not fall by raking up to it)."""
-        return any(_dist(start, path[0]) <= tol_m and _dist(goal, path[-1]) <= 2 * tol_m for path in self.paths)
+        return any(_dist(start, s) <= tol_m and _dist(goal, g) <= 2 * tol_m for s, g in self.planned)
 
     def _failed_near(self, xy: XY, radius: float = 0.01) -> bool:
         return any(_dist(xy, f) < radius for f in self.failed_penetrations)

@@ -156,12 +156,42 @@ class Calibration:
 
     def detector_config(self, cr: float, av: float, mv: float, *, fs: float | None = None,
                         train_window: int | None = None, horizon: int | None = None,
-                        refit_every: int | None = None, engine: str | None = None) -> DetectorConfig:
+                        refit_every: int | None = None, engine: str | None = None,
+                        scored_span: int | None = None) -> DetectorConfig:
         """Detector settings for a rake (CR, AV, MV may differ from the calibration rakes: the paper
         calibrates at CR 0.02 and senses at CR 0.01); window, cadence and rules from this file unless
         overridden (a different window gets its own default start skip). With a period sizing the
         window sample counts are those calibration scored this MV with (its spiral's period), the
-        transient rule uses this rake's own period."""
+        transient rule uses this rake's own period.
+
+        `scored_span` (the samples this rake will score, see `scored_span()`): the threshold keeps the
+        per-rake false-alarm rate alpha for a rake longer than the calibration's rake_span, from the
+        EVT tail of the rake's MV row (of MV* if that MV was not calibrated). Measured: on 30 cm
+        object-free sandbox rakes at MV 0.3 (6853 scored samples) the file's threshold for 2000
+        scored samples alarmed on 3 of 6. Shorter rakes keep the file's threshold. None: the file's
+        threshold (of MV*), whatever the rake."""
+        base = self.threshold
+        if scored_span is not None and scored_span > self.rake_span and self.threshold_rule != "paper":
+            row_mv = mv if any(abs(r.mv - mv) < 1e-9 and r.tail for r in self.rows) else self.mv_star
+            base = max(base, self.threshold_for(row_mv, rake_span=int(scored_span)))
+        return self._detector_config(base, cr, av, mv, fs=fs, train_window=train_window, horizon=horizon,
+                                     refit_every=refit_every, engine=engine)
+
+    def scored_span(self, kind: str, length_m: float, cr: float, av: float, mv: float) -> int:
+        """Samples a rake of `length_m` (axis, start to goal) scores: its duration at fs less the
+        blind samples (skip at its cap + window); 0 if it ends blind."""
+        from shared.trajectory import period_prior_samples, speed_m_s
+
+        fs = self.fs
+        if kind == "spiral":
+            total = length_m / av * period_prior_samples(cr, av, mv, fs)
+        else:
+            total = length_m / speed_m_s(mv) * fs
+        return max(0, int(total) - self.blind_samples(cr, av, mv))
+
+    def _detector_config(self, threshold: float, cr: float, av: float, mv: float, *, fs: float | None,
+                         train_window: int | None, horizon: int | None, refit_every: int | None,
+                         engine: str | None) -> DetectorConfig:
         fs = fs or self.fs
         if self.sizing is not None and train_window is None:
             from shared.trajectory import period_prior_samples
@@ -181,13 +211,13 @@ class Calibration:
                 n["horizon"], n["refit_every"] = horizon, min(n["refit_every"], horizon)
             if refit_every is not None:
                 n["refit_every"] = refit_every
-            return DetectorConfig.for_rake(self.threshold, cr, av, mv, fs, min_consecutive=self.min_consecutive,
+            return DetectorConfig.for_rake(threshold, cr, av, mv, fs, min_consecutive=self.min_consecutive,
                                            two_sided=self.two_sided, trend=self.trend, engine=engine or self.engine,
                                            score_window=self.score_window, **n)
         window = train_window or self.train_window
         horizon = horizon or self.horizon
         return DetectorConfig.for_rake(
-            self.threshold, cr, av, mv, fs, train_window=window, horizon=horizon,
+            threshold, cr, av, mv, fs, train_window=window, horizon=horizon,
             refit_every=refit_every or min(self.refit_every, horizon),
             start_skip=self.start_skip if window == self.train_window else None,
             min_consecutive=self.min_consecutive, two_sided=self.two_sided, trend=self.trend,

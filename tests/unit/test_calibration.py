@@ -198,3 +198,20 @@ def test_an_upload_with_a_broken_sizing_is_rejected(cal):
     for bad in ({**PeriodSizing().as_dict(), "train": -1.0}, {"windows": 3}):
         with pytest.raises(CalibrationRejected, match="unusable detector settings"):
             validate_calibration({**good, "sizing": bad}, "sand")
+
+
+def test_a_longer_rake_gets_the_threshold_of_its_length_and_a_short_one_the_files():
+    cal = Calibration.load("deploy/calibration/sand.json")
+    blind = cal.blind_samples(0.02, 0.01, 0.3)
+    assert cal.scored_span("spiral", 0.05, 0.02, 0.01, 0.3) == 0          # ends blind
+    short = cal.scored_span("spiral", 0.10, 0.02, 0.01, 0.3)
+    long_ = cal.scored_span("spiral", 0.30, 0.02, 0.01, 0.3)
+    assert short < cal.rake_span < long_
+    assert long_ == int(0.30 / 0.01 * period_prior_samples(0.02, 0.01, 0.3, cal.fs)) - blind
+    assert cal.detector_config(0.02, 0.01, 0.3, scored_span=short).threshold == cal.threshold
+    assert cal.detector_config(0.02, 0.01, 0.3).threshold == cal.threshold
+    t_long = cal.detector_config(0.02, 0.01, 0.3, scored_span=long_).threshold
+    assert t_long == pytest.approx(cal.threshold_for(0.3, rake_span=long_)) and t_long > cal.threshold
+    # an MV without a row of its own uses MV*'s tail
+    assert cal.detector_config(0.02, 0.01, 0.25, scored_span=long_).threshold == pytest.approx(
+        cal.threshold_for(cal.mv_star, rake_span=long_))
