@@ -341,6 +341,10 @@ class ExploreCommand(Message):
     seed: int = 0
     mv: float | None = None         # None: the explorer's default
     requester: str = ""
+    # The container's inner walls (x_min, x_max, y_min, y_max), if known: the ground between them
+    # (less a wall clearance) and `bounds` is assumed object-free, as the paper's objects lie inside
+    # the search area, and alarms next to the walls are the walls' (services/explorer/safety.py).
+    container: tuple[float, float, float, float] | None = None
 
 
 class ExploreStatus(Message):

@@ -78,6 +78,7 @@ def run(args) -> int:
             print(f"[explore] exploration {explore_id}: {args.slides} slides in {scene.name}", flush=True)
             final = s.explore(explore_id=explore_id, slides=args.slides, bounds=bounds,
                               x_init=(bounds[0] + 0.01, bounds[2] + 0.01), seed=args.seed, mv=args.mv,
+                              container=(scene.bed.x_min, scene.bed.x_max, scene.bed.y_min, scene.bed.y_max),
                               progress=lambda st: print(f"[explore] slide {st.slides_done}/{st.slides_budget}: "
                                                         f"{st.alarms} alarm(s)", flush=True))
             print(f"[explore] {final.state}: {final.reason}", flush=True)

@@ -224,10 +224,11 @@ class GraphSession:
         return rec
 
     def explore(self, *, explore_id: int, slides: int, bounds, x_init, seed: int = 0, mv: float | None = None,
-                progress=None, sim_timeout_s: float | None = None):
+                progress=None, sim_timeout_s: float | None = None, container=None):
         self.explore_status = None
         self.pub_explore.put(ExploreCommand(explore_id=explore_id, slides=slides, bounds=tuple(bounds),
-                                            x_init=tuple(x_init), seed=seed, mv=mv, requester=self.bus.source))
+                                            x_init=tuple(x_init), seed=seed, mv=mv, requester=self.bus.source,
+                                            container=tuple(container) if container is not None else None))
         seen = [0]
 
         def finished():

@@ -218,12 +218,14 @@ class Mission:
         s, o = self.session, self.opts
         scene_name = "sandbox_square"
         s.switch_world(scene_name, material=o.material, seed=o.seed)
-        sa = load_scene(scene_name).search_area
+        scene = load_scene(scene_name)
+        sa, bed = scene.search_area, scene.bed
         bounds = (sa["x_min"], sa["x_max"], sa["y_min"], sa["y_max"])
         slides = min(o.slides, 4) if o.quick else o.slides
         _say(f"exploring {scene_name}: {slides} slides in x {bounds[0]:g}..{bounds[1]:g}, y {bounds[2]:g}..{bounds[3]:g}")
         final = s.explore(explore_id=int(time.time()) % 1_000_000, slides=slides, bounds=bounds,
                           x_init=(bounds[0] + 0.01, bounds[2] + 0.01), seed=o.seed,
+                          container=(bed.x_min, bed.x_max, bed.y_min, bed.y_max),
                           progress=lambda st: _say(f"exploration: slide {st.slides_done}/{st.slides_budget}, "
                                                    f"{st.alarms} alarm(s)"))
         last = s.maps[-1] if s.maps else None

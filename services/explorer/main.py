@@ -11,6 +11,9 @@ Publishes:  rover/arm/cmd/rake (RakeCommand), rover/explorer/observation (Explor
             0 every 1 cm raked, 7 at an alarm), rover/explorer/map (MapSummary after every slide),
             rover/explorer/status (ExploreStatus: running per slide, done, failed with the reason).
 Never subscribes to sim/ ground truth (enforced by the bus) and never learns of collisions.
+An ExploreCommand that names the container's walls gives the core its free margin (ground between
+the search bounds and the walls is assumed object-free, as the paper's objects lie inside the search
+area) and its wall-alarm rule; without it neither is assumed.
 
 The core (services/explorer/workflow.py Explorer) plans; this shell executes each `Rake` as one
 RakeCommand (the arm penetrates at its start, rakes with the detector armed, retracts) and turns
@@ -187,9 +190,11 @@ class ExplorerService(Service):
         safety = SafetyPolicy(blind_m=blind_advance_m(unscored, cmd.kind, a.cr, a.av, mv, fs))
         offset = a.presence_offset if a.presence_offset is not None else PRESENCE_OFFSET_M.get(material, 0.0)
         x0, x1, y0, y1 = cmd.bounds
+        box = cmd.container
         config = ExplorerConfig(bounds=((x0, x1), (y0, y1)), x_init=tuple(cmd.x_init), max_slides=cmd.slides,
                                 kind=cmd.kind, cr=a.cr, seed=cmd.seed, presence_offset_m=offset,
-                                map=MapConfig(max_zero_obs=300))
+                                map=MapConfig(max_zero_obs=300),
+                                container=((box[0], box[1]), (box[2], box[3])) if box is not None else None)
         return Explorer(config, safety)
 
     def explore(self, cmd: ExploreCommand) -> None:

@@ -147,3 +147,14 @@ def test_fail_safe_on_an_arm_fault_and_refusal_when_the_detector_is_not_armed():
         em.ARMED_WAIT_S = saved
     assert statuses[-1].state == "refused" and "not armed" in statuses[-1].reason
     assert arm2.commands == []
+
+
+def test_a_known_container_gives_the_explorer_its_free_margin_and_wall_rule():
+    svc = service(FakeNetwork())
+    plain = svc.build_explorer(ExploreCommand(explore_id=1, bounds=BOUNDS, x_init=(0.10, 0.10)))
+    boxed = svc.build_explorer(ExploreCommand(explore_id=2, bounds=BOUNDS, x_init=(0.10, 0.10),
+                                              container=(0.0, 0.49, 0.0, 0.47)))
+    assert plain.safety.free_frame is None and plain.config.container is None
+    assert boxed.config.container == ((0.0, 0.49), (0.0, 0.47))
+    assert np.allclose(boxed.safety.free_frame, ((0.01, 0.48), (0.01, 0.46)))
+    assert boxed.near_wall((0.05, 0.20)) and not boxed.near_wall((0.25, 0.25))
