@@ -7,7 +7,7 @@ the IoU of its outline mask with the true footprints is taken after each of --sl
 The raster baseline runs once per slide count (its line spacing depends on the budget). Figures
 per run: IoU at each checkpoint, collisions (ground truth: must be 0), slides to the first alarm,
 alarms, wall time. Jobs run in a spawn pool (one per core); `--quick` = sandbox only, 10 slides.
-Rake settings: MV 0.3 (`--mv`), CR 2 cm, AV 1 cm, 4 cm deep (see services/explorer/main.py for why
+Rake settings: MV 0.2 (`--mv`), CR 2 cm, AV 1 cm, 4 cm deep (see services/explorer/main.py for why
 not MV*); each rake's threshold keeps the calibrated per-rake false-alarm rate over its planned length
 (Calibration.detector_config(scored_span=...), as the detector service sets it).
 `--plots DIR` writes one Fig. 5-like PNG per run (final map, true outline dashed, paths dotted).
@@ -19,7 +19,7 @@ import sys
 import time
 
 SCENES = ("sandbox_square", "cassia_two_objects")
-MV, CR, AV = 0.3, 0.02, 0.01
+MV, CR, AV = 0.2, 0.02, 0.01
 
 
 def bench_explore_arguments(parser) -> None:

@@ -85,8 +85,10 @@ class ExplorerService(Service):
 
     @classmethod
     def add_arguments(cls, p):
-        p.add_argument("--mv", type=float, default=0.3,
-                       help="rake motion velocity (MV* of sand, 0.7, would leave the detector blind for 20 cm)")
+        p.add_argument("--mv", type=float, default=0.2,
+                       help="rake motion velocity: the slowest calibrated MV, whose blind stretch (start skip + "
+                            "window samples) is the shortest in cm (5.7 cm at 0.2, 11.4 cm at sand's MV* 0.4); "
+                            "the paper's sandbox exploration ran at 0.2 too")
         p.add_argument("--cr", type=float, default=0.02, help="spiral radius (m), also the safety band")
         p.add_argument("--av", type=float, default=0.01, help="spiral advance per revolution (m)")
         p.add_argument("--depth", type=float, default=0.04, help="raking depth (m)")

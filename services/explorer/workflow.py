@@ -146,6 +146,11 @@ class ExplorerConfig:
     free_margin: bool = True
     wall_clearance_m: float = 0.01
     margin_spacing_m: float = 0.02   # restart candidates along the free margin, this far apart
+    # Longest rake (start to goal; 0 = no limit). The detector's threshold grows with the length it
+    # scores (one calibrated false-alarm rate per rake), so a long rake senses later: unlimited
+    # rakes through the sandbox (to 35 cm) at MV 0.2 reached an object undetected in 2 of 3 bench
+    # seeds; 20 cm: none, and the best IoU (15 cm: lower IoU, more slides spent on short moves).
+    max_rake_m: float = 0.20
     seed: int = 0
     map: MapConfig = MapConfig()
 
@@ -370,7 +375,7 @@ class Explorer(_Planner):
         ei = self.ei_grid()
         s = self.map.suggestion
         if s is not None and _dist(start, s) >= self.safety.min_rake_m:
-            clipped = self.safety.clip_rake(start, s, c.kind, c.cr, blind_rule)
+            clipped = self._clip(start, s, c.kind, c.cr, blind_rule)
             # kept unless the clip leaves a rake that buys nothing (over already explored ground)
             score = self._path_ei(ei, start, clipped) if clipped is not None else 0.0
             if (clipped is not None and _dist(start, clipped) >= c.keep_fraction * _dist(start, s)
@@ -382,7 +387,7 @@ class Explorer(_Planner):
             goals += self._along_path_goals(start) + self._edge_goals(start)
         best, best_score = None, -np.inf
         for g in goals:
-            clipped = self.safety.clip_rake(start, g, c.kind, c.cr, blind_rule)
+            clipped = self._clip(start, g, c.kind, c.cr, blind_rule)
             if clipped is None:
                 continue
             score = self._path_ei(ei, start, clipped)
@@ -438,7 +443,7 @@ class Explorer(_Planner):
         (xmin, xmax), (ymin, ymax) = c.bounds
         for _ in range(100):
             g = _xy(self.rng.uniform([xmin, ymin], [xmax, ymax]))
-            clipped = self.safety.clip_rake(c.x_init, g, c.kind, c.cr, blind_rule=False)
+            clipped = self._clip(c.x_init, g, c.kind, c.cr, blind_rule=False)
             if _dist(g, c.x_init) >= c.min_first_goal_m and clipped is not None:
                 return Rake(_xy(c.x_init), clipped, c.kind, penetrate_at=_xy(c.x_init), reason="first goal at random")
         return Done("no admissible first goal from x_init")
@@ -505,7 +510,7 @@ class Explorer(_Planner):
                 self.phase = "explore"
                 return self._restart("x_e reached the range of x_p")
             if self.safety.check_penetration(self.x_e).ok and not self._failed_near(self.x_e):
-                goal = self.safety.clip_rake(self.x_e, self.swap_goal, c.kind, c.cr)
+                goal = self._clip(self.x_e, self.swap_goal, c.kind, c.cr)
                 if goal is not None:
                     why = "swap after alarm" if first else "penetration retry one step towards the goal"
                     return Rake(self.x_e, goal, c.kind, penetrate_at=self.x_e, reason=why)
@@ -569,6 +574,14 @@ class Explorer(_Planner):
                 out.append(_xy(np.asarray(start) + far * u))
         return out
 
+    def _clip(self, start, goal, kind: str, cr: float, blind_rule: bool = True) -> XY | None:
+        """The safety clip of start->goal, the goal first brought within max_rake_m of start."""
+        d = _dist(start, goal)
+        m = self.config.max_rake_m
+        if m > 0 and d > m:
+            goal = _xy(np.asarray(start) + (np.asarray(goal) - np.asarray(start)) * (m / d))
+        return self.safety.clip_rake(start, goal, kind, cr, blind_rule)
+
     def _repeats(self, start: XY, goal: XY, tol_m: float = 0.01) -> bool:
         """A rake like one already raked (start and end within tol_m): a slide that learns nothing
         new (the EI at a clipped goal next to a likely region does not fall by raking up to it)."""
@@ -607,7 +620,7 @@ class Explorer(_Planner):
                 if self._failed_near(p) or not self.safety.check_penetration(p).ok:
                     continue
                 for g in self._through_goals(p, targets):
-                    clipped = self.safety.clip_rake(p, g, c.kind, c.cr)
+                    clipped = self._clip(p, g, c.kind, c.cr)
                     if clipped is None or self._repeats(p, clipped):
                         continue
                     score = self._path_ei(ei, p, clipped)

@@ -108,14 +108,13 @@ def test_explorer_never_commands_an_unsafe_penetration_or_rake():
 
 def test_swap_candidate_inside_the_shadow_is_pushed_out_of_it():
     ex = Explorer(ExplorerConfig(bounds=((0.0, 0.45), (0.0, 0.45)), x_init=(0.02, 0.02), max_slides=5, seed=0))
-    a = ex.next_action()
-    start = a.start
-    goal = (0.30, 0.02)
+    ex.next_action()
+    start, goal = (0.02, 0.10), (0.30, 0.10)   # the swap rake back sweeps y 0.06..0.10: inside the area
     ex._pending = Rake(start, goal, "spiral", penetrate_at=start)
-    ex.report(RakeOutcome(True, True, (0.22, 0.02), [(x, 0.02) for x in np.arange(0.02, 0.215, 0.01)]))
+    ex.report(RakeOutcome(True, True, (0.22, 0.10), [(x, 0.10) for x in np.arange(0.02, 0.215, 0.01)]))
     b = ex.next_action()
-    assert isinstance(b, Rake)
-    assert math.dist(b.penetrate_at, (0.22, 0.02)) >= ex.safety.shadow_length
+    assert isinstance(b, Rake) and b.reason == "swap after alarm"
+    assert math.dist(b.penetrate_at, (0.22, 0.10)) >= ex.safety.shadow_length
     assert ex.safety.check_penetration(b.penetrate_at).ok
 
 
