@@ -142,9 +142,11 @@ class ExplorerConfig:
     wall_influence_m: float = 0.08
     # Free margin (safety.py): with `container` known, the ground between the search area and the
     # walls moved in by wall_clearance_m is assumed object-free (the paper puts the objects inside
-    # the search area). The rod centre keeps wall_clearance_m from the walls (its surface 5 mm).
+    # the search area). The rod keeps wall_clearance_m from the walls: the sim profile's arm driver
+    # refuses paths within 2 cm of the bed's edges (its workspace), and the swept-band check samples
+    # the spiral's circle at 8 points (up to 1.5 mm inside the true circle), hence 2.5 cm.
     free_margin: bool = True
-    wall_clearance_m: float = 0.01
+    wall_clearance_m: float = 0.025
     margin_spacing_m: float = 0.02   # restart candidates along the free margin, this far apart
     # Longest rake (start to goal; 0 = no limit). The detector's threshold grows with the length it
     # scores (one calibrated false-alarm rate per rake), so a long rake senses later: unlimited

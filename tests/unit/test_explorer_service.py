@@ -156,5 +156,5 @@ def test_a_known_container_gives_the_explorer_its_free_margin_and_wall_rule():
                                               container=(0.0, 0.49, 0.0, 0.47)))
     assert plain.safety.free_frame is None and plain.config.container is None
     assert boxed.config.container == ((0.0, 0.49), (0.0, 0.47))
-    assert np.allclose(boxed.safety.free_frame, ((0.01, 0.48), (0.01, 0.46)))
+    assert np.allclose(boxed.safety.free_frame, ((0.025, 0.465), (0.025, 0.445)))
     assert boxed.near_wall((0.05, 0.20)) and not boxed.near_wall((0.25, 0.25))
