@@ -74,22 +74,26 @@ class SafetyPolicy:
     min_rake_m: float = 0.02
     axis_step_m: float = 0.005
     blind_m: float = 0.0
-    # A blind band point is explored if a raked path passes this close: spiral loops are 1 cm
-    # (AV) apart, so every point of a raked band is within 0.5 cm of one, and a band shifted
-    # sideways by more than that (onto ground a GP variance threshold still calls explored) fails.
-    # At 0.5 cm (the rod radius) the rod stays within the old rod's swept disc.
-    swept_radius_m: float = 0.005
+    # A blind rod position is on raked ground if an earlier rod position (the 1 cm path samples,
+    # densified along their chords) lies this close: the sampling tolerance only. Raked ground is
+    # known free exactly where the rod swept, and it may pass an object by a millimetre (the spiral
+    # senses little sideways): with 5 mm here a restart's blind stretch, 5 mm beside an earlier band
+    # that had passed the sandbox brick 1 mm away, hit it.
+    swept_radius_m: float = 0.002
     av: float = 0.01                 # spiral advance per turn (the blind rod path)
     free_frame: tuple[tuple[float, float], tuple[float, float]] | None = None
     shadows: list[Shadow] = field(default_factory=list)
 
     # -- per-update precomputation --------------------------------------------------------------
-    def refresh(self, pmap: PresenceMap) -> None:
-        """Derive the likely mask and its dilations once per map update."""
+    def refresh(self, pmap: PresenceMap, rake_mean: np.ndarray | None = None) -> None:
+        """Derive the likely masks once per map update: penetrations from the map's mean (every
+        alarm), rakes from `rake_mean` if given (the explorer's confirmed alarms), else the same."""
         self._map = pmap
         likely = ndimage.binary_fill_holes(pmap.mean > self.likely_fraction * PRESENCE)
-        self._likely = likely
         self._near_likely = ndimage.binary_dilation(likely, structure=_disc(self.sensing_radius, pmap.grid.dx))
+        if rake_mean is not None:
+            likely = ndimage.binary_fill_holes(np.asarray(rake_mean) > self.likely_fraction * PRESENCE)
+        self._likely = likely
         raked = pmap.raked_points
         self._raked_tree = cKDTree(raked) if len(raked) else None
 

@@ -134,6 +134,7 @@ class ExplorerConfig:
     # during the last wake_lookback_m of axis advance is a "wake alarm": its 7 enters the map
     # (safety and EI treat it as any alarm: it may be an object) but two wake alarms never confirm
     # each other for the outline. 0 turns it off.
+    explore_unconfirmed: bool = True
     wake_lookback_m: float = 0.03
     wake_radius_m: float = 0.01
     confirm_radius_m: float = 0.08
@@ -142,11 +143,12 @@ class ExplorerConfig:
     wall_influence_m: float = 0.08
     # Free margin (safety.py): with `container` known, the ground between the search area and the
     # walls moved in by wall_clearance_m is assumed object-free (the paper puts the objects inside
-    # the search area). The rod keeps wall_clearance_m from the walls: the sim profile's arm driver
-    # refuses paths within 2 cm of the bed's edges (its workspace), and the swept-band check samples
-    # the spiral's circle at 8 points (up to 1.5 mm inside the true circle), hence 2.5 cm.
+    # the search area). The rod centre keeps wall_clearance_m from the walls (its surface 5 mm;
+    # the sim profile's arm workspace ends 8 mm from the bed's edges: the swept-band check samples
+    # the spiral's circle at 8 points, up to 1.5 mm inside the true circle). 2.5 cm, measured: the
+    # margin's run-ups no longer fit the blind stretch (sandbox IoU 0.19 and 0.0 on two seeds).
     free_margin: bool = True
-    wall_clearance_m: float = 0.025
+    wall_clearance_m: float = 0.01
     margin_spacing_m: float = 0.02   # restart candidates along the free margin, this far apart
     # Longest rake (start to goal; 0 = no limit). The detector's threshold grows with the length it
     # scores (one calibrated false-alarm rate per rake), so a long rake senses later: unlimited
@@ -202,7 +204,11 @@ class _Planner:
 
     def _refresh(self) -> None:
         self.map.update()
-        self.safety.refresh(self.map)
+        # Rakes (armed, scoring) may explore into an unconfirmed alarm's region: the issue allows
+        # exploring toward a likely object with the detector armed, and a real object alarms again
+        # (from another direction: confirmed, then barred) where a false alarm is refuted by zeros.
+        # Penetrations keep every alarm's region (safety.py).
+        self.safety.refresh(self.map, rake_mean=self.estimate_mean() if self.config.explore_unconfirmed else None)
 
     def next_action(self) -> Action:
         if self.slides_done >= self.config.max_slides:

@@ -37,8 +37,9 @@ def test_penetration_fails_near_the_brick_and_collides_on_top_of_it():
 
 
 def _explore(planner_cls, slides: int, seed: int = 0):
+    # the oracle alarms only at objects: no wake-exit false alarms, so no wake rule (workflow.py)
     cfg = ExplorerConfig(bounds=SEARCH, x_init=(0.06, 0.06), max_slides=slides, seed=seed,
-                         map=MapConfig(max_zero_obs=300))
+                         map=MapConfig(max_zero_obs=300), wake_lookback_m=0.0)
     planner = planner_cls(cfg)
     world = OracleWorld([BRICK])
     summary = run_exploration(planner, world)

@@ -208,7 +208,7 @@ def test_explorer_restarts_from_the_free_margin_towards_unexplored_ground():
     cfg = ExplorerConfig(bounds=AREA, x_init=(0.10, 0.10), max_slides=6, seed=1,
                          container=((0.0, 0.49), (0.0, 0.47)), map=MapConfig(max_zero_obs=300))
     ex = Explorer(cfg, SafetyPolicy(blind_m=0.035))
-    assert np.allclose(ex.safety.free_frame, ((0.025, 0.465), (0.025, 0.445)))
+    assert np.allclose(ex.safety.free_frame, ((0.01, 0.48), (0.01, 0.46)))
     first = ex.next_action()
     ex.report(RakeOutcome(penetrated=True, alarm=True, stop_xy=_towards(first.start, first.goal, 0.08),
                           path_xy_samples=[_towards(first.start, first.goal, d) for d in np.arange(0.0, 0.08, 0.01)]))

@@ -18,7 +18,7 @@ BOUNDS = (0.09, 0.40, 0.09, 0.38)
 
 
 class FakeArm:
-    """Answers every RakeCommand: probe states every 5 mm of axis, then a result. Alarms on the
+    """Answers every RakeCommand: probe states at 50 Hz (the real driver: 100 Hz), then a result. Alarms on the
     rakes listed in `alarm_on` (by order), half-way along; `fault_on`: a stale-force result."""
 
     def __init__(self, net: FakeNetwork, alarm_on=(), fault_on=()):
@@ -38,7 +38,7 @@ class FakeArm:
             self.result.put(RakeResult(rake_id=cmd.rake_id, outcome=RakeOutcome.STALE_FORCE, reason="no force"))
             return
         # the commanded path (the spiral sweeps its band, as the explorer's safety rule expects)
-        wp = waypoints(TrajectorySpec(cmd.kind, cmd.start, cmd.goal, cmd.mv, cmd.cr, cmd.av), rate_hz=20.0)
+        wp = waypoints(TrajectorySpec(cmd.kind, cmd.start, cmd.goal, cmd.mv, cmd.cr, cmd.av), rate_hz=100.0)
         stop_at = 0.5 if k in self.alarm_on else 1.0
         n = max(2, int(np.searchsorted(wp.s_m, wp.s_m[-1] * stop_at)))
         for i in range(0, n, 2):
@@ -71,7 +71,10 @@ def service(net: FakeNetwork, armed=True, **kw):
 
 
 def explore(net, svc, slides=3):
-    cmd = ExploreCommand(explore_id=7, slides=slides, bounds=BOUNDS, x_init=(0.10, 0.10), seed=0)
+    # the sandbox's walls: restarts from the free margin (raked ground admits only retraced blind
+    # stretches, which the fake arm's sampled path rarely matches within the safety rule's 2 mm)
+    cmd = ExploreCommand(explore_id=7, slides=slides, bounds=BOUNDS, x_init=(0.10, 0.10), seed=0,
+                         container=(0.0, 0.49, 0.0, 0.47))
     svc.explore(cmd)
     return net.messages("explore_status")
 
@@ -156,5 +159,5 @@ def test_a_known_container_gives_the_explorer_its_free_margin_and_wall_rule():
                                               container=(0.0, 0.49, 0.0, 0.47)))
     assert plain.safety.free_frame is None and plain.config.container is None
     assert boxed.config.container == ((0.0, 0.49), (0.0, 0.47))
-    assert np.allclose(boxed.safety.free_frame, ((0.025, 0.465), (0.025, 0.445)))
+    assert np.allclose(boxed.safety.free_frame, ((0.01, 0.48), (0.01, 0.46)))
     assert boxed.near_wall((0.05, 0.20)) and not boxed.near_wall((0.25, 0.25))
