@@ -50,6 +50,7 @@ from scipy.spatial import cKDTree
 from .presence_map import PRESENCE, PresenceMap
 
 LIKELY_FRACTION = 0.3
+ROD_RIM_M = 0.0035        # the rod's radius (5 mm) less 1.5 mm: 1 cm path chords cut 0.6 mm into a CR 2 cm loop
 
 
 @dataclass(frozen=True)
@@ -74,12 +75,13 @@ class SafetyPolicy:
     min_rake_m: float = 0.02
     axis_step_m: float = 0.005
     blind_m: float = 0.0
-    # A blind rod position is on raked ground if an earlier rod position (the 1 cm path samples,
-    # densified along their chords) lies this close: the sampling tolerance only. Raked ground is
-    # known free exactly where the rod swept, and it may pass an object by a millimetre (the spiral
-    # senses little sideways): with 5 mm here a restart's blind stretch, 5 mm beside an earlier band
-    # that had passed the sandbox brick 1 mm away, hit it.
-    swept_radius_m: float = 0.002
+    # A blind rod position is on raked ground if its whole disc (centre and 8 rim points) lies in
+    # the earlier rod's swept discs: each point within swept_radius_m (the rod radius) of an earlier
+    # rod position (the 1 cm path samples, densified along their chords). Raked ground is known
+    # free exactly where the rod swept, and it may pass an object by a millimetre (the spiral senses
+    # little sideways): testing the centre only against 5 mm let a restart's blind stretch run 5 mm
+    # beside an earlier band that had passed the sandbox brick 1 mm away, and it hit it.
+    swept_radius_m: float = 0.005
     av: float = 0.01                 # spiral advance per turn (the blind rod path)
     free_frame: tuple[tuple[float, float], tuple[float, float]] | None = None
     shadows: list[Shadow] = field(default_factory=list)
@@ -189,11 +191,10 @@ class SafetyPolicy:
             return True
         p = _rod_path(s, g, min(length, self.blind_m), kind, cr, self.av)
         margin = self.in_free_margin(p)
-        if self._raked_tree is None:
-            raked = np.zeros(len(p), dtype=bool)
-        else:
-            near, _ = self._raked_tree.query(p, distance_upper_bound=self.swept_radius_m)
-            raked = np.isfinite(near)
+        raked = self.near_raked(p, self.swept_radius_m)
+        for a in np.linspace(0.0, 2 * np.pi, 8, endpoint=False):     # the rod's rim
+            rim = p + ROD_RIM_M * np.array([np.cos(a), np.sin(a)])
+            raked &= self.near_raked(rim, self.swept_radius_m)
         j, i = self._map.grid.index_of(p)
         return bool((raked | margin).all() and not (self._likely[j, i] & ~margin).any())
 

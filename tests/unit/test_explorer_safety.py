@@ -143,7 +143,9 @@ def test_blind_stretch_free_on_a_raked_band_even_beside_a_likely_region_not_besi
     # re-raking the band: explored and free along its blind stretch, though within sensing range
     # of the likely region (the rod only occupies its band)
     assert s.blind_stretch_free((0.05, 0.10), (0.30, 0.10), "spiral", 0.02)
-    assert s.blind_stretch_free((0.30, 0.14), (0.05, 0.14), "spiral", 0.02)     # reversed, same band
+    # reversed along the same band: its loops fall between the old ones, where the old rod's discs
+    # (loops 1 cm apart, rod 1 cm wide) leave slivers unswept: not known free under the disc rule
+    assert not s.blind_stretch_free((0.30, 0.14), (0.05, 0.14), "spiral", 0.02)
     # beside the band: the GP variance is low there, but the rod has never been there
     assert not s.blind_stretch_free((0.05, 0.135), (0.30, 0.135), "spiral", 0.02)
     assert not s.blind_stretch_free((0.05, 0.08), (0.30, 0.08), "spiral", 0.02)
