@@ -134,7 +134,7 @@ class ExplorerConfig:
     # during the last wake_lookback_m of axis advance is a "wake alarm": its 7 enters the map
     # (safety and EI treat it as any alarm: it may be an object) but two wake alarms never confirm
     # each other for the outline. 0 turns it off.
-    explore_unconfirmed: bool = True
+    explore_unconfirmed: bool = False
     wake_lookback_m: float = 0.03
     wake_radius_m: float = 0.01
     confirm_radius_m: float = 0.08
@@ -204,10 +204,11 @@ class _Planner:
 
     def _refresh(self) -> None:
         self.map.update()
-        # Rakes (armed, scoring) may explore into an unconfirmed alarm's region: the issue allows
-        # exploring toward a likely object with the detector armed, and a real object alarms again
-        # (from another direction: confirmed, then barred) where a false alarm is refuted by zeros.
-        # Penetrations keep every alarm's region (safety.py).
+        # explore_unconfirmed: rakes (armed, scoring) may explore into an unconfirmed alarm's
+        # region, as the issue allows; a real object alarms again, a false alarm is refuted by
+        # zeros. Off by default: at MV 0.2 it raised the sandbox IoU (0.0 -> 0.40 and 0.34 on two
+        # seeds) but two bench rakes (cassia, random2) reached an object undetected. Penetrations
+        # keep every alarm's region either way (safety.py).
         self.safety.refresh(self.map, rake_mean=self.estimate_mean() if self.config.explore_unconfirmed else None)
 
     def next_action(self) -> Action:
