@@ -191,10 +191,10 @@ class SafetyPolicy:
             return True
         p = _rod_path(s, g, min(length, self.blind_m), kind, cr, self.av)
         margin = self.in_free_margin(p)
-        raked = self.near_raked(p, self.swept_radius_m)
-        for a in np.linspace(0.0, 2 * np.pi, 8, endpoint=False):     # the rod's rim
-            rim = p + ROD_RIM_M * np.array([np.cos(a), np.sin(a)])
-            raked &= self.near_raked(rim, self.swept_radius_m)
+        ang = np.linspace(0.0, 2 * np.pi, 8, endpoint=False)          # the rod's centre and rim
+        ring = np.vstack([[0.0, 0.0], ROD_RIM_M * np.column_stack([np.cos(ang), np.sin(ang)])])
+        disc = (p[None, :, :] + ring[:, None, :]).reshape(-1, 2)     # one KD query for all nine
+        raked = self.near_raked(disc, self.swept_radius_m).reshape(len(ring), len(p)).all(axis=0)
         j, i = self._map.grid.index_of(p)
         return bool((raked | margin).all() and not (self._likely[j, i] & ~margin).any())
 
