@@ -1,12 +1,13 @@
 """`grains bench explore`: BPES vs the lawnmower raster in the simulator, closed loop, in-process.
 
-Per scene (sandbox_square, cassia_two_objects and `--random` random sand beds with 1-2 boxes or
-cylinders, built in code) the explorer rakes a `SimWorld` (services/explorer/sim_world.py: the
+Per scene (sandbox_square, cassia_two_objects, `--random` random sand beds with 1-2 boxes or
+cylinders, built in code, and the sandbox emptied of its brick, BPES only: an outline there is
+invented) the explorer rakes a `SimWorld` (services/explorer/sim_world.py: the
 granular simulator with the calibrated GP detector in the loop) for up to max(--slides) slides;
 the IoU of its outline mask with the true footprints is taken after each of --slides (10,15,20).
 The raster baseline runs once per slide count (its line spacing depends on the budget). Figures
 per run: IoU at each checkpoint, collisions (ground truth: must be 0), slides to the first alarm,
-alarms, wall time. Jobs run in a spawn pool (one per core); `--quick` = sandbox only, 10 slides.
+alarms, the outline's area at the end (on the empty bed: invented), wall time. Jobs run in a spawn pool (one per core); `--quick` = sandbox only, 10 slides.
 Rake settings: MV 0.2 (`--mv`), CR 2 cm, AV 1 cm, 4 cm deep (see services/explorer/main.py for why
 not MV*); each rake's threshold keeps the calibrated per-rake false-alarm rate over its planned length
 (Calibration.detector_config(scored_span=...), as the detector service sets it).
@@ -19,6 +20,7 @@ import sys
 import time
 
 SCENES = ("sandbox_square", "cassia_two_objects")
+EMPTY = "empty_sandbox"      # sandbox_square without its brick: false outlines (BPES only)
 MV, CR, AV = 0.2, 0.02, 0.01
 
 
@@ -26,6 +28,7 @@ def bench_explore_arguments(parser) -> None:
     parser.add_argument("--slides", default="10,15,20", help="comma-separated checkpoints (slide budgets)")
     parser.add_argument("--random", type=int, default=2, help="random scenes")
     parser.add_argument("--quick", action="store_true", help="sandbox_square only, 10 slides")
+    parser.add_argument("--no-empty", action="store_true", help=f"skip {EMPTY} (the brick-free sandbox)")
     parser.add_argument("--plots", default=None, metavar="DIR")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
@@ -68,8 +71,12 @@ def truth_shapes(scene) -> list:
 
 
 def _scene(name: str):
+    import dataclasses
+
     from services.sim.scene import load_scene
 
+    if name == EMPTY:
+        return dataclasses.replace(load_scene("sandbox_square"), name=EMPTY, objects=[])
     return random_scene(int(name[len("random"):])) if name.startswith("random") else load_scene(name)
 
 
@@ -126,6 +133,7 @@ def run_job(job: dict) -> dict:
     return {"scene": job["scene"], "planner": job["planner"], "budget": budget, "slides": planner.slides_done,
             "iou": {str(k): v for k, v in sorted(ious.items())}, "collisions": world.collisions,
             "first_alarm_slide": first_alarm, "alarms": len(planner.map.presence_points), "done": done,
+            "outline_area_cm2": round(float(planner.object_mask().sum()) * (planner.map.grid.dx * 100) ** 2, 1),
             "median_gap_at_alarm_near_object_m": round(float(sorted(gaps)[len(gaps) // 2]), 4) if gaps else None,
             "sim_time_s": round(world.sim_time_s, 1), "wall_s": round(time.perf_counter() - t0, 1),
             **({"trace": trace} if job.get("trace") else {})}
@@ -154,11 +162,13 @@ def bench_explore(args) -> dict:
     scenes = list(SCENES) + [f"random{args.seed + k + 1}" for k in range(args.random)]
     if args.quick:
         scenes, checkpoints = ["sandbox_square"], [10]
+    elif not args.no_empty:
+        scenes.append(EMPTY)
     base = {"seed": args.seed, "calibration_dir": args.calibration_dir, "plots": args.plots, "mv": args.mv}
     jobs = []
     for sc in scenes:
         jobs.append({**base, "scene": sc, "planner": "bpes", "checkpoints": checkpoints})
-        for n in checkpoints:
+        for n in (checkpoints if sc != EMPTY else []):
             jobs.append({**base, "scene": sc, "planner": "raster", "checkpoints": [n]})
     t0 = time.perf_counter()
     runs = []
@@ -172,7 +182,8 @@ def bench_explore(args) -> dict:
     for r in runs:
         row = table.setdefault(r["scene"], {"bpes": {}, "raster": {}})
         if r["planner"] == "bpes":
-            row["bpes"] = {"iou": r["iou"], "collisions": r["collisions"], "first_alarm_slide": r["first_alarm_slide"]}
+            row["bpes"] = {"iou": r["iou"], "collisions": r["collisions"], "first_alarm_slide": r["first_alarm_slide"],
+                           "alarms": r["alarms"], "outline_area_cm2": r["outline_area_cm2"]}
         else:
             row["raster"][str(r["budget"])] = {"iou": r["iou"][str(r["budget"])], "collisions": r["collisions"]}
     return {"checkpoints": checkpoints, "mv": args.mv, "cr": CR, "av": AV, "table": table,

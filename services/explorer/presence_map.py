@@ -19,8 +19,10 @@ Choices (why):
   Presence points (7) are never thinned. The optimiser is rebuilt from the thinned set at every
   update (bayes_opt cannot forget points), seeded with `seed + update_index` for determinism.
 - Estimate mean (`estimate_mean`): the same GP posterior mean (same kernel, same thinned zeros)
-  with only a chosen subset of the presence points, in closed form with numpy. The explorer
-  drives EI and safety with every alarm (conservative) but outlines from confirmed ones only.
+  with only a chosen subset of the presence points, in closed form with numpy, optionally placed
+  elsewhere than in the map. The explorer drives EI and safety with every alarm at the sensed
+  surface (conservative) but outlines from confirmed ones only, each moved `half_level_radius`
+  past the surface (workflow.py: an isolated 7's blob then starts where the alarm sensed it).
 """
 from __future__ import annotations
 
@@ -195,11 +197,17 @@ class PresenceMap:
         self.mean = np.asarray(mean).reshape(shape)
         self.var = (np.asarray(std) ** 2).reshape(shape)
 
-    def estimate_mean(self, keep_presence) -> np.ndarray:
+    def estimate_mean(self, keep_presence, points=None) -> np.ndarray:
         """[ny, nx] posterior mean fitted on the thinned zeros and the presence points whose
-        index (in `presence_points`) is in keep_presence; the kernel and noise of the map."""
+        index (in `presence_points`) is in keep_presence; the kernel and noise of the map.
+        `points` (one (x, y) per presence point, same order) places the 7s there instead."""
         pts, y = self.observations()
         n_zero = int((y == ABSENCE).sum())
+        if points is not None:
+            moved = np.asarray(points, dtype=float).reshape(-1, 2)
+            if len(moved) != len(self._presence):
+                raise ValueError(f"{len(moved)} points for {len(self._presence)} presence points")
+            pts = np.vstack([pts[:n_zero], moved])
         keep = set(int(k) for k in keep_presence)
         rows = np.r_[np.arange(n_zero), [n_zero + k for k in range(len(self._presence)) if k in keep]].astype(int)
         pts, y = pts[rows], y[rows]
@@ -235,6 +243,17 @@ class PresenceMap:
     def in_bounds(self, xy, margin: float = 0.0) -> bool:
         (xmin, xmax), (ymin, ymax) = self.bounds
         return bool(xmin - margin <= xy[0] <= xmax + margin and ymin - margin <= xy[1] <= ymax + margin)
+
+
+def half_level_radius(config: MapConfig, fraction: float) -> float:
+    """Distance from an isolated presence point (no other observation near) at which the posterior
+    mean falls to fraction * 7: the radius of the blob one alarm draws above that level.
+    Peak 7 s2 / (s2 + noise), falling as exp(-r^2 / 2 l^2). 0 if the peak is below the level."""
+    peak = PRESENCE * config.signal_var / (config.signal_var + config.noise_var)
+    level = fraction * PRESENCE
+    if not 0 < level < peak:
+        return 0.0
+    return float(config.length_scale_m * np.sqrt(2.0 * np.log(peak / level)))
 
 
 def _sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:

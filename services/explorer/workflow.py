@@ -40,7 +40,7 @@ import numpy as np
 from scipy.stats import norm
 
 from .outline import OUTLINE_FRACTION, object_mask, outlines
-from .presence_map import PRESENCE, MapConfig, PresenceMap
+from .presence_map import PRESENCE, MapConfig, PresenceMap, half_level_radius
 from .safety import SafetyPolicy
 
 XY = tuple[float, float]
@@ -120,6 +120,15 @@ class ExplorerConfig:
     # expected sensing range: rod centre to object surface, see PRESENCE_OFFSET_M), so presence
     # marks the object, not the probe's stop several cm before it. 0 = at the stop (the paper).
     presence_offset_m: float = 0.0
+    # Where the outline puts a confirmed alarm's 7: a further outline_extent_m along the heading.
+    # The 7 at the sensed surface draws a blob of radius half_level_radius (3.4 cm for the default
+    # map) above the outline threshold, half of it on the rod's side, where the rod has just raked;
+    # moved on by that radius, the blob one alarm draws starts at the surface it sensed and covers
+    # what lies behind it. None = half_level_radius(map, OUTLINE_FRACTION). The map itself (EI and
+    # safety) keeps every 7 at the surface: moving it would let rakes closer to the object.
+    # Measured (12 explorations, 20 slides, sandbox seeds 0-3, cassia, random1-3, empty x3): mean
+    # IoU 0.335 with the 7 at the surface, 0.394 moved on by the radius; no outline on empty beds.
+    outline_extent_m: float | None = None
     # Outline evidence (EI and safety use every alarm; the outline only alarms that pass these):
     # an alarm is confirmed when another alarm, from a rake approaching at least
     # confirm_angle_deg away from its heading, put its 7 within confirm_radius_m (one object's
@@ -209,7 +218,9 @@ class _Planner:
         # zeros. Off by default: at MV 0.2 it raised the sandbox IoU (0.0 -> 0.40 and 0.34 on two
         # seeds) but two bench rakes (cassia, random2) reached an object undetected. Penetrations
         # keep every alarm's region either way (safety.py).
-        self.safety.refresh(self.map, rake_mean=self.estimate_mean() if self.config.explore_unconfirmed else None)
+        # (the confirmed 7s where the map has them, at the sensed surface: not the outline's)
+        self.safety.refresh(self.map, rake_mean=self.map.estimate_mean(self.confirmed_presence())
+                            if self.config.explore_unconfirmed else None)
 
     def next_action(self) -> Action:
         if self.slides_done >= self.config.max_slides:
@@ -302,9 +313,22 @@ class _Planner:
                 out.append(k)
         return out
 
+    def outline_points(self) -> list[XY]:
+        """Each presence point moved outline_extent_m further along its alarm's heading (inside the
+        search area): where the outline's 7s go (see ExplorerConfig.outline_extent_m)."""
+        c = self.config
+        extent = half_level_radius(c.map, OUTLINE_FRACTION) if c.outline_extent_m is None else c.outline_extent_m
+        (xmin, xmax), (ymin, ymax) = c.bounds
+        out = []
+        for p, u in zip(self.map.presence_points, self.alarm_headings):
+            q = np.asarray(p, dtype=float) + extent * np.asarray(u, dtype=float)
+            out.append((float(np.clip(q[0], xmin, xmax)), float(np.clip(q[1], ymin, ymax))))
+        return out
+
     def estimate_mean(self) -> np.ndarray:
-        """The outline's posterior mean: every zero, confirmed presence points only."""
-        return self.map.estimate_mean(self.confirmed_presence())
+        """The outline's posterior mean: every zero, confirmed presence points only, each at its
+        outline point."""
+        return self.map.estimate_mean(self.confirmed_presence(), self.outline_points())
 
     def outlines(self) -> list[np.ndarray]:
         return outlines(self.estimate_mean(), self.map.grid)

@@ -119,3 +119,37 @@ def test_plot_map_returns_a_png():
     ex = _explorer_with_data()
     png = plot_map(ex.map_update(), [square((0.18, 0.11), 0.05)], ex.paths)
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+def test_half_level_radius_is_where_an_isolated_presence_falls_to_the_level():
+    from services.explorer.presence_map import half_level_radius
+
+    cfg = MapConfig()
+    r = half_level_radius(cfg, 0.5)
+    assert 0.02 < r < 0.05
+    pm = PresenceMap(((0.0, 0.3), (0.0, 0.3)), cfg)
+    pm.add_presence((0.15, 0.15))
+    mean = pm.estimate_mean([0])
+    row = mean[pm.grid.index_of((0.15, 0.15))[0][0]]
+    inside = pm.grid.xs[row > 0.5 * 7.0]
+    assert abs((inside.max() - 0.15) - r) <= pm.grid.dx
+    assert abs((0.15 - inside.min()) - r) <= pm.grid.dx
+    assert half_level_radius(cfg, 0.99) == 0.0          # above the peak: no blob at that level
+
+
+def test_estimate_mean_can_place_the_presence_points_elsewhere():
+    pm = PresenceMap(((0.0, 0.3), (0.0, 0.3)), MapConfig())
+    pm.add_presence((0.10, 0.15))
+    moved = pm.estimate_mean([0], points=[(0.20, 0.15)])
+    j, i = pm.grid.index_of((0.20, 0.15))
+    assert moved[j[0], i[0]] > 6.0 and pm.estimate_mean([0])[j[0], i[0]] < 0.5
+    with pytest.raises(ValueError):
+        pm.estimate_mean([0], points=[(0.2, 0.1), (0.1, 0.1)])
+
+
+def test_the_bench_empty_sandbox_is_the_sandbox_without_its_brick():
+    from services.explorer.bench import EMPTY, _scene, truth_shapes
+
+    empty, sandbox = _scene(EMPTY), _scene("sandbox_square")
+    assert empty.objects == [] and sandbox.objects and truth_shapes(empty) == []
+    assert (empty.bed, empty.search_area, empty.material) == (sandbox.bed, sandbox.search_area, sandbox.material)

@@ -192,3 +192,26 @@ def test_an_alarm_just_past_raked_ground_is_a_wake_alarm_and_two_never_confirm_e
     assert 1 not in ex.confirmed_presence() and 2 not in ex.confirmed_presence()
     ex.wake_alarm[2] = False
     assert {1, 2} <= set(ex.confirmed_presence())
+
+
+def test_the_outline_moves_confirmed_7s_past_the_sensed_surface_and_the_map_keeps_them_there():
+    from services.explorer.presence_map import half_level_radius
+
+    ex = make(presence_offset_m=0.03)
+    # an object at (0.25, 0.25) sensed from the left and from below, 3 cm before its surface
+    for stop, u in (((0.19, 0.25), (1.0, 0.0)), ((0.25, 0.19), (0.0, 1.0))):
+        start = tuple(np.subtract(stop, np.multiply(u, 0.10)))
+        action = Rake(start, tuple(np.add(stop, np.multiply(u, 0.10))))
+        ex._pending = action
+        ex.report(RakeOutcome(True, True, stop, samples(start, stop), heading=u))
+    assert ex.confirmed_presence() == [0, 1]
+    r = half_level_radius(ex.config.map, 0.5)
+    for p, q, u in zip(ex.map.presence_points, ex.outline_points(), ex.alarm_headings):
+        assert np.allclose(np.subtract(q, p), np.multiply(u, r))
+    assert np.allclose(ex.map.presence_points, [(0.22, 0.25), (0.25, 0.22)])   # EI and safety: the surface
+    mask = ex.object_mask()
+    j, i = ex.map.grid.index_of([(0.25, 0.25), (0.19, 0.25), (0.25, 0.19)])
+    assert mask[j[0], i[0]] and not mask[j[1], i[1]] and not mask[j[2], i[2]]
+    fixed = make(presence_offset_m=0.03, outline_extent_m=0.0)
+    fixed.map, fixed.alarm_headings = ex.map, ex.alarm_headings
+    assert np.allclose(fixed.outline_points(), ex.map.presence_points)
