@@ -126,8 +126,9 @@ class ExplorerConfig:
     # moved on by that radius, the blob one alarm draws starts at the surface it sensed and covers
     # what lies behind it. None = half_level_radius(map, OUTLINE_FRACTION). The map itself (EI and
     # safety) keeps every 7 at the surface: moving it would let rakes closer to the object.
-    # Measured (12 explorations, 20 slides, sandbox seeds 0-3, cassia, random1-3, empty x3): mean
-    # IoU 0.335 with the 7 at the surface, 0.394 moved on by the radius; no outline on empty beds.
+    # Measured on the same 8 explorations (20 slides, MV 0.2: sandbox seeds 0-3, cassia and random1-3
+    # seed 0; the outline does not steer the rakes): mean IoU 0.326 with the 7 at the surface, 0.380
+    # moved on by the radius. Two brick-free sandbox explorations raised no alarm at all.
     outline_extent_m: float | None = None
     # Outline evidence (EI and safety use every alarm; the outline only alarms that pass these):
     # an alarm is confirmed when another alarm, from a rake approaching at least
