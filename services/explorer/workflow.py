@@ -55,6 +55,7 @@ RESTART_SCAN = 60
 # With a blind stretch a rake must start along raked ground: besides random cells, goals on the
 # area's edge every 360/N_EDGE_DIRECTIONS degrees around the start (the admissible cone is narrow).
 N_EDGE_DIRECTIONS = 24
+OUTLINE_RUN_STEP_M = 0.002   # sampling of the free run ahead of a presence point (outline_points)
 MIN_PATH_EI = 1e-3     # EI summed along a rake (target units x m) below which it explores nothing new
 
 
@@ -128,12 +129,13 @@ class ExplorerConfig:
     # safety) keeps every 7 at the surface: moving it would let rakes closer to the object.
     # Measured on the same 8 explorations (20 slides, MV 0.2: sandbox seeds 0-3, cassia and random1-3
     # seed 0; the outline does not steer the rakes): mean IoU 0.326 with the 7 at the surface, 0.380
-    # moved on by the radius. Two brick-free sandbox explorations raised no alarm at all.
+    # moved on by the radius, 0.389 moved at most half the free run ahead (outline_points). Two
+    # brick-free sandbox explorations raised no alarm at all.
     outline_extent_m: float | None = None
     # Outline evidence (EI and safety use every alarm; the outline only alarms that pass these):
     # an alarm is confirmed when another alarm, from a rake approaching at least
-    # confirm_angle_deg away from its heading, put its 7 within confirm_radius_m (one object's
-    # size: bench objects are 4-8 cm). A false alarm (fresh wake, a grain-collision burst) is not
+    # confirm_angle_deg away from its heading, has its outline point (outline_points) within
+    # confirm_radius_m of this one's (one object's size: bench objects are 4-8 cm). A false alarm (fresh wake, a grain-collision burst) is not
     # repeated from another direction; an object is. Alarms raised with the rod within
     # wall_influence_m of the container (`container`, the sandbox's inner walls, None = unknown)
     # are the wall's (its failure wedge reaches ~2 rake depths) and never outline anything.
@@ -220,8 +222,9 @@ class _Planner:
         # seeds) but two bench rakes (cassia, random2) reached an object undetected. Penetrations
         # keep every alarm's region either way (safety.py).
         # (the confirmed 7s where the map has them, at the sensed surface: not the outline's)
-        self.safety.refresh(self.map, rake_mean=self.map.estimate_mean(self.confirmed_presence())
-                            if self.config.explore_unconfirmed else None)
+        self.safety.refresh(self.map)
+        if self.config.explore_unconfirmed:   # confirmation reads the refreshed raked ground
+            self.safety.refresh(self.map, rake_mean=self.map.estimate_mean(self.confirmed_presence()))
 
     def next_action(self) -> Action:
         if self.slides_done >= self.config.max_slides:
@@ -299,10 +302,12 @@ class _Planner:
         (x0, x1), (y0, y1) = box
         return min(xy[0] - x0, x1 - xy[0], xy[1] - y0, y1 - xy[1]) < self.config.wall_influence_m
 
-    def confirmed_presence(self) -> list[int]:
-        """Indices of the presence points the outline uses (see ExplorerConfig: confirmation)."""
+    def confirmed_presence(self, points: list[XY] | None = None) -> list[int]:
+        """Indices of the presence points the outline uses (see ExplorerConfig: confirmation),
+        judged on the outline points (`points`, default outline_points()): where each alarm puts
+        the object, so two alarms from different sides of one object meet."""
         c = self.config
-        pts = self.map.presence_points
+        pts = self.outline_points() if points is None else points
         ok = [not self.near_wall(s) for s in self.alarm_stops]
         cos_min = math.cos(math.radians(c.confirm_angle_deg))
         out = []
@@ -315,21 +320,33 @@ class _Planner:
         return out
 
     def outline_points(self) -> list[XY]:
-        """Each presence point moved outline_extent_m further along its alarm's heading (inside the
-        search area): where the outline's 7s go (see ExplorerConfig.outline_extent_m)."""
+        """Each presence point moved further along its alarm's heading (inside the search area):
+        where the outline's 7s go (see ExplorerConfig.outline_extent_m). The move is at most half
+        the free run ahead (the stretch before ground a rod has raked, where no object is): two
+        alarms bracketing a small object from opposite sides sensed surfaces close together, and
+        moved the full extent each 7 would land on the other rake's zeros (the demo's two alarms
+        then drew no outline at all)."""
         c = self.config
         extent = half_level_radius(c.map, OUTLINE_FRACTION) if c.outline_extent_m is None else c.outline_extent_m
         (xmin, xmax), (ymin, ymax) = c.bounds
+        steps = np.arange(0.0, 2 * extent + 1e-9, OUTLINE_RUN_STEP_M)
         out = []
         for p, u in zip(self.map.presence_points, self.alarm_headings):
-            q = np.asarray(p, dtype=float) + extent * np.asarray(u, dtype=float)
+            p, u = np.asarray(p, dtype=float), np.asarray(u, dtype=float)
+            move = extent
+            if extent > 0:
+                raked = self.safety.near_raked(p + steps[:, None] * u, self.safety.swept_radius_m)
+                if raked.any():
+                    move = min(extent, float(steps[int(np.argmax(raked))]) / 2)
+            q = p + move * u
             out.append((float(np.clip(q[0], xmin, xmax)), float(np.clip(q[1], ymin, ymax))))
         return out
 
     def estimate_mean(self) -> np.ndarray:
         """The outline's posterior mean: every zero, confirmed presence points only, each at its
         outline point."""
-        return self.map.estimate_mean(self.confirmed_presence(), self.outline_points())
+        points = self.outline_points()
+        return self.map.estimate_mean(self.confirmed_presence(points), points)
 
     def outlines(self) -> list[np.ndarray]:
         return outlines(self.estimate_mean(), self.map.grid)

@@ -215,3 +215,18 @@ def test_the_outline_moves_confirmed_7s_past_the_sensed_surface_and_the_map_keep
     fixed = make(presence_offset_m=0.03, outline_extent_m=0.0)
     fixed.map, fixed.alarm_headings = ex.map, ex.alarm_headings
     assert np.allclose(fixed.outline_points(), ex.map.presence_points)
+
+
+def test_outline_points_stop_half_way_to_ground_another_rake_has_raked():
+    ex = make(presence_offset_m=0.03)
+    # a small object bracketed from the left and from the right: the sensed surfaces coincide
+    for stop, u in (((0.22, 0.25), (1.0, 0.0)), ((0.28, 0.25), (-1.0, 0.0))):
+        start = tuple(np.subtract(stop, np.multiply(u, 0.10)))
+        ex._pending = Rake(start, stop)
+        ex.report(RakeOutcome(True, True, stop, samples(start, stop), heading=u))
+    assert ex.confirmed_presence() == [0, 1]
+    assert np.allclose(ex.map.presence_points, [(0.25, 0.25), (0.25, 0.25)])
+    for (x, y) in ex.outline_points():       # not onto the other rake's path (the full 3.4 cm would)
+        assert 0.225 < x < 0.275 and abs(y - 0.25) < 1e-9
+    j, i = ex.map.grid.index_of((0.25, 0.25))
+    assert ex.object_mask()[j[0], i[0]] and len(ex.outlines()) == 1
