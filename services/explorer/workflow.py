@@ -129,13 +129,15 @@ class ExplorerConfig:
     # safety) keeps every 7 at the surface: moving it would let rakes closer to the object.
     # Measured on the same 8 explorations (20 slides, MV 0.2: sandbox seeds 0-3, cassia and random1-3
     # seed 0; the outline does not steer the rakes): mean IoU 0.326 with the 7 at the surface, 0.380
-    # moved on by the radius, 0.389 moved at most half the free run ahead (outline_points). Two
-    # brick-free sandbox explorations raised no alarm at all.
+    # moved on by the radius, 0.373 moved at most half the free run ahead (outline_points) with
+    # confirmation on either point (0.389 on the outline points only, but that split the demo's
+    # pair of alarms, 7 cm apart at the surface). Two brick-free sandbox explorations raised no
+    # alarm at all.
     outline_extent_m: float | None = None
     # Outline evidence (EI and safety use every alarm; the outline only alarms that pass these):
     # an alarm is confirmed when another alarm, from a rake approaching at least
-    # confirm_angle_deg away from its heading, has its outline point (outline_points) within
-    # confirm_radius_m of this one's (one object's size: bench objects are 4-8 cm). A false alarm (fresh wake, a grain-collision burst) is not
+    # confirm_angle_deg away from its heading, put its 7 or its outline point (outline_points)
+    # within confirm_radius_m of this one's (one object's size: bench objects are 4-8 cm). A false alarm (fresh wake, a grain-collision burst) is not
     # repeated from another direction; an object is. Alarms raised with the rod within
     # wall_influence_m of the container (`container`, the sandbox's inner walls, None = unknown)
     # are the wall's (its failure wedge reaches ~2 rake depths) and never outline anything.
@@ -303,21 +305,21 @@ class _Planner:
         return min(xy[0] - x0, x1 - xy[0], xy[1] - y0, y1 - xy[1]) < self.config.wall_influence_m
 
     def confirmed_presence(self, points: list[XY] | None = None) -> list[int]:
-        """Indices of the presence points the outline uses (see ExplorerConfig: confirmation),
-        judged on the outline points (`points`, default outline_points()): where each alarm puts
-        the object, so two alarms from different sides of one object meet."""
+        """Indices of the presence points the outline uses (see ExplorerConfig: confirmation).
+        Two alarms meet if their presence points (the sensed surfaces) or their outline points
+        (`points`, default outline_points(): where each puts the object) lie within the radius:
+        alarms from two sides of one object sense surfaces far apart but put it in one place."""
         c = self.config
-        pts = self.outline_points() if points is None else points
+        surface = self.map.presence_points
+        inner = self.outline_points() if points is None else points
         ok = [not self.near_wall(s) for s in self.alarm_stops]
         cos_min = math.cos(math.radians(c.confirm_angle_deg))
-        out = []
-        for k, p in enumerate(pts):
-            if ok[k] and any(ok[j] and j != k and not (self.wake_alarm[k] and self.wake_alarm[j])
-                             and _dist(p, pts[j]) <= c.confirm_radius_m
-                             and float(np.dot(self.alarm_headings[k], self.alarm_headings[j])) <= cos_min
-                             for j in range(len(pts))):
-                out.append(k)
-        return out
+
+        def meet(k: int, j: int) -> bool:
+            return (ok[j] and j != k and not (self.wake_alarm[k] and self.wake_alarm[j])
+                    and min(_dist(surface[k], surface[j]), _dist(inner[k], inner[j])) <= c.confirm_radius_m
+                    and float(np.dot(self.alarm_headings[k], self.alarm_headings[j])) <= cos_min)
+        return [k for k in range(len(surface)) if ok[k] and any(meet(k, j) for j in range(len(surface)))]
 
     def outline_points(self) -> list[XY]:
         """Each presence point moved further along its alarm's heading (inside the search area):

@@ -230,3 +230,26 @@ def test_outline_points_stop_half_way_to_ground_another_rake_has_raked():
         assert 0.225 < x < 0.275 and abs(y - 0.25) < 1e-9
     j, i = ex.map.grid.index_of((0.25, 0.25))
     assert ex.object_mask()[j[0], i[0]] and len(ex.outlines()) == 1
+
+
+def test_alarms_meet_at_their_surfaces_or_where_they_put_the_object():
+    ex = make(presence_offset_m=0.03)
+    # the demo's pair: sensed surfaces 7 cm apart, headings diverging (outline points 12 cm apart)
+    for stop, u in (((0.225, 0.172), (-0.49, 0.87)), ((0.184, 0.132), (0.995, -0.1))):
+        n = math.hypot(*u)
+        ex.map.add_presence(tuple(np.add(stop, np.multiply(u, 0.03 / n))))
+        ex.alarm_stops.append(stop)
+        ex.alarm_headings.append((u[0] / n, u[1] / n))
+        ex.wake_alarm.append(False)
+    surface, inner = ex.map.presence_points, ex.outline_points()
+    assert math.dist(*surface) < 0.08 < math.dist(*inner)
+    assert ex.confirmed_presence() == [0, 1]
+    # from two sides of one object: surfaces 9 cm apart, outline points together
+    two = make(presence_offset_m=0.03)
+    for p, u in (((0.205, 0.25), (1.0, 0.0)), ((0.295, 0.25), (-1.0, 0.0))):
+        two.map.add_presence(p)
+        two.alarm_stops.append(tuple(np.subtract(p, np.multiply(u, 0.03))))
+        two.alarm_headings.append(u)
+        two.wake_alarm.append(False)
+    assert math.dist(*two.map.presence_points) > 0.08 > math.dist(*two.outline_points())
+    assert two.confirmed_presence() == [0, 1]
