@@ -2,7 +2,9 @@
 
 Pure library (numpy, scipy.ndimage, contourpy, matplotlib.path).
 
-- Mask: posterior mean > OUTLINE_FRACTION * 7 (= 3.5, half-way between absence 0 and presence 7).
+- Mask: posterior mean > OUTLINE_FRACTION * 7 (= 3.5, half-way between absence 0 and presence 7)
+  of the explorer's estimate mean (workflow.py: confirmed alarms only, each 7 moved from the
+  sensed surface up to one half-level radius further, so one alarm's blob starts at the surface).
   Holes enclosed by the mask are filled: the presence points (7) sit ~ the sensing range outside
   an object, so an object's interior is often an unobserved pocket (GP mean back at the prior 0)
   ringed by high mean; a hole fully surrounded by "object likely" is inside the object.
