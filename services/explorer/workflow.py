@@ -127,7 +127,7 @@ class ExplorerConfig:
     # moved on by that radius, the blob one alarm draws starts at the surface it sensed and covers
     # what lies behind it. None = half_level_radius(map, OUTLINE_FRACTION). The map itself (EI and
     # safety) keeps every 7 at the surface: moving it would let rakes closer to the object.
-    # Measured on the same 8 explorations (20 slides, MV 0.2: sandbox seeds 0-3, cassia and random1-3
+    # Measured post hoc on 8 recorded explorations (20 slides, MV 0.2: sandbox seeds 0-3, cassia, random1-3
     # seed 0; the outline does not steer the rakes): mean IoU 0.326 with the 7 at the surface, 0.380
     # moved on by the radius, 0.373 moved at most half the free run ahead (outline_points) with
     # confirmation on either point (0.389 on the outline points only, but that split the demo's
