@@ -7,7 +7,8 @@ granular simulator with the calibrated GP detector in the loop) for up to max(--
 the IoU of its outline mask with the true footprints is taken after each of --slides (10,15,20).
 The raster baseline runs once per slide count (its line spacing depends on the budget). Figures
 per run: IoU at each checkpoint, collisions (ground truth: must be 0), slides to the first alarm,
-alarms, the outline's area at the end (on the empty bed: invented), wall time. Jobs run in a spawn pool (one per core); `--quick` = sandbox only, 10 slides.
+alarms, the outline's area at the end (on the empty bed: invented), wall time. Jobs run in a spawn
+pool (one per core); `--quick` = sandbox only, 10 slides.
 Rake settings: MV 0.2 (`--mv`), CR 2 cm, AV 1 cm, 4 cm deep (see services/explorer/main.py for why
 not MV*); each rake's threshold keeps the calibrated per-rake false-alarm rate over its planned length
 (Calibration.detector_config(scored_span=...), as the detector service sets it).

@@ -127,20 +127,21 @@ class ExplorerConfig:
     # moved on by that radius, the blob one alarm draws starts at the surface it sensed and covers
     # what lies behind it. None = half_level_radius(map, OUTLINE_FRACTION). The map itself (EI and
     # safety) keeps every 7 at the surface: moving it would let rakes closer to the object.
-    # Measured post hoc on 8 recorded explorations (20 slides, MV 0.2: sandbox seeds 0-3, cassia, random1-3
-    # seed 0; the outline does not steer the rakes): mean IoU 0.326 with the 7 at the surface, 0.380
-    # moved on by the radius, 0.373 moved at most half the free run ahead (outline_points) with
-    # confirmation on either point (0.389 on the outline points only, but that split the demo's
-    # pair of alarms, 7 cm apart at the surface). Two brick-free sandbox explorations raised no
-    # alarm at all.
+    # Measured post hoc on 8 recorded explorations (20 slides, MV 0.2: sandbox seeds 0-3, cassia
+    # and random1-3 at seed 0; the outline does not steer the rakes): mean IoU 0.326 with the 7 at
+    # the surface, 0.380 moved on by the radius, 0.373 moved at most half the free run ahead
+    # (outline_points) with confirmation on either point (0.389 on the outline points only, but
+    # that split the demo's pair of alarms, 7 cm apart at the surface). Two brick-free sandbox
+    # explorations raised no alarm at all.
     outline_extent_m: float | None = None
     # Outline evidence (EI and safety use every alarm; the outline only alarms that pass these):
     # an alarm is confirmed when another alarm, from a rake approaching at least
     # confirm_angle_deg away from its heading, put its 7 or its outline point (outline_points)
-    # within confirm_radius_m of this one's (one object's size: bench objects are 4-8 cm). A false alarm (fresh wake, a grain-collision burst) is not
-    # repeated from another direction; an object is. Alarms raised with the rod within
-    # wall_influence_m of the container (`container`, the sandbox's inner walls, None = unknown)
-    # are the wall's (its failure wedge reaches ~2 rake depths) and never outline anything.
+    # within confirm_radius_m of this one's (one object's size: bench objects are 4-8 cm). A false
+    # alarm (fresh wake, a grain-collision burst) is not repeated from another direction; an object
+    # is. Alarms raised with the rod within wall_influence_m of the container (`container`, the
+    # sandbox's inner walls, None = unknown) are the wall's (its failure wedge reaches ~2 rake
+    # depths) and never outline anything.
     # Wake exits: loosened (raked) ground drags ~35 % less than undisturbed ground, so a rod leaving
     # an earlier rake's band sees its force step up by half within a revolution, which the detector
     # cannot tell from jamming (measured: 8 of 15 object-free rakes crossing a band alarmed, most
@@ -148,9 +149,9 @@ class ExplorerConfig:
     # during the last wake_lookback_m of axis advance is a "wake alarm": its 7 enters the map
     # (safety and EI treat it as any alarm: it may be an object) but two wake alarms never confirm
     # each other for the outline. 0 turns it off.
-    explore_unconfirmed: bool = False
     wake_lookback_m: float = 0.03
     wake_radius_m: float = 0.01
+    explore_unconfirmed: bool = False   # rakes may explore into unconfirmed alarms (_Planner._refresh)
     confirm_radius_m: float = 0.08
     confirm_angle_deg: float = 20.0
     container: tuple[tuple[float, float], tuple[float, float]] | None = None
@@ -223,9 +224,9 @@ class _Planner:
         # zeros. Off by default: at MV 0.2 it raised the sandbox IoU (0.0 -> 0.40 and 0.34 on two
         # seeds) but two bench rakes (cassia, random2) reached an object undetected. Penetrations
         # keep every alarm's region either way (safety.py).
-        # (the confirmed 7s where the map has them, at the sensed surface: not the outline's)
         self.safety.refresh(self.map)
         if self.config.explore_unconfirmed:   # confirmation reads the refreshed raked ground
+            # the confirmed 7s where the map has them, at the sensed surface (not the outline's)
             self.safety.refresh(self.map, rake_mean=self.map.estimate_mean(self.confirmed_presence()))
 
     def next_action(self) -> Action:
@@ -344,11 +345,12 @@ class _Planner:
             out.append((float(np.clip(q[0], xmin, xmax)), float(np.clip(q[1], ymin, ymax))))
         return out
 
-    def estimate_mean(self) -> np.ndarray:
-        """The outline's posterior mean: every zero, confirmed presence points only, each at its
-        outline point."""
+    def estimate_mean(self, confirmed: list[int] | None = None) -> np.ndarray:
+        """The outline's posterior mean: every zero, confirmed presence points only (`confirmed`,
+        default confirmed_presence()), each at its outline point."""
         points = self.outline_points()
-        return self.map.estimate_mean(self.confirmed_presence(points), points)
+        keep = self.confirmed_presence(points) if confirmed is None else confirmed
+        return self.map.estimate_mean(keep, points)
 
     def outlines(self) -> list[np.ndarray]:
         return outlines(self.estimate_mean(), self.map.grid)
@@ -359,6 +361,8 @@ class _Planner:
     def map_update(self, encoding: Literal["list", "f16"] = "list") -> dict:
         """Plain-dict map message (the service wraps it in a pydantic model)."""
         pts, y = self.map.observations()
+        confirmed = self.confirmed_presence()
+        polygons = outlines(self.estimate_mean(confirmed), self.map.grid)
         if encoding == "list":
             mean, var = np.round(self.map.mean, 3).tolist(), np.round(self.map.var, 3).tolist()
         elif encoding == "f16":   # little-endian float16, row-major [ny, nx], as hex: ~4 chars/cell
@@ -373,11 +377,11 @@ class _Planner:
             "var": var,
             "slides_done": self.slides_done,
             "max_slides": self.config.max_slides,
-            "outlines": [np.round(p, 4).tolist() for p in self.outlines()],
+            "outlines": [np.round(p, 4).tolist() for p in polygons],
             "outline_threshold": OUTLINE_FRACTION * PRESENCE,
             "observations": int(len(y)),
             "presence_points": [list(p) for p in self.map.presence_points],
-            "confirmed_presence": self.confirmed_presence(),
+            "confirmed_presence": confirmed,
             "collisions": self.collisions,
         }
 
