@@ -345,6 +345,8 @@ class ExploreCommand(Message):
     # (less a wall clearance) and `bounds` is assumed object-free, as the paper's objects lie inside
     # the search area, and alarms next to the walls are the walls' (services/explorer/safety.py).
     container: tuple[float, float, float, float] | None = None
+    # > 0: done once the map holds this many outlines, before the slide budget is used up
+    until_outlines: int = Field(0, ge=0)
 
 
 class ExploreStatus(Message):

@@ -25,6 +25,8 @@ def register(sub) -> None:
     p.add_argument("--speed", type=float, default=10.0, help="sim clock speed-up (sim time / wall time; 0 = max)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mv", type=float, default=None, help="rake MV (default: the explorer's)")
+    p.add_argument("--until-outlines", type=int, default=0, metavar="N",
+                   help="done once the map holds N outlines, before the slide budget is used (0: use it all)")
     p.add_argument("--connect", default=None, help="use a running graph at this rover router endpoint")
     p.add_argument("--credentials", default=None, help="user:password file for the router")
     p.add_argument("--log-dir", default=None, help="process logs of the started graph (default OUT/graph)")
@@ -49,6 +51,8 @@ def run(args) -> int:
         raise CliError(f"scene {scene.name!r} has no search_area")
     if args.slides < 1:
         raise CliError("--slides must be >= 1")
+    if args.until_outlines < 0:
+        raise CliError("--until-outlines must be >= 0")
     graph, stop = None, threading.Event()
     if args.connect:
         ep, creds = args.connect, credentials.for_client(args.credentials)
@@ -76,7 +80,7 @@ def run(args) -> int:
             bounds = (sa["x_min"], sa["x_max"], sa["y_min"], sa["y_max"])
             explore_id = int(time.time() * 1000) % 2_000_000_000
             print(f"[explore] exploration {explore_id}: {args.slides} slides in {scene.name}", flush=True)
-            final = s.explore(explore_id=explore_id, slides=args.slides, bounds=bounds,
+            final = s.explore(explore_id=explore_id, slides=args.slides, bounds=bounds, until_outlines=args.until_outlines,
                               x_init=(bounds[0] + 0.01, bounds[2] + 0.01), seed=args.seed, mv=args.mv,
                               container=(scene.bed.x_min, scene.bed.x_max, scene.bed.y_min, scene.bed.y_max),
                               progress=lambda st: print(f"[explore] slide {st.slides_done}/{st.slides_budget}: "

@@ -224,11 +224,12 @@ class GraphSession:
         return rec
 
     def explore(self, *, explore_id: int, slides: int, bounds, x_init, seed: int = 0, mv: float | None = None,
-                progress=None, sim_timeout_s: float | None = None, container=None):
+                progress=None, sim_timeout_s: float | None = None, container=None, until_outlines: int = 0):
         self.explore_status = None
         self.pub_explore.put(ExploreCommand(explore_id=explore_id, slides=slides, bounds=tuple(bounds),
                                             x_init=tuple(x_init), seed=seed, mv=mv, requester=self.bus.source,
-                                            container=tuple(container) if container is not None else None))
+                                            container=tuple(container) if container is not None else None,
+                                            until_outlines=until_outlines))
         seen = [0]
 
         def finished():

@@ -30,6 +30,15 @@ log = logging.getLogger("grains.demo")
 
 SENSING_MARGIN_M = 0.06     # > the longest precursor reach of the materials (cat litter ~4.7 cm)
 WALL_CLEARANCE_M = 0.05    # the failure wedge feels the container walls too
+# quick (CI): three calibration MVs, one pass each; the exploration is done at its first outline
+# (one confirmed pair of alarms), within the full slide budget. The explorer rakes at its MV 0.2
+# (services/explorer/main.py), which quick does not calibrate: its rakes are scored with MV*'s row
+# (Calibration.detector_config). Measured in-process on the sandbox with a quick calibration
+# (scripted explorations, sim seeds 0-11): the first outline came at slide 3-9 in 10 of 12, none by
+# slide 12 in 2; with 4 slides, as quick had, none had one (and a CI run of 4 slides failed).
+# Adding MV 0.2 to quick gave it a row of 9 segments whose EVT threshold (4.66) was too low: most
+# rakes alarmed, 3 of 6 explorations had no outline after 10 slides.
+QUICK_CALIBRATION_MVS = (0.3, 0.5, 0.7)
 PLANET_DELAY = {"earth": "0.05", "moon": "moon", "mars": "mars-min"}   # one-way light delay of the link
 
 
@@ -128,7 +137,7 @@ class Mission:
         from services.jamming_detector.core import DEFAULT_HORIZON, DEFAULT_TRAIN_WINDOW, DetectorConfig
 
         s, o = self.session, self.opts
-        mvs = (0.3, 0.5, 0.7) if o.quick else sc.CALIBRATION_MVS
+        mvs = QUICK_CALIBRATION_MVS if o.quick else sc.CALIBRATION_MVS
         skip = DetectorConfig(threshold=1.0, period_prior_s=1.0, train_window=DEFAULT_TRAIN_WINDOW,
                               horizon=DEFAULT_HORIZON).skip
         overhead = skip + DEFAULT_TRAIN_WINDOW
@@ -221,17 +230,18 @@ class Mission:
         scene = load_scene(scene_name)
         sa, bed = scene.search_area, scene.bed
         bounds = (sa["x_min"], sa["x_max"], sa["y_min"], sa["y_max"])
-        slides = min(o.slides, 4) if o.quick else o.slides
+        # quick: done at the first outline (a "find it" mission), within the full slide budget
+        slides, until = (o.slides, 1) if o.quick else (o.slides, 0)
         _say(f"exploring {scene_name}: {slides} slides in x {bounds[0]:g}..{bounds[1]:g}, y {bounds[2]:g}..{bounds[3]:g}")
         final = s.explore(explore_id=int(time.time()) % 1_000_000, slides=slides, bounds=bounds,
-                          x_init=(bounds[0] + 0.01, bounds[2] + 0.01), seed=o.seed,
+                          x_init=(bounds[0] + 0.01, bounds[2] + 0.01), seed=o.seed, until_outlines=until,
                           container=(bed.x_min, bed.x_max, bed.y_min, bed.y_max),
                           progress=lambda st: _say(f"exploration: slide {st.slides_done}/{st.slides_budget}, "
                                                    f"{st.alarms} alarm(s)"))
         last = s.maps[-1] if s.maps else None
         fig = {"state": final.state, "reason": final.reason, "slides_done": final.slides_done,
                "alarms": final.alarms, "outlines": len(last.outlines) if last else 0,
-               "map_messages": len(s.maps)}
+               "map_messages": len(s.maps), "slides_budget": slides, "until_outlines": until}
         _say(f"exploration {final.state}: {final.slides_done} slides, {final.alarms} alarm(s), "
              f"{fig['outlines']} outline(s) {final.reason}")
         return fig

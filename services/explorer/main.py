@@ -194,6 +194,7 @@ class ExplorerService(Service):
         x0, x1, y0, y1 = cmd.bounds
         box = cmd.container
         config = ExplorerConfig(bounds=((x0, x1), (y0, y1)), x_init=tuple(cmd.x_init), max_slides=cmd.slides,
+                                until_outlines=cmd.until_outlines,
                                 kind=cmd.kind, cr=a.cr, seed=cmd.seed, presence_offset_m=offset,
                                 map=MapConfig(max_zero_obs=300),
                                 container=((box[0], box[1]), (box[2], box[3])) if box is not None else None)

@@ -107,6 +107,9 @@ class ExplorerConfig:
     bounds: tuple[tuple[float, float], tuple[float, float]]
     x_init: XY
     max_slides: int = 20
+    # Done as soon as the map holds this many outlines (a "find it" mission: the rest of the slide
+    # budget is saved); 0 = rake the whole budget, mapping as much as it can.
+    until_outlines: int = 0
     kind: Literal["spiral", "linear"] = "spiral"
     cr: float = 0.02                 # spiral radius used for the swept-band check
     step_m: float = 0.02             # x_e step towards the goal after a failed penetration
@@ -295,6 +298,10 @@ class _Planner:
             self._pending = self._after_failed_penetration(action)
             return
         self._record(action, outcome)
+        n = self.config.until_outlines
+        if n > 0 and len(self.outlines()) >= n:
+            self._pending = Done(f"outlined: {n} outline(s) after {self.slides_done} slide(s)")
+            return
         self._pending = self._after_rake(action, outcome)
 
     # -- estimate and serialisation -----------------------------------------------------------

@@ -253,3 +253,19 @@ def test_alarms_meet_at_their_surfaces_or_where_they_put_the_object():
         two.wake_alarm.append(False)
     assert math.dist(*two.map.presence_points) > 0.08 > math.dist(*two.outline_points())
     assert two.confirmed_presence() == [0, 1]
+
+
+def test_until_outlines_ends_the_exploration_at_the_first_outline():
+    """A "find it" mission: done as soon as the map holds an outline, not at the slide budget."""
+    for until, expect_done in ((1, True), (0, False)):
+        ex = make(presence_offset_m=0.03, until_outlines=until)
+        for stop, u in (((0.22, 0.25), (1.0, 0.0)), ((0.28, 0.25), (-1.0, 0.0))):   # bracketed from two sides
+            assert not isinstance(ex.next_action(), Done)
+            start = tuple(np.subtract(stop, np.multiply(u, 0.10)))
+            ex._pending = Rake(start, stop)
+            ex.report(RakeOutcome(True, True, stop, samples(start, stop), heading=u))
+        assert len(ex.outlines()) == 1 and ex.slides_done == 2 < ex.config.max_slides
+        action = ex.next_action()
+        assert isinstance(action, Done) == expect_done
+        if expect_done:
+            assert action.reason.startswith("outlined")
