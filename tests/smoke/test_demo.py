@@ -3,6 +3,7 @@ folder with the bag, the calibration, the detection plot, the map, the ground di
 It checks what the mission must achieve: the stop happened before contact, the map has an outline,
 the ground station got summaries; and that every process is gone afterwards."""
 import json
+import signal
 import subprocess
 
 import pytest
@@ -12,11 +13,24 @@ from tests.helpers import REPO, env, grains_cmd
 pytestmark = pytest.mark.smoke
 
 
+# the exploration is done at its first outline: 3-9 slides mostly, the whole budget at worst
+@pytest.mark.timeout(900)
 def test_demo_quick_leaves_a_complete_run_folder(tmp_path):
     out = tmp_path / "runs"
-    proc = subprocess.run(grains_cmd("demo", "--quick", "--out", str(out)), cwd=str(REPO), env=env(),
-                          stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=900)
-    log = proc.stdout[-4000:] + proc.stderr[-4000:]
+    proc = subprocess.Popen(grains_cmd("demo", "--quick", "--out", str(out)), cwd=str(REPO), env=env(),
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=840)
+    except subprocess.TimeoutExpired:
+        # Ctrl-C: the demo's finally stops its graph (a kill would orphan the graph's processes)
+        proc.send_signal(signal.SIGINT)
+        try:
+            stdout, stderr = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            stdout, stderr = proc.communicate()
+        pytest.fail(f"grains demo --quick did not finish in 840 s\n{stdout[-4000:]}{stderr[-4000:]}")
+    log = stdout[-4000:] + stderr[-4000:]
     runs = list(out.glob("demo-*"))
     assert len(runs) == 1, log
     run = runs[0]
