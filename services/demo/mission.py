@@ -34,7 +34,7 @@ WALL_CLEARANCE_M = 0.05    # the failure wedge feels the container walls too
 # (one confirmed pair of alarms), within the full slide budget. The explorer rakes at its MV 0.2
 # (services/explorer/main.py), which quick does not calibrate: its rakes are scored with MV*'s row
 # (Calibration.detector_config). Measured in-process on the sandbox with a quick calibration
-# (scripted explorations, sim seeds 0-11): the first outline came at slide 3-9 in 10 of 12, none by
+# (scripted explorations, sim seeds 0-11): the first outline came at slide 4-9 in 10 of 12, none by
 # slide 12 in 2; with 4 slides, as quick had, none had one (and a CI run of 4 slides failed).
 # Adding MV 0.2 to quick gave it a row of 9 segments whose EVT threshold (4.66) was too low: most
 # rakes alarmed, 3 of 6 explorations had no outline after 10 slides.
