@@ -9,7 +9,8 @@
      the same code as `grains calibrate`); the result is uploaded to the detector, which arms;
   3. one online proximity-sensing rake toward the four buried cylinders (paper Fig. 4) at MV*: the
      detector must stop the arm before contact (checked against the sim's ground truth);
-  4. explore the sandbox with the BPES explorer (paper Fig. 5) and outline the buried brick;
+  4. explore the sandbox with the BPES explorer (paper Fig. 5) and outline the buried brick
+     (`--quick`: done at the first outline, within the slide budget);
   5. stop every process, then write the report: the MCAP bag, the calibration table, the detection
      plot (the recorded rake replayed through the detector offline: the same decisions as live),
      the exploration map, the ground station's digest, and report.html with all of them.
@@ -230,9 +231,10 @@ class Mission:
         scene = load_scene(scene_name)
         sa, bed = scene.search_area, scene.bed
         bounds = (sa["x_min"], sa["x_max"], sa["y_min"], sa["y_max"])
-        # quick: done at the first outline (a "find it" mission), within the full slide budget
-        slides, until = (o.slides, 1) if o.quick else (o.slides, 0)
-        _say(f"exploring {scene_name}: {slides} slides in x {bounds[0]:g}..{bounds[1]:g}, y {bounds[2]:g}..{bounds[3]:g}")
+        slides = o.slides
+        until = 1 if o.quick else 0      # quick: done at the first outline (a "find it" mission)
+        _say(f"exploring {scene_name}: {'up to ' if until else ''}{slides} slides in x {bounds[0]:g}..{bounds[1]:g}, "
+             f"y {bounds[2]:g}..{bounds[3]:g}{', done at the first outline' if until else ''}")
         final = s.explore(explore_id=int(time.time()) % 1_000_000, slides=slides, bounds=bounds,
                           x_init=(bounds[0] + 0.01, bounds[2] + 0.01), seed=o.seed, until_outlines=until,
                           container=(bed.x_min, bed.x_max, bed.y_min, bed.y_max),
