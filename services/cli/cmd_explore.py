@@ -80,8 +80,9 @@ def run(args) -> int:
             bounds = (sa["x_min"], sa["x_max"], sa["y_min"], sa["y_max"])
             explore_id = int(time.time() * 1000) % 2_000_000_000
             print(f"[explore] exploration {explore_id}: {args.slides} slides in {scene.name}", flush=True)
-            final = s.explore(explore_id=explore_id, slides=args.slides, bounds=bounds, until_outlines=args.until_outlines,
+            final = s.explore(explore_id=explore_id, slides=args.slides, bounds=bounds,
                               x_init=(bounds[0] + 0.01, bounds[2] + 0.01), seed=args.seed, mv=args.mv,
+                              until_outlines=args.until_outlines,
                               container=(scene.bed.x_min, scene.bed.x_max, scene.bed.y_min, scene.bed.y_max),
                               progress=lambda st: print(f"[explore] slide {st.slides_done}/{st.slides_budget}: "
                                                         f"{st.alarms} alarm(s)", flush=True))

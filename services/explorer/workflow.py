@@ -352,12 +352,16 @@ class _Planner:
             out.append((float(np.clip(q[0], xmin, xmax)), float(np.clip(q[1], ymin, ymax))))
         return out
 
-    def estimate_mean(self, confirmed: list[int] | None = None) -> np.ndarray:
-        """The outline's posterior mean: every zero, confirmed presence points only (`confirmed`,
-        default confirmed_presence()), each at its outline point."""
+    def estimate_mean(self) -> np.ndarray:
+        """The outline's posterior mean: every zero, confirmed presence points only, each at its
+        outline point."""
+        return self._estimate()[1]
+
+    def _estimate(self) -> tuple[list[int], np.ndarray]:
+        """(confirmed presence indices, outline mean), the outline points searched once."""
         points = self.outline_points()
-        keep = self.confirmed_presence(points) if confirmed is None else confirmed
-        return self.map.estimate_mean(keep, points)
+        confirmed = self.confirmed_presence(points)
+        return confirmed, self.map.estimate_mean(confirmed, points)
 
     def outlines(self) -> list[np.ndarray]:
         return outlines(self.estimate_mean(), self.map.grid)
@@ -368,8 +372,8 @@ class _Planner:
     def map_update(self, encoding: Literal["list", "f16"] = "list") -> dict:
         """Plain-dict map message (the service wraps it in a pydantic model)."""
         pts, y = self.map.observations()
-        confirmed = self.confirmed_presence()
-        polygons = outlines(self.estimate_mean(confirmed), self.map.grid)
+        confirmed, mean = self._estimate()
+        polygons = outlines(mean, self.map.grid)
         if encoding == "list":
             mean, var = np.round(self.map.mean, 3).tolist(), np.round(self.map.var, 3).tolist()
         elif encoding == "f16":   # little-endian float16, row-major [ny, nx], as hex: ~4 chars/cell
