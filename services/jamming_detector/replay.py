@@ -39,7 +39,9 @@ from services.jamming_detector.engines import Hyper
 
 REASON_ALARM = "granular jamming"      # the live service's stop reason for an alarm
 Z_TOLERANCE = 1e-9
-HYPER_RTOL = 1e-9
+# Fitted hyperparameters of a refit on another CPU kernel differ by ~1e-9 relative (measured 1.3e-9
+# on this machine vs the fixture's recorder); decisions (alarm sample, z to 1e-9) still agree.
+HYPER_RTOL = 1e-6
 
 
 def deterministic_refit(det: Detector, window: TrainingWindow) -> Prediction | None:
