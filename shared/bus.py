@@ -151,6 +151,10 @@ class Bus:
     def liveliness_get(self, pattern: str, timeout_s: float = 1.0) -> list[str]:
         raise NotImplementedError
 
+    def liveliness_subscribe(self, pattern: str, callback: Callable[[str, bool], None]) -> object:
+        """callback(key, alive) for every token matching `pattern`, those alive now included."""
+        raise NotImplementedError
+
     def close(self) -> None:
         self._closed = True
 
@@ -283,7 +287,8 @@ class FakeNetwork:
 
     def __init__(self):
         self._subs: list[tuple[str, RawCallback, "FakeBus"]] = []
-        self._tokens: set[str] = set()
+        self._tokens: dict[str, "FakeBus"] = {}
+        self._live_subs: list[tuple[str, Callable[[str, bool], None], "FakeBus"]] = []
         self._lock = threading.RLock()
         self.log: list[tuple[str, bytes]] = []       # everything ever put, for assertions
 
@@ -318,14 +323,36 @@ class FakeBus(Bus):
 
     def liveliness_token(self, key: str) -> object:
         with self.net._lock:
-            self.net._tokens.add(key)
+            self.net._tokens[key] = self
+            subs = [s for s in self.net._live_subs if T.key_matches(s[0], key)]
+        for _pattern, cb, _owner in subs:
+            cb(key, True)
         return key
+
+    def liveliness_subscribe(self, pattern: str, callback: Callable[[str, bool], None]) -> object:
+        entry = (pattern, callback, self)
+        with self.net._lock:
+            self.net._live_subs.append(entry)
+            alive = [k for k in self.net._tokens if T.key_matches(pattern, k)]
+        for key in alive:
+            callback(key, True)
+        return entry
 
     def liveliness_get(self, pattern: str, timeout_s: float = 1.0) -> list[str]:
         with self.net._lock:
             return sorted(k for k in self.net._tokens if T.key_matches(pattern, k))
 
     def close(self) -> None:
+        """Like a process that ends: its subscriptions go, its tokens vanish for everyone else."""
         with self.net._lock:
             self.net._subs = [s for s in self.net._subs if s[2] is not self]
+            self.net._live_subs = [s for s in self.net._live_subs if s[2] is not self]
+            gone = [k for k, owner in self.net._tokens.items() if owner is self]
+            for k in gone:
+                del self.net._tokens[k]
+            subs = list(self.net._live_subs)
+        for key in gone:
+            for pattern, cb, _owner in subs:
+                if T.key_matches(pattern, key):
+                    cb(key, False)
         super().close()

@@ -108,16 +108,26 @@ class ManualClock(SimClock):
 
 
 class Rate:
-    """Fixed-rate loop helper on a Clock (no drift: deadlines advance by the period)."""
+    """Fixed-rate loop helper on a Clock (no drift: deadlines advance by the period).
 
-    def __init__(self, clock: Clock, hz: float):
+    `wall_timeout_s`: on a sim clock, also wake after this much wall time while sim time is held
+    (a watchdog that must fire in wall time); the sim-time deadline then stays where it was.
+    """
+
+    def __init__(self, clock: Clock, hz: float, wall_timeout_s: float | None = None):
         self.clock = clock
         self.period_ns = int(1e9 / hz)
         self._next = clock.now_ns() + self.period_ns
+        self.wall_timeout_s = wall_timeout_s if clock.is_sim else None
 
     def sleep(self, stop: threading.Event | None = None) -> bool:
-        ok = self.clock.sleep_until(self._next, stop)
+        if self.wall_timeout_s is not None:
+            ok = self.clock.sleep_until(self._next, stop, wall_timeout_s=self.wall_timeout_s)
+        else:
+            ok = self.clock.sleep_until(self._next, stop)
         now = self.clock.now_ns()
+        if now < self._next:
+            return ok       # woke on the wall timeout or on stop: the same deadline stands
         self._next += self.period_ns
         if self._next < now:  # fell behind (or the clock jumped): do not try to catch up in a burst
             self._next = now + self.period_ns

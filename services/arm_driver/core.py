@@ -11,8 +11,11 @@ controller follows shared.trajectory waypoints at 500 Hz) -> RETRACTING -> IDLE,
 RakeResult. Any abort halts the backend at once, in the thread that detected it:
   stop key          -> STOPPED_BY_DETECTOR (sent by jamming_detector) / STOPPED_BY_OPERATOR
   |F_xy| > cap      -> FORCE_LIMIT (checked on every force sample)
-  no force sample for `force_deadline_s` on the service clock -> STALE_FORCE
-  no detector heartbeat for `detector_deadline_s`            -> DETECTOR_DEADMAN
+  no force sample for `force_deadline_s` on the service clock or in wall time -> STALE_FORCE
+  no detector heartbeat for `detector_deadline_s`, likewise                   -> DETECTOR_DEADMAN
+  ft_reader's or jamming_detector's liveliness token gone (a dead process)    -> at once, same outcomes
+Both clocks, because in the sim profile sim time can be held (flow control waits for a consumer):
+a dead or hung source must halt the arm in wall time whatever sim time does.
 The watchdogs run at `watchdog_hz` (100 Hz) on the service clock; the stop key and the force cap
 do not wait for them. ProbeState goes out at most every 10 ms of controller time (the 500 Hz
 controller state decimated 5:1) and at once on every state transition.
@@ -38,6 +41,7 @@ from shared.trajectory import TrajectorySpec, waypoints
 log = logging.getLogger("grains.arm_driver")
 
 DETECTOR_SERVICE = "jamming_detector"
+FORCE_SERVICE = "ft_reader"
 PROBE_STATE_PERIOD_NS = 10_000_000     # 100 Hz on the public key
 
 
@@ -99,8 +103,8 @@ def validate(cmd: RakeCommand, limits: Limits):
 class ArmDriverCore:
     def __init__(self, backend: ArmBackend, clock: Clock, publish_state: Callable[[ProbeState], None],
                  publish_result: Callable[[RakeResult], None], limits: Limits = Limits(),
-                 config: DriverConfig = DriverConfig()):
-        self.backend, self.clock = backend, clock
+                 config: DriverConfig = DriverConfig(), wall_ns: Callable[[], int] = time.monotonic_ns):
+        self.backend, self.clock, self.wall_ns = backend, clock, wall_ns
         self.limits, self.config = limits, config
         self._publish_state, self._publish_result = publish_state, publish_result
         self._queue: queue.Queue = queue.Queue()
@@ -112,6 +116,9 @@ class ArmDriverCore:
         self._abort_event = threading.Event()
         self.last_wrench_ns: int | None = None
         self.detector_seen_ns: int | None = None
+        self.last_wrench_wall_ns: int | None = None
+        self.detector_seen_wall_ns: int | None = None
+        self.peers_gone: set[str] = set()      # liveliness: sources known dead until they return
         self.detector_ready = False
         self.calibration_rake = False   # the running rake is a calibration rake (no detector needed)
         self._last_state_t_ns: int | None = None
@@ -167,6 +174,7 @@ class ArmDriverCore:
 
     def on_wrench(self, w: WrenchSample) -> None:
         self.last_wrench_ns = self.clock.now_ns()
+        self.last_wrench_wall_ns = self.wall_ns()
         if self.phase in (RakeState.PENETRATING, RakeState.RAKING) and w.f_xy > self.config.force_limit_n:
             self._halt(RakeOutcome.FORCE_LIMIT,
                        f"|F_xy| {w.f_xy:.2f} N > cap {self.config.force_limit_n:g} N (sample {w.sensor_seq})")
@@ -174,26 +182,46 @@ class ArmDriverCore:
     def on_detector_heartbeat(self, hb: Heartbeat) -> None:
         if hb.service == DETECTOR_SERVICE:
             self.detector_seen_ns = self.clock.now_ns()
+            self.detector_seen_wall_ns = self.wall_ns()
             self.detector_ready = hb.ready
+
+    def on_peer_liveliness(self, service: str, alive: bool) -> None:
+        """A liveliness token of a source came or went: a dead source halts the rake at once."""
+        if alive:
+            self.peers_gone.discard(service)
+            return
+        self.peers_gone.add(service)
+        if service == FORCE_SERVICE:
+            self._halt(RakeOutcome.STALE_FORCE, f"{FORCE_SERVICE} is gone (liveliness lost)")
+        elif service == DETECTOR_SERVICE and self.config.require_detector and not self.calibration_rake:
+            self._halt(RakeOutcome.DETECTOR_DEADMAN, f"{DETECTOR_SERVICE} is gone (liveliness lost)")
 
     # --- safety -----------------------------------------------------------------------------------------
     def _detector_alive(self) -> bool:
         return self.detector_ready and not self._detector_missing()
 
     def _detector_missing(self) -> bool:
-        seen = self.detector_seen_ns
-        return seen is None or self.clock.now_ns() - seen > self.config.detector_deadline_s * 1e9
+        return DETECTOR_SERVICE in self.peers_gone or self._expired(
+            self.detector_seen_ns, self.detector_seen_wall_ns, self.config.detector_deadline_s)
+
+    def _expired(self, seen_ns: int | None, seen_wall_ns: int | None, deadline_s: float) -> bool:
+        if seen_ns is None or seen_wall_ns is None:
+            return True
+        limit = deadline_s * 1e9
+        return self.clock.now_ns() - seen_ns > limit or self.wall_ns() - seen_wall_ns > limit
 
     def _detector_why(self) -> str:
         if self.detector_seen_ns is None:
             return "no heartbeat from jamming_detector"
+        if DETECTOR_SERVICE in self.peers_gone:
+            return "jamming_detector is gone (liveliness lost)"
         if self._detector_missing():
             return f"jamming_detector heartbeat older than {self.config.detector_deadline_s:g} s"
         return "jamming_detector is not armed (no calibration loaded?)"
 
     def _force_stale(self) -> bool:
-        last = self.last_wrench_ns
-        return last is None or self.clock.now_ns() - last > self.config.force_deadline_s * 1e9
+        return FORCE_SERVICE in self.peers_gone or self._expired(
+            self.last_wrench_ns, self.last_wrench_wall_ns, self.config.force_deadline_s)
 
     def _halt(self, outcome: RakeOutcome, reason: str) -> None:
         """Halt the arm now; the first abort of a rake names its outcome."""
@@ -275,7 +303,8 @@ class ArmDriverCore:
             self._finish(cmd, *outcome, t0)
 
     def _hold_and_rake(self, cmd: RakeCommand, wp, stop: threading.Event):
-        rate = Rate(self.clock, self.config.watchdog_hz)
+        # wakes in wall time too: a held sim clock must not hold the watchdogs
+        rate = Rate(self.clock, self.config.watchdog_hz, wall_timeout_s=1.0 / self.config.watchdog_hz)
         hold_until = self.clock.now_ns() + int(self.config.tare_dwell_s * 1e9)
         while self.clock.now_ns() < hold_until:
             if self._abort is not None:

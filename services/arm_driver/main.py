@@ -17,10 +17,11 @@ import logging
 import sys
 import threading
 
-from services.arm_driver.core import DETECTOR_SERVICE, ArmDriverCore, DriverConfig, Limits
+from services.arm_driver.core import DETECTOR_SERVICE, FORCE_SERVICE, ArmDriverCore, DriverConfig, Limits
 from shared.arm_backend import SimArmBackend
 from shared.flow import FlowAcker
 from shared.lifecycle import Service, run_service
+from shared.topics import LIVELINESS_PREFIX
 
 log = logging.getLogger("grains.arm_driver")
 
@@ -94,6 +95,9 @@ class ArmDriver(Service):
         self.bus.subscribe("heartbeat", lambda msg, _k: self.core.on_detector_heartbeat(msg),
                            service=DETECTOR_SERVICE)
         self.bus.subscribe("rake_cmd", lambda msg, _k: self.core.on_rake_cmd(msg))
+        for peer in (FORCE_SERVICE, DETECTOR_SERVICE):   # a dead source halts the rake at once
+            key = f"{LIVELINESS_PREFIX}/{peer}"
+            self.bus.liveliness_subscribe(key, lambda _key, alive, peer=peer: self.core.on_peer_liveliness(peer, alive))
         self.ready = False
         self.detail = "connecting to the arm controller"
 

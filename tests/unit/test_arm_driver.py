@@ -56,6 +56,8 @@ class World:
         self.feed_force, self.detector_alive, self.detector_ready = True, True, True
         self.force_n = 0.5
         self.speedup = speedup
+        self.held = False               # sim time held (what flow control does to the real sim)
+        self.wall_offset_ns = 0         # the driver's wall clock runs with sim time, plus this
         self.stop = threading.Event()
         self.seq = 0
         self.thread = threading.Thread(target=self._loop, daemon=True)
@@ -63,6 +65,10 @@ class World:
     def _loop(self):
         tick, wall0 = 0, time.monotonic()
         while not self.stop.is_set():
+            if self.held:
+                self.stop.wait(0.002)   # a held world: nothing moves, nothing is published
+                wall0 = time.monotonic() - tick * 0.002 / self.speedup
+                continue
             tick += 1
             self.clock.tick(0.002)
             self.arm.tick(self.clock.now_ns())
@@ -97,7 +103,8 @@ def rig():
         results.append(msg)
     core = ArmDriverCore(backend, world.clock, on_state, on_result,
                          Limits(workspace=(0.0, 0.5, 0.0, 0.5)),
-                         DriverConfig(tare_dwell_s=0.1, penetrate_speed_m_s=0.2))
+                         DriverConfig(tare_dwell_s=0.1, penetrate_speed_m_s=0.2),
+                         wall_ns=lambda: world.clock.now_ns() + world.wall_offset_ns)
     drv_bus.subscribe("stop", lambda m, _k: core.on_stop(m))
     drv_bus.subscribe("wrench", lambda m, _k: core.on_wrench(m))
     drv_bus.subscribe("heartbeat", lambda m, _k: core.on_detector_heartbeat(m), service="jamming_detector")
@@ -188,6 +195,36 @@ def test_missing_detector_heartbeat_halts(rig):
     _wait_raking(rig, 5)
     rig.world.detector_alive = False
     assert _result(rig, 5).outcome == RakeOutcome.DETECTOR_DEADMAN
+
+
+def test_wall_time_deadmen_halt_while_sim_time_is_held(rig):
+    # Flow control holds sim time when a consumer stops acking (a hung detector, a stuck sensor
+    # chain): nothing flows and sim time stands still, so only the wall clock can halt the arm.
+    _rake(rig, 20)
+    _wait_raking(rig, 20)
+    rig.world.held = True
+    assert rig.world.arm.halt_cmd_id is None
+    rig.world.wall_offset_ns = int(5e9)          # 5 s of wall time pass, no sim time
+    _wait(lambda: rig.world.arm.halt_cmd_id is not None, "the halt on the wall-clock dead-man")
+    assert rig.world.arm.mode == "halted"
+    rig.world.held = False
+    assert _result(rig, 20).outcome in (RakeOutcome.STALE_FORCE, RakeOutcome.DETECTOR_DEADMAN)
+
+
+@pytest.mark.parametrize("lost", ["jamming_detector", "ft_reader"])
+def test_a_lost_liveliness_token_halts_at_once(rig, lost):
+    _rake(rig, 21)
+    _wait_raking(rig, 21)
+    rig.core.on_peer_liveliness(lost, False)
+    assert rig.world.arm.halt_cmd_id is not None      # in the caller's thread, before anything else
+    res = _result(rig, 21)
+    assert res.outcome == (RakeOutcome.DETECTOR_DEADMAN if lost == "jamming_detector" else RakeOutcome.STALE_FORCE)
+    assert "liveliness" in res.reason
+    _rake(rig, 22)                                    # refused until the source is back
+    assert _result(rig, 22).outcome in (RakeOutcome.DETECTOR_NOT_ARMED, RakeOutcome.STALE_FORCE)
+    rig.core.on_peer_liveliness(lost, True)
+    _rake(rig, 23, goal=(0.12, 0.1), mv=1.0)
+    assert _result(rig, 23).outcome == RakeOutcome.REACHED_GOAL
 
 
 def test_force_cap_halts(rig):
