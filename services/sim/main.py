@@ -32,6 +32,7 @@ import numpy as np
 from shared.clock import ManualClock, SimClock
 from shared.lifecycle import Service, run_service
 from shared.messages import ArmHwState, ClockTick, SceneTruth, SimWorldCommand, TruthSample
+from shared.topics import LIVELINESS_PREFIX
 
 log = logging.getLogger("grains.sim")
 
@@ -45,22 +46,49 @@ MAX_SUBSTEP_M = 0.001               # physics substeps of <= 1 mm between sensor
 
 
 class FlowGate:
-    """Back-pressure: sample n waits until every declared consumer acknowledged >= n - lag."""
+    """Back-pressure: sample n waits until every declared consumer acknowledged >= n - lag.
 
-    def __init__(self, consumers: list[str], lag: int):
+    No consumer can hold the sim forever: one whose liveliness token is gone (it died) is released
+    at once, one that has not acked for `release_s` of wall time (hung, or restarted and not acking)
+    is released then; a released consumer rejoins, caught up, with its next ack.
+    """
+
+    def __init__(self, consumers: list[str], lag: int, release_s: float = 3.0, monotonic=time.monotonic):
+        self._now = monotonic
         self.consumers = consumers
         self.lag = lag
+        self.release_s = release_s
         self.acks = {c: 0 for c in consumers}
         self._joined: set[str] = set()
+        self._released: set[str] = set()
         self._last_raw = {c: 0 for c in consumers}
+        self._last_ack_wall = {c: monotonic() for c in consumers}
         self.sent = 0                   # the last sample the sim has emitted
         self._cond = threading.Condition()
         self.waits = 0
+        self.releases = 0
+
+    def on_liveliness(self, consumer: str, alive: bool) -> None:
+        if consumer in self.acks and not alive:
+            with self._cond:
+                self._release(consumer, "it is gone (liveliness lost)")
+                self._cond.notify_all()
+
+    def _release(self, consumer: str, why: str) -> None:
+        if consumer not in self._released:
+            self._released.add(consumer)
+            self.releases += 1
+            log.warning("flow control no longer waits for %s: %s", consumer, why)
 
     def on_ack(self, consumer: str, last_seq: int) -> None:
         if consumer not in self.acks:
             return
         with self._cond:
+            self._last_ack_wall[consumer] = self._now()
+            if consumer in self._released:
+                self._released.discard(consumer)
+                self._joined.discard(consumer)      # rejoins below, caught up at this moment
+                log.info("flow control waits for %s again", consumer)
             if consumer not in self._joined or last_seq < self._last_raw[consumer]:
                 # A consumer that (re)appears cannot have seen what was sent before: count it as
                 # caught up at this moment, or it would wait for samples the sim never sends.
@@ -77,17 +105,19 @@ class FlowGate:
         with self._cond:
             self.sent = seq - 1
             waited_since = None
-            while min(self.acks.values()) < seq - self.lag:
+            while True:
+                slow = [c for c, a in self.acks.items() if a < seq - self.lag and c not in self._released]
+                if not slow:
+                    return True
                 if stop.is_set():
                     return False
+                now = self._now()
                 if waited_since is None:
-                    waited_since, self.waits = time.monotonic(), self.waits + 1
-                elif time.monotonic() - waited_since > 5.0:
-                    slow = sorted(c for c, a in self.acks.items() if a < seq - self.lag)
-                    log.warning("sim held at sample %d: waiting for %s", seq, ", ".join(slow))
-                    waited_since = time.monotonic()
+                    waited_since, self.waits = now, self.waits + 1
+                for c in slow:
+                    if now - max(waited_since, self._last_ack_wall[c]) > self.release_s:
+                        self._release(c, f"no ack for {self.release_s:g} s of wall time (hung?)")
                 self._cond.wait(0.1)
-        return True
 
 
 class Sim(Service):
@@ -105,6 +135,8 @@ class Sim(Service):
         p.add_argument("--flow-consumers", default="", help="comma list of consumers whose FlowAck holds the sim")
         p.add_argument("--flow-lag", type=int, default=12,
                        help="samples the sim may run ahead of a consumer (12 at 62.5 Hz = 0.19 s, under the driver's 0.25 s force deadline)")
+        p.add_argument("--flow-release-s", type=float, default=3.0,
+                       help="wall seconds without an ack after which a consumer no longer holds the sim")
         p.add_argument("--can-interface", default="grains_loopback")
         p.add_argument("--can-channel", default="tcp/127.0.0.1:7460")
         p.add_argument("--sensor-rate", type=float, default=62.5, help="F/T sample rate, Hz (<= 500)")
@@ -135,7 +167,7 @@ class Sim(Service):
         self.encoder = FtCanEncoder()
         self.canbus = can.Bus(interface=a.can_interface, channel=a.can_channel)
         consumers = [c for c in a.flow_consumers.split(",") if c]
-        self.gate = FlowGate(consumers, a.flow_lag)
+        self.gate = FlowGate(consumers, a.flow_lag, a.flow_release_s)
         self.pub_state = self.bus.publisher("arm_hw_state")
         self.pub_clock = self.bus.publisher("clock")
         self.pub_truth = self.bus.publisher("truth")
@@ -144,9 +176,12 @@ class Sim(Service):
         self.bus.subscribe("arm_hw_cmd", self._on_cmd)
         self.bus.subscribe("sim_world", lambda cmd, _k: self._world_requests.append(cmd))
         self.bus.subscribe("flow_ack", lambda ack, _k: self.gate.on_ack(ack.consumer, ack.last_seq))
+        for c in consumers:     # a dead consumer releases the gate at once
+            self.bus.liveliness_subscribe(f"{LIVELINESS_PREFIX}/{c}",
+                                          lambda _key, alive, c=c: self.gate.on_liveliness(c, alive))
         self.sensor_seq = 0
         self._phys_xy: tuple[float, float] | None = None
-        self.counters.update(sensor_samples=0, can_errors=0, flow_waits=0, halts=0, slips=0)
+        self.counters.update(sensor_samples=0, can_errors=0, flow_waits=0, flow_releases=0, halts=0, slips=0)
 
     @staticmethod
     def _build_bed(scene_name, material, seed, planet, packing):
@@ -252,6 +287,7 @@ class Sim(Service):
                 if not self.gate.wait_for(self.sensor_seq + 1, self.stop):
                     break
                 self.counters["flow_waits"] = self.gate.waits
+                self.counters["flow_releases"] = self.gate.releases
             if self._world_requests:
                 self._switch_world()
             self.clock.advance_to(t, speed)

@@ -1,0 +1,74 @@
+"""The sim's flow gate: back-pressure that no dead, hung or restarted consumer can hold forever."""
+import threading
+
+from services.sim.main import FlowGate
+
+
+class FakeWall:
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self):
+        return self.t
+
+
+def _gate(release_s=3.0):
+    wall = FakeWall()
+    return FlowGate(["detector", "logger"], lag=2, release_s=release_s, monotonic=wall), wall
+
+
+def _waits_in_thread(gate, seq):
+    done, stop = threading.Event(), threading.Event()
+
+    def run():
+        if gate.wait_for(seq, stop):
+            done.set()
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    return done, stop, th
+
+
+def test_the_gate_waits_for_the_slowest_consumer():
+    gate, _ = _gate()
+    gate.on_ack("detector", 0)
+    gate.on_ack("logger", 0)
+    assert gate.wait_for(2, threading.Event())          # within the lag
+    gate.on_ack("detector", 10)
+    done, stop, th = _waits_in_thread(gate, 8)          # logger is at 2 (joined at sent=1)
+    assert not done.wait(0.3)
+    gate.on_ack("logger", 6)
+    assert done.wait(5.0)
+    th.join(5.0)
+
+
+def test_a_consumer_whose_liveliness_is_gone_no_longer_holds_the_sim():
+    gate, _ = _gate()
+    gate.on_ack("detector", 0)
+    gate.on_ack("logger", 0)
+    done, stop, th = _waits_in_thread(gate, 50)
+    gate.on_ack("logger", 60)
+    assert not done.wait(0.3)
+    gate.on_liveliness("detector", False)
+    assert done.wait(5.0) and gate.releases == 1
+    th.join(5.0)
+
+
+def test_a_hung_consumer_is_released_after_its_wall_deadline_and_rejoins_caught_up():
+    gate, wall = _gate(release_s=3.0)
+    gate.on_ack("detector", 0)
+    gate.on_ack("logger", 0)
+    gate.on_ack("logger", 100)
+    done, stop, th = _waits_in_thread(gate, 50)
+    assert not done.wait(0.3)
+    wall.t += 3.5                                       # 3.5 s of wall time without an ack
+    assert done.wait(5.0) and gate.releases == 1
+    th.join(5.0)
+    # the restarted detector acks from 0 again: it counts as caught up with what was sent
+    gate.on_ack("detector", 0)
+    assert gate.acks["detector"] >= 49
+    assert gate.wait_for(51, threading.Event())
+    done, stop, th = _waits_in_thread(gate, 60)         # and it holds the gate again
+    assert not done.wait(0.3)
+    gate.on_ack("detector", 58)
+    assert done.wait(5.0)
+    th.join(5.0)
