@@ -17,8 +17,9 @@ RakeResult. Any abort halts the backend at once, in the thread that detected it:
 Both clocks, because in the sim profile sim time can be held (flow control waits for a consumer):
 a dead or hung source must halt the arm in wall time whatever sim time does.
 The watchdogs run at `watchdog_hz` (100 Hz) on the service clock; the stop key and the force cap
-do not wait for them. ProbeState goes out at most every 10 ms of controller time (the 500 Hz
-controller state decimated 5:1) and at once on every state transition.
+do not wait for them. ProbeState goes out at most every 10 ms of controller time while the arm
+moves (the 500 Hz controller state decimated 5:1), every 100 ms at rest, and at once on every state
+transition.
 Halt latency (RakeResult.halt_latency_ns) is wall time from the abort to the controller's report
 that the halt took effect.
 """
@@ -42,7 +43,9 @@ log = logging.getLogger("grains.arm_driver")
 
 DETECTOR_SERVICE = "jamming_detector"
 FORCE_SERVICE = "ft_reader"
-PROBE_STATE_PERIOD_NS = 10_000_000     # 100 Hz on the public key
+PROBE_STATE_PERIOD_NS = 10_000_000     # 100 Hz on the public key while the arm moves ...
+PROBE_STATE_REST_NS = 100_000_000      # ... 10 Hz at rest (an idle graph must cost next to nothing)
+MOVING_MODES = ("penetrating", "moving", "retracting")
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,10 @@ class DriverConfig:
     require_detector: bool = True
     force_deadline_s: float = 0.25
     detector_deadline_s: float = 1.5      # 3 periods of the registry's 2 Hz heartbeat
+    # The same two deadlines in wall time (None: as above). They matter only while sim time is held,
+    # when the arm does not move either, so the sim profile sets them looser than its sim-time ones.
+    force_deadline_wall_s: float | None = None
+    detector_deadline_wall_s: float | None = None
     force_limit_n: float = 12.0            # below the 1 cm ABS probe's ~14 N break load (the last resort, not the sensor)
     tare_dwell_s: float = 0.4             # > tare samples / sensor rate (16 / 62.5 Hz = 0.26 s)
     penetrate_speed_m_s: float | None = None   # None: the controller's default
@@ -201,14 +208,16 @@ class ArmDriverCore:
         return self.detector_ready and not self._detector_missing()
 
     def _detector_missing(self) -> bool:
+        c = self.config
         return DETECTOR_SERVICE in self.peers_gone or self._expired(
-            self.detector_seen_ns, self.detector_seen_wall_ns, self.config.detector_deadline_s)
+            self.detector_seen_ns, self.detector_seen_wall_ns, c.detector_deadline_s, c.detector_deadline_wall_s)
 
-    def _expired(self, seen_ns: int | None, seen_wall_ns: int | None, deadline_s: float) -> bool:
+    def _expired(self, seen_ns: int | None, seen_wall_ns: int | None, deadline_s: float,
+                 wall_deadline_s: float | None) -> bool:
         if seen_ns is None or seen_wall_ns is None:
             return True
-        limit = deadline_s * 1e9
-        return self.clock.now_ns() - seen_ns > limit or self.wall_ns() - seen_wall_ns > limit
+        wall = deadline_s if wall_deadline_s is None else wall_deadline_s
+        return self.clock.now_ns() - seen_ns > deadline_s * 1e9 or self.wall_ns() - seen_wall_ns > wall * 1e9
 
     def _detector_why(self) -> str:
         if self.detector_seen_ns is None:
@@ -220,8 +229,9 @@ class ArmDriverCore:
         return "jamming_detector is not armed (no calibration loaded?)"
 
     def _force_stale(self) -> bool:
+        c = self.config
         return FORCE_SERVICE in self.peers_gone or self._expired(
-            self.last_wrench_ns, self.last_wrench_wall_ns, self.config.force_deadline_s)
+            self.last_wrench_ns, self.last_wrench_wall_ns, c.force_deadline_s, c.force_deadline_wall_s)
 
     def _halt(self, outcome: RakeOutcome, reason: str) -> None:
         """Halt the arm now; the first abort of a rake names its outcome."""
@@ -246,7 +256,8 @@ class ArmDriverCore:
     # --- probe state ------------------------------------------------------------------------------------
     def _on_arm_status(self, st: ArmStatus) -> None:
         last = self._last_state_t_ns
-        if last is None or st.t_ns - last >= PROBE_STATE_PERIOD_NS or st.t_ns < last:
+        period = PROBE_STATE_PERIOD_NS if st.mode in MOVING_MODES else PROBE_STATE_REST_NS
+        if last is None or st.t_ns - last >= period or st.t_ns < last:
             self._emit_state(st)
 
     def _emit_state(self, st: ArmStatus | None = None) -> None:

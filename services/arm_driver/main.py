@@ -62,6 +62,8 @@ class ArmDriver(Service):
                        help="refuse rakes unless jamming_detector is armed; halt if its heartbeat stops")
         p.add_argument("--force-deadline-s", type=float, default=d.force_deadline_s)
         p.add_argument("--detector-deadline-s", type=float, default=d.detector_deadline_s)
+        p.add_argument("--force-deadline-wall-s", type=float, default=None, help="default: --force-deadline-s")
+        p.add_argument("--detector-deadline-wall-s", type=float, default=None, help="default: --detector-deadline-s")
         p.add_argument("--force-limit-n", type=float, default=d.force_limit_n)
         p.add_argument("--tare-dwell-s", type=float, default=d.tare_dwell_s)
         p.add_argument("--penetrate-speed", type=float, default=0.02, help="m/s")
@@ -78,6 +80,8 @@ class ArmDriver(Service):
                         calibration_area=tuple(a.calibration_area) if a.calibration_area else None)
         config = DriverConfig(require_detector=a.require_detector, force_deadline_s=a.force_deadline_s,
                               detector_deadline_s=a.detector_deadline_s, force_limit_n=a.force_limit_n,
+                              force_deadline_wall_s=a.force_deadline_wall_s,
+                              detector_deadline_wall_s=a.detector_deadline_wall_s,
                               tare_dwell_s=a.tare_dwell_s, penetrate_speed_m_s=a.penetrate_speed)
         pub_state = self.bus.publisher("probe_state")
         pub_result = self.bus.publisher("rake_result")

@@ -19,6 +19,7 @@ BENCHES: dict[str, str] = {
     "link": "services.space_link.bench:bench_link",
     "explore": "services.explorer.bench:bench_explore",
     "proximity": "services.jamming_detector.proximity_bench:bench_proximity",
+    "graph": "services.tools.bench.graph:bench_graph",
 }
 
 

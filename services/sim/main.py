@@ -2,21 +2,23 @@
 
 It stands in for hardware and speaks as the hardware does:
   arm controller  subscribes rover/hw/arm/cmd (ArmHwCommand), publishes rover/hw/arm/state
-                  (ArmHwState) every 2 ms control tick (capped at 1 kHz wall when faster than real
-                  time; always at once after a halt or a mode change)
+                  (ArmHwState) every 2 ms control tick while the arm moves (capped at 1 kHz wall
+                  when faster than real time), every 20 ms at rest; always at once after a halt
+                  or a mode change
   F/T sensor      three CAN frames per sample (shared/ft300.dbc) on a python-can bus, by default
                   the grains_loopback TCP hub; the sensor model and the physics run at the sensor
                   rate (at most one sample per control tick, so <= 500 Hz)
-  clock           owns the sim clock and publishes rover/clock (ClockTick) every 10 ms of sim time,
-                  at most every 2 ms of wall time
+  clock           owns the sim clock and publishes rover/clock (ClockTick) every 10 ms of sim time
+                  (50 ms at rest), at most every 2 ms of wall time
   ground truth    sim/truth/probe (TruthSample) per sensor sample while the probe is in the bed,
                   sim/truth/scene (SceneTruth) at start and every 5 s of wall time
 Flow control: subscribes rover/flow/* (FlowAck). With `--flow-consumers a,b` the sim never emits
 sensor sample n while some listed consumer has acknowledged less than n - `--flow-lag` (a consumer
 that joins or restarts counts as caught up at that moment; consumers ack at least every 0.1 s); so
-`--speed 0` (as fast as possible) runs exactly as fast as the slowest consumer, and no sample is
-dropped for being too fast. `--speed N` paces sim time at N x wall time (it never bursts to catch
-up after an overload: it slips instead).
+`--speed 0` (as fast as possible) runs exactly as fast as the slowest consumer while the arm moves,
+and no sample is dropped for being too fast; while the arm is at rest it runs at 1x (REST_SPEED).
+`--speed N` paces sim time at N x wall time (it never bursts to catch up after an overload: it
+slips instead).
 """
 from __future__ import annotations
 
@@ -40,9 +42,18 @@ CONTROL_DT_NS = 2_000_000           # 500 Hz controller
 CLOCK_TICK_SIM_NS = 10_000_000      # ClockTick every 10 ms of sim time ...
 CLOCK_TICK_MIN_WALL_S = 0.002       # ... but at most 500 per wall second
 STATE_MIN_WALL_S = 0.001            # arm state at most 1 kHz wall when faster than real time
+# At rest (nothing moves) the arm state goes out at 50 Hz and the clock at 20 Hz of sim time: an idle
+# graph must cost next to nothing (every service follows the clock); a command or mode change is
+# reported at once all the same.
+STATE_REST_NS = 20_000_000
+CLOCK_TICK_REST_NS = 50_000_000
 SCENE_REPEAT_WALL_S = 5.0
 NO_OBJECT_GAP_M = 10.0              # gap reported when no object is in reach (JSON has no inf)
 MAX_SUBSTEP_M = 0.001               # physics substeps of <= 1 mm between sensor samples
+# At --speed 0 sim time races only while the arm moves; at rest it follows wall time, so a planner
+# that thinks for 2 s sees 2 s pass (not minutes), and an idle graph costs what it costs at 1x.
+REST_SPEED = 1.0
+MOVING_MODES = ("penetrating", "moving", "retracting")
 
 
 class FlowGate:
@@ -173,6 +184,7 @@ class Sim(Service):
         self.pub_truth = self.bus.publisher("truth")
         self.pub_scene = self.bus.publisher("scene")
         self._state_lock = threading.Lock()
+        self._wake = threading.Event()      # a command arrived: the paced loop stops waiting
         self.bus.subscribe("arm_hw_cmd", self._on_cmd)
         self.bus.subscribe("sim_world", lambda cmd, _k: self._world_requests.append(cmd))
         self.bus.subscribe("flow_ack", lambda ack, _k: self.gate.on_ack(ack.consumer, ack.last_seq))
@@ -216,6 +228,7 @@ class Sim(Service):
     # --- arm link -------------------------------------------------------------------------------
     def _on_cmd(self, cmd, _key) -> None:
         self.arm.command(cmd)
+        self._wake.set()
         if cmd.op == "halt":
             # The halt took effect now: report it at once, not at the next tick.
             self.counters["halts"] += 1
@@ -268,18 +281,27 @@ class Sim(Service):
         sensor_period_ns = int(round(1e9 / self.args.sensor_rate))
         t = self.clock.now_ns()
         t_anchor, wall_anchor = t, time.monotonic()
-        next_sensor, last_tick_t = t + sensor_period_ns, t
-        last_tick_wall = last_scene_wall = 0.0
+        next_sensor, last_tick_t, last_state_t = t + sensor_period_ns, t, t
+        last_tick_wall = 0.0
         self._last_state_wall = 0.0
         self._publish_scene()
         last_scene_wall = time.monotonic()
+        pace = speed
         while not self.stop.is_set():
-            t += CONTROL_DT_NS
-            if speed > 0:
-                target = wall_anchor + (t - t_anchor) / 1e9 / speed
+            resting = self.arm.mode not in MOVING_MODES
+            # At rest nothing moves between sensor samples: step straight to the next one (a command
+            # wakes the wait early and the controller is back to 2 ms ticks on its next step).
+            t += max(CONTROL_DT_NS, next_sensor - t) if resting else CONTROL_DT_NS
+            if speed == 0 and (REST_SPEED if resting else 0.0) != pace:
+                pace = REST_SPEED if resting else 0.0
+                t_anchor, wall_anchor = t, time.monotonic()
+            if pace > 0:
+                target = wall_anchor + (t - t_anchor) / 1e9 / pace
                 lag = target - time.monotonic()
                 if lag > 0:
-                    self.stop.wait(lag)
+                    if self._wake.wait(lag):
+                        self._wake.clear()
+                        t_anchor, wall_anchor = t, time.monotonic()   # a command came: act on it now
                 elif lag < -0.1:            # overloaded: slip, never burst to catch up
                     t_anchor, wall_anchor = t, time.monotonic()
                     self.counters["slips"] += 1
@@ -290,17 +312,21 @@ class Sim(Service):
                 self.counters["flow_releases"] = self.gate.releases
             if self._world_requests:
                 self._switch_world()
-            self.clock.advance_to(t, speed)
+            self.clock.advance_to(t, pace)
             self.arm.tick(t)
             if t >= next_sensor:
                 self._sensor_sample(t)
                 next_sensor += sensor_period_ns
             now = time.monotonic()
-            if self.arm.changed.is_set() or speed and speed <= 1 or now - self._last_state_wall >= STATE_MIN_WALL_S:
+            state_period = STATE_REST_NS if resting else CONTROL_DT_NS
+            if self.arm.changed.is_set() or (t - last_state_t >= state_period
+                                             and (pace and pace <= 1 or now - self._last_state_wall >= STATE_MIN_WALL_S)):
                 self.arm.changed.clear()
                 self._publish_state()
-            if t - last_tick_t >= CLOCK_TICK_SIM_NS and now - last_tick_wall >= CLOCK_TICK_MIN_WALL_S:
-                self.pub_clock.put(ClockTick(sim_time_ns=t, speed=speed))
+                last_state_t = t
+            tick_period = CLOCK_TICK_REST_NS if resting else CLOCK_TICK_SIM_NS
+            if t - last_tick_t >= tick_period and now - last_tick_wall >= CLOCK_TICK_MIN_WALL_S:
+                self.pub_clock.put(ClockTick(sim_time_ns=t, speed=pace))
                 last_tick_t, last_tick_wall = t, now
             if now - last_scene_wall >= SCENE_REPEAT_WALL_S:
                 self._publish_scene()

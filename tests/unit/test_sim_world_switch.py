@@ -10,10 +10,11 @@ from services.sim.main import Sim
 
 def _sim(net):
     bus = net.bus("sim", ManualClock())
-    args = argparse.Namespace(scene="sample_container", material=None, seed=0, planet="earth", packing=None,
-                              speed=0.0, flow_consumers="", flow_lag=12, can_interface="virtual",
-                              can_channel="world-switch-test", sensor_rate=62.5, penetrate_speed=0.02,
-                              retract_speed=0.05, instance="sim")
+    parser = argparse.ArgumentParser()
+    Sim.add_arguments(parser)     # the service's own defaults, so a new option needs no test edit
+    args = parser.parse_args(["--scene", "sample_container", "--speed", "0", "--can-interface", "virtual",
+                              "--can-channel", "world-switch-test"])
+    args.instance = "sim"
     sim = Sim(bus, threading.Event(), args)
     sim.setup()
     return sim
