@@ -358,6 +358,10 @@ class ExploreStatus(Message):
     slides_done: int = 0
     slides_budget: int = 0
     alarms: int = 0
+    # The map this status speaks of: header.seq of the explorer's last MapSummary (0: none yet) and its
+    # outline count. A reader that wants the final map waits for that seq (the two keys race).
+    map_seq: int = 0
+    outlines: int = 0
 
 
 class MapSummary(Message):

@@ -87,7 +87,7 @@ def run(args) -> int:
                               progress=lambda st: print(f"[explore] slide {st.slides_done}/{st.slides_budget}: "
                                                         f"{st.alarms} alarm(s)", flush=True))
             print(f"[explore] {final.state}: {final.reason}", flush=True)
-            state = s.map_state()
+            state = s.map_state(s.map_of(final) if final.map_seq else None)   # the map the final status names
             paths = [s.paths[k] for k in sorted(s.paths)]
     except MissionError as exc:
         raise CliError(str(exc)) from None

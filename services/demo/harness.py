@@ -138,11 +138,11 @@ class GraphSession:
         else:
             self.paths.setdefault(o.slide, []).append((o.x, o.y))
 
-    def map_state(self) -> dict | None:
-        """The newest MapSummary as the explorer core's map-update dict (what plot_map draws)."""
-        if not self.maps:
+    def map_state(self, msg=None) -> dict | None:
+        """A MapSummary (default: the newest) as the explorer core's map-update dict (what plot_map draws)."""
+        if msg is None and not self.maps:
             return None
-        msg = self.maps[-1]
+        msg = msg or self.maps[-1]
         return {"grid": {"x0": msg.x0, "y0": msg.y0, "dx": msg.dx, "nx": msg.nx, "ny": msg.ny}, "encoding": "list",
                 "mean": np.asarray(msg.mean).reshape(msg.ny, msg.nx).tolist(),
                 "var": np.asarray(msg.var).reshape(msg.ny, msg.nx).tolist(), "slides_done": msg.slides_done,
@@ -226,6 +226,7 @@ class GraphSession:
     def explore(self, *, explore_id: int, slides: int, bounds, x_init, seed: int = 0, mv: float | None = None,
                 progress=None, sim_timeout_s: float | None = None, container=None, until_outlines: int = 0):
         self.explore_status = None
+        first_map = len(self.maps)
         self.pub_explore.put(ExploreCommand(explore_id=explore_id, slides=slides, bounds=tuple(bounds),
                                             x_init=tuple(x_init), seed=seed, mv=mv, requester=self.bus.source,
                                             container=tuple(container) if container is not None else None,
@@ -237,8 +238,15 @@ class GraphSession:
             if progress is not None and st is not None and st.explore_id == explore_id and st.slides_done != seen[0]:
                 seen[0] = st.slides_done
                 progress(st)
-            return st is not None and st.explore_id == explore_id and st.state in ("done", "failed", "refused") and st
+            if st is None or st.explore_id != explore_id or st.state not in ("done", "failed", "refused"):
+                return None
+            # the final status names the map it speaks of: wait for that one (the two keys race)
+            return st if st.map_seq == 0 or self.map_of(st, since=first_map) is not None else None
         return self.wait(finished, sim_timeout_s or slides * 900.0, "the exploration to finish")
+
+    def map_of(self, status, since: int = 0):
+        """The MapSummary an ExploreStatus speaks of (its map_seq), if it has arrived."""
+        return next((m for m in reversed(self.maps[since:]) if m.header.seq == status.map_seq), None)
 
     def close(self) -> None:
         self.bus.close()

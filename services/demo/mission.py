@@ -240,7 +240,8 @@ class Mission:
                           container=(bed.x_min, bed.x_max, bed.y_min, bed.y_max),
                           progress=lambda st: _say(f"exploration: slide {st.slides_done}/{st.slides_budget}, "
                                                    f"{st.alarms} alarm(s)"))
-        last = s.maps[-1] if s.maps else None
+        last = s.map_of(final) if final.map_seq else None     # the map the final status speaks of
+        self.final_map = last
         fig = {"state": final.state, "reason": final.reason, "slides_done": final.slides_done,
                "alarms": final.alarms, "outlines": len(last.outlines) if last else 0,
                "map_messages": len(s.maps), "slides_budget": slides, "until_outlines": until}
@@ -297,7 +298,7 @@ def run_demo(opts: DemoOptions) -> DemoResult:
             mission.result.figures["exploration"] = mission.explore()
             timings["exploration"] = time.monotonic() - t0
             mission.result.figures["sim_time_s"] = session.clock.now_ns() / 1e9
-            mission.map_state = session.map_state()
+            mission.map_state = session.map_state(getattr(mission, "final_map", None))
     finally:
         stop.set()
         took = graph.stop()

@@ -109,6 +109,7 @@ class ExplorerService(Service):
         self._wake = threading.Event()
         self._rake_seq = int(time.time()) % 100_000 * 1000   # rake ids unique across restarts
         self.explorer: Explorer | None = None
+        self._last_map: MapSummary | None = None
         self.counters.update(explorations=0, slides=0, rakes=0, alarms=0, unsafe_refused=0, fail_safe=0)
         self.bus.subscribe("calibration", self._on_calibration)
         self.bus.subscribe("detector_status", self._on_detector_status)
@@ -160,10 +161,12 @@ class ExplorerService(Service):
                 self.explore(cmd)
 
     def _status(self, cmd: ExploreCommand, state: str, reason: str = "") -> None:
-        ex = self.explorer
+        ex, last_map = self.explorer, self._last_map
         self.pub_status.put(ExploreStatus(explore_id=cmd.explore_id, state=state, reason=reason,
                                           slides_done=ex.slides_done if ex else 0, slides_budget=cmd.slides,
-                                          alarms=len(ex.map.presence_points) if ex else 0))
+                                          alarms=len(ex.map.presence_points) if ex else 0,
+                                          map_seq=last_map.header.seq if last_map else 0,
+                                          outlines=len(last_map.outlines) if last_map else 0))
         self.detail = f"explore {cmd.explore_id}: {state} {reason}".strip()
 
     def _wait_armed(self) -> None:
@@ -202,7 +205,7 @@ class ExplorerService(Service):
 
     def explore(self, cmd: ExploreCommand) -> None:
         self.counters["explorations"] += 1
-        self.explorer = None
+        self.explorer = self._last_map = None
         try:
             self._wait_armed()
             self.explorer = ex = self.build_explorer(cmd)
@@ -293,7 +296,7 @@ class ExplorerService(Service):
         if outcome.alarm:
             x, y = ex.map.presence_points[-1]
             self.pub_obs.put(ExplorationObservation(x=x, y=y, value=7.0, slide=slide))
-        self.pub_map.put(map_summary(ex))
+        self._last_map = self.pub_map.put(map_summary(ex))
 
 
 def map_summary(ex: Explorer) -> MapSummary:

@@ -15,6 +15,14 @@ from shared.messages import (CalibrationInfo, DetectorStatus, ExploreCommand, Ja
                              RakeOutcome, RakeResult, RakeState)
 
 BOUNDS = (0.09, 0.40, 0.09, 0.38)
+STATE_DT_S = 0.02       # the fake arm's probe states are 20 ms of sim time apart
+
+
+def sim_clock(net: FakeNetwork) -> ManualClock:
+    """The one sim clock of a test network: the fake arm drives it as it rakes (no wall time involved)."""
+    if not hasattr(net, "sim_clock"):
+        net.sim_clock = ManualClock(1_000_000_000)
+    return net.sim_clock
 
 
 class FakeArm:
@@ -22,7 +30,8 @@ class FakeArm:
     rakes listed in `alarm_on` (by order), half-way along; `fault_on`: a stale-force result."""
 
     def __init__(self, net: FakeNetwork, alarm_on=(), fault_on=()):
-        self.bus = net.bus("arm_driver")
+        self.clock = sim_clock(net)
+        self.bus = net.bus("arm_driver", self.clock)
         self.state = self.bus.publisher("probe_state")
         self.result = self.bus.publisher("rake_result")
         self.alarm = self.bus.publisher("alarm")
@@ -42,6 +51,7 @@ class FakeArm:
         stop_at = 0.5 if k in self.alarm_on else 1.0
         n = max(2, int(np.searchsorted(wp.s_m, wp.s_m[-1] * stop_at)))
         for i in range(0, n, 2):
+            self.clock.tick(STATE_DT_S)
             vx, vy = wp.x_m[i + 1] - wp.x_m[i], wp.y_m[i + 1] - wp.y_m[i]
             self.state.put(ProbeState(x=wp.x_m[i], y=wp.y_m[i], z=-cmd.depth, vx=vx, vy=vy,
                                       state=RakeState.RAKING, rake_id=cmd.rake_id, path_s_m=wp.s_m[i]))
@@ -58,7 +68,7 @@ class FakeArm:
 
 
 def service(net: FakeNetwork, armed=True, **kw):
-    clock = ManualClock(1_000_000_000)
+    clock = sim_clock(net)
     args = argparse.Namespace(mv=0.3, cr=0.02, av=0.01, depth=0.04, presence_offset=None, material="sand",
                               instance="explorer", **kw)
     svc = ExplorerService(net.bus("explorer", clock), threading.Event(), args)
