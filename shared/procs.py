@@ -13,7 +13,7 @@ import sys
 
 def grains_cmd(*args: str) -> list[str]:
     """`grains ARGS` as this interpreter runs it (no dependence on PATH or on a console script)."""
-    return [sys.executable, "-m", "services.cli.main", *args]
+    return [sys.executable, "-m", "services.tools.cli.main", *args]
 
 
 def free_port() -> int:

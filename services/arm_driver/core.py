@@ -29,7 +29,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
-from shared.arm_backend import ArmBackend, ArmStatus
+from services.arm_driver.backend import ArmBackend, ArmStatus
 from shared.clock import Clock, Rate
 from shared.messages import (Heartbeat, ProbeState, RakeCommand, RakeOutcome, RakeResult, RakeState,
                              StopCommand, WrenchSample)

@@ -7,7 +7,7 @@ Subscribes: rover/arm/cmd/rake (RakeCommand), rover/arm/cmd/stop (StopCommand: t
 Publishes:  rover/arm/state (ProbeState, 100 Hz decimated from the 500 Hz controller state, and
             every transition), rover/arm/result (RakeResult, one per command)
 Arm link:   `--backend sim` talks to the simulator's controller over rover/hw/arm/{cmd,state}
-            (shared.arm_backend.SimArmBackend); `--backend ur` drives a UR e-Series arm through
+            (services.arm_driver.backend.SimArmBackend); `--backend ur` drives a UR e-Series arm through
             ur_rtde (services/arm_driver/ur_rtde_backend.py).
 See services/arm_driver/core.py for the rake sequence and the fail-safes.
 """
@@ -18,7 +18,7 @@ import sys
 import threading
 
 from services.arm_driver.core import DETECTOR_SERVICE, ArmDriverCore, DriverConfig, Limits
-from shared.arm_backend import SimArmBackend
+from services.arm_driver.backend import SimArmBackend
 from shared.flow import FlowAcker
 from shared.lifecycle import Service, run_service
 

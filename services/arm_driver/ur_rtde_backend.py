@@ -18,7 +18,7 @@ import math
 import threading
 import time
 
-from shared.arm_backend import ArmBackend, ArmStatus
+from services.arm_driver.backend import ArmBackend, ArmStatus
 from shared.trajectory import CONTROL_RATE_HZ, TrajectorySpec, waypoints
 
 TOOL_DOWN_RV = (0.0, math.pi, 0.0)

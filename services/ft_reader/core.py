@@ -17,99 +17,11 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
-from pathlib import Path
 
-import cantools
 import numpy as np
 
-DBC_PATH = Path(__file__).resolve().parents[2] / "shared" / "ft300.dbc"
-SEQ_MODULO = 1 << 16
-TIME_MODULO_US = 1 << 32
-
-
-@dataclass(frozen=True)
-class RawSample:
-    seq: int                    # unwrapped sensor counter
-    sensor_ns: int              # unwrapped sensor clock
-    wrench: np.ndarray          # fx fy fz tx ty tz as measured (untared)
-    overload: bool
-
-
-def unwrap(prev_unwrapped: int | None, raw: int, modulo: int) -> int:
-    """The unwrapped value nearest to the previous one (counters only go forward)."""
-    if prev_unwrapped is None:
-        return raw
-    base = prev_unwrapped - prev_unwrapped % modulo
-    candidate = base + raw
-    if candidate < prev_unwrapped - modulo // 2:
-        candidate += modulo
-    elif candidate > prev_unwrapped + modulo // 2:
-        candidate -= modulo
-    return candidate
-
-
-@dataclass
-class DecoderStats:
-    samples: int = 0
-    lost: int = 0               # samples missing from the counter sequence
-    gaps: int = 0               # gap events
-    out_of_order: int = 0
-    bad_frames: int = 0         # undecodable or unknown frames
-    incomplete: int = 0         # samples dropped because a frame of them went missing
-
-
-class FrameDecoder:
-    def __init__(self, dbc_path: Path = DBC_PATH):
-        db = cantools.database.load_file(str(dbc_path))
-        self._force = db.get_message_by_name("FT_FORCE")
-        self._torque = db.get_message_by_name("FT_TORQUE")
-        self._stamp = db.get_message_by_name("FT_STAMP")
-        self._by_id = {m.frame_id: m for m in (self._force, self._torque, self._stamp)}
-        self.stats = DecoderStats()
-        self._parts: dict[int, dict] = {}         # raw seq -> decoded signals so far
-        self._last_seq: int | None = None
-        self._last_time_us: int | None = None
-
-    def feed(self, arbitration_id: int, data: bytes) -> RawSample | None:
-        """One CAN frame in; a complete sample out when its FT_STAMP frame arrives."""
-        msg = self._by_id.get(arbitration_id)
-        if msg is None:
-            self.stats.bad_frames += 1
-            return None
-        try:
-            sig = msg.decode(bytes(data), decode_choices=False, scaling=True)
-        except Exception:  # cantools raises several types on a malformed payload
-            self.stats.bad_frames += 1
-            return None
-        if msg is self._force:
-            self._parts.setdefault(int(sig["SeqF"]), {}).update(f=(sig["Fx"], sig["Fy"], sig["Fz"]))
-            return None
-        if msg is self._torque:
-            self._parts.setdefault(int(sig["SeqT"]), {}).update(t=(sig["Tx"], sig["Ty"], sig["Tz"]))
-            return None
-        raw_seq = int(sig["SeqS"])
-        parts = self._parts.pop(raw_seq, {})
-        # Anything older than this sample can never complete now.
-        if self._parts:
-            self.stats.incomplete += len(self._parts)
-            self._parts.clear()
-        if "f" not in parts or "t" not in parts:
-            self.stats.incomplete += 1
-            return None
-        seq = unwrap(self._last_seq, raw_seq, SEQ_MODULO)
-        if self._last_seq is not None:
-            if seq <= self._last_seq:
-                self.stats.out_of_order += 1
-                return None
-            if seq > self._last_seq + 1:
-                self.stats.gaps += 1
-                self.stats.lost += seq - self._last_seq - 1
-        self._last_seq = seq
-        t_us = unwrap(self._last_time_us, int(sig["SensorTimeUs"]), TIME_MODULO_US)
-        self._last_time_us = t_us
-        self.stats.samples += 1
-        return RawSample(seq=seq, sensor_ns=t_us * 1000, wrench=np.array(parts["f"] + parts["t"], dtype=float),
-                         overload=bool(sig["Overload"]))
+from shared.ft300 import (DBC_PATH, SEQ_MODULO, TIME_MODULO_US, DecoderStats, FrameDecoder,  # noqa: F401 (re-exported)
+                          RawSample, unwrap)
 
 
 @dataclass

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pydantic import ValidationError
 
 from shared.durable import open_durable
+from shared.map_grid import decode_map_grid  # noqa: F401 (re-exported)
 from shared.messages import DownlinkSummary
 
 NS = 1_000_000_000
@@ -164,12 +165,6 @@ class GroundView:
             lines.append(f"  {name:18s} {'ready' if h.get('ready') else 'NOT READY':9s} up {h.get('uptime_s', 0):7.0f} s  "
                          f"{h.get('detail', '')[:30]}")
         return "\n".join(lines)
-
-
-def decode_map_grid(body: dict) -> tuple[int, int, list[float]]:
-    """(nx, ny, mean values 0..1 row-major) from the summariser's quantised map body."""
-    nx, ny, q = body["nx"], body["ny"], body.get("mean_q", "")
-    return nx, ny, [int(c) / 9.0 for c in q]
 
 
 def ascii_map(body: dict, shades: str = " .:-=+*#%@") -> list[str]:

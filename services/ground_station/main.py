@@ -17,11 +17,11 @@ import time
 from pathlib import Path
 
 from shared import topics as T
+from shared.link_delay import parse_delay
+from shared.mcap_writer import McapRecorder
 from shared.lifecycle import Service, run_service
 from shared.messages import LinkAck
 from services.ground_station.core import GroundLedger, GroundView, validate
-from services.logger.core import McapRecorder
-from services.space_link.core import parse_delay
 
 DEFAULT_ARCHIVE_DIR = Path(os.environ.get("GRAINS_STATE_DIR", Path.home() / ".local" / "state" / "grains")) / "ground"
 

@@ -20,20 +20,11 @@ from __future__ import annotations
 
 import math
 import threading
-from pathlib import Path
 
-import can
-import cantools
-import numpy as np
-
+from shared.ft300 import FtCanEncoder  # noqa: F401 (re-exported: the sim's sensor stand-in)
 from shared.messages import ArmHwCommand
 from shared.trajectory import TrajectorySpec, waypoints
 
-DBC_PATH = Path(__file__).resolve().parents[2] / "shared" / "ft300.dbc"
-FORCE_FULL_SCALE_N = 327.67
-TORQUE_FULL_SCALE_NM = 32.767
-SEQ_MODULO = 1 << 16
-SENSOR_TIME_MODULO_US = 1 << 32
 
 
 class SimArmController:
@@ -204,26 +195,3 @@ class SimArmController:
         """(x, y, vx, vy, buried) for the physics step."""
         with self._lock:
             return self.x, self.y, self.vx, self.vy, self.buried
-
-
-class FtCanEncoder:
-    """One F/T reading -> FT_FORCE, FT_TORQUE, FT_STAMP frames (shared/ft300.dbc)."""
-
-    def __init__(self, dbc_path: Path = DBC_PATH):
-        db = cantools.database.load_file(str(dbc_path))
-        self.force = db.get_message_by_name("FT_FORCE")
-        self.torque = db.get_message_by_name("FT_TORQUE")
-        self.stamp = db.get_message_by_name("FT_STAMP")
-
-    def frames(self, seq: int, sensor_time_us: int, wrench6) -> list[can.Message]:
-        w = np.asarray(wrench6, dtype=float)
-        full = np.array([FORCE_FULL_SCALE_N] * 3 + [TORQUE_FULL_SCALE_NM] * 3)
-        overload = bool(np.any(np.abs(w) > full))
-        w = np.clip(w, -full, full)
-        s = seq % SEQ_MODULO
-        f = self.force.encode({"Fx": w[0], "Fy": w[1], "Fz": w[2], "SeqF": s})
-        t = self.torque.encode({"Tx": w[3], "Ty": w[4], "Tz": w[5], "SeqT": s})
-        st = self.stamp.encode({"SensorTimeUs": sensor_time_us % SENSOR_TIME_MODULO_US, "SeqS": s,
-                                "Overload": int(overload), "Reserved": 0})
-        return [can.Message(arbitration_id=m.frame_id, data=d, is_extended_id=False)
-                for m, d in ((self.force, f), (self.torque, t), (self.stamp, st))]

@@ -30,6 +30,7 @@ import can
 import numpy as np
 
 from shared.clock import ManualClock, SimClock
+from shared.flow import FlowGate
 from shared.lifecycle import Service, run_service
 from shared.messages import ArmHwState, ClockTick, SceneTruth, SimWorldCommand, TruthSample
 
@@ -42,52 +43,6 @@ STATE_MIN_WALL_S = 0.001            # arm state at most 1 kHz wall when faster t
 SCENE_REPEAT_WALL_S = 5.0
 NO_OBJECT_GAP_M = 10.0              # gap reported when no object is in reach (JSON has no inf)
 MAX_SUBSTEP_M = 0.001               # physics substeps of <= 1 mm between sensor samples
-
-
-class FlowGate:
-    """Back-pressure: sample n waits until every declared consumer acknowledged >= n - lag."""
-
-    def __init__(self, consumers: list[str], lag: int):
-        self.consumers = consumers
-        self.lag = lag
-        self.acks = {c: 0 for c in consumers}
-        self._joined: set[str] = set()
-        self._last_raw = {c: 0 for c in consumers}
-        self.sent = 0                   # the last sample the sim has emitted
-        self._cond = threading.Condition()
-        self.waits = 0
-
-    def on_ack(self, consumer: str, last_seq: int) -> None:
-        if consumer not in self.acks:
-            return
-        with self._cond:
-            if consumer not in self._joined or last_seq < self._last_raw[consumer]:
-                # A consumer that (re)appears cannot have seen what was sent before: count it as
-                # caught up at this moment, or it would wait for samples the sim never sends.
-                self._joined.add(consumer)
-                self.acks[consumer] = max(last_seq, self.sent)
-            else:
-                self.acks[consumer] = max(self.acks[consumer], last_seq)
-            self._last_raw[consumer] = last_seq
-            self._cond.notify_all()
-
-    def wait_for(self, seq: int, stop: threading.Event) -> bool:
-        if not self.consumers:
-            return True
-        with self._cond:
-            self.sent = seq - 1
-            waited_since = None
-            while min(self.acks.values()) < seq - self.lag:
-                if stop.is_set():
-                    return False
-                if waited_since is None:
-                    waited_since, self.waits = time.monotonic(), self.waits + 1
-                elif time.monotonic() - waited_since > 5.0:
-                    slow = sorted(c for c, a in self.acks.items() if a < seq - self.lag)
-                    log.warning("sim held at sample %d: waiting for %s", seq, ", ".join(slow))
-                    waited_since = time.monotonic()
-                self._cond.wait(0.1)
-        return True
 
 
 class Sim(Service):

@@ -37,25 +37,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from shared.durable import open_durable
+from shared.link_delay import DELAY_PRESETS_S, parse_delay  # noqa: F401 (re-exported)
 from shared.messages import DownlinkSummary, LinkAck
 
 NS = 1_000_000_000
-DELAY_PRESETS_S = {"moon": 1.3, "mars-min": 3 * 60.0, "mars-max": 22 * 60.0}
-
-
-def parse_delay(text: str) -> float:
-    """`moon`, `mars-min`, `mars-max` or a number of seconds."""
-    if text in DELAY_PRESETS_S:
-        return DELAY_PRESETS_S[text]
-    try:
-        value = float(text)
-    except ValueError:
-        raise ValueError(f"delay must be one of {sorted(DELAY_PRESETS_S)} or seconds, not {text!r}") from None
-    if value < 0:
-        raise ValueError("delay must be >= 0")
-    return value
-
-
 @dataclass(frozen=True)
 class LinkParams:
     delay_s: float = DELAY_PRESETS_S["moon"]

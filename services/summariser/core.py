@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from shared.map_grid import encode_digits
 from shared.messages import (CalibrationInfo, DownlinkSummary, Header, Heartbeat, JammingAlarm, MapSummary,
                              Message, RakeCommand, RakeOutcome, RakeResult, StopCommand, SummaryItem,
                              SupervisorStatus, WrenchSample)
@@ -48,8 +49,8 @@ def quantise_map(m: MapSummary, max_bytes: int) -> dict:
         span = (hi - lo) or 1.0
         body = {"x0": _r(m.x0), "y0": _r(m.y0), "dx": _r(dx, 4), "nx": nx, "ny": ny,
                 "mean_lo": _r(lo), "mean_hi": _r(hi), "var_hi": _r(vhi, 4),
-                "mean_q": "".join(str(min(9, int(round(9 * (v - lo) / span)))) for v in mean),
-                "var_q": "".join(str(min(9, int(round(9 * v / (vhi or 1.0))))) for v in var),
+                "mean_q": encode_digits(mean, lo, span),
+                "var_q": encode_digits(var, 0.0, vhi or 1.0),
                 "slides_done": m.slides_done, "slides_budget": m.slides_budget,
                 "observations": m.observations, "collisions": m.collisions,
                 "outlines": [[[_r(x), _r(y)] for x, y in o[:32]] for o in m.outlines[:8]]}

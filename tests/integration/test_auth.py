@@ -9,7 +9,7 @@ from shared import credentials
 from shared.bus import ZenohBus
 from shared.messages import DownlinkSummary, StopCommand
 from shared.zenoh_config import Credentials, client_config, endpoint
-from services.space_link.procs import LinkRig, grains_cmd, spawn, stop
+from services.tools.harness.link_rig import LinkRig, grains_cmd, spawn, stop
 from tests.helpers import free_port, free_port_pair, wait_until
 
 pytestmark = pytest.mark.integration

@@ -1,4 +1,4 @@
-"""The downlink as real processes on private loopback ports (services/space_link/procs.py LinkRig):
+"""The downlink as real processes on private loopback ports (services/tools/harness/link_rig.py LinkRig):
 summaries arrive no earlier than the configured light delay; a SIGKILLed and restarted link loses
 and duplicates nothing; malformed summaries on the ground are rejected and counted."""
 import signal
@@ -7,7 +7,7 @@ import time
 import pytest
 
 from shared.messages import DownlinkSummary
-from services.space_link.procs import LinkRig
+from services.tools.harness.link_rig import LinkRig
 from tests.helpers import free_port_pair, wait_until
 
 pytestmark = pytest.mark.integration

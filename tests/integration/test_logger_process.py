@@ -92,7 +92,7 @@ def test_sigkill_while_flowing_leaves_a_recoverable_file(procs, router, tmp_path
     with pytest.raises(bag.BagError):
         bag.info(file)                             # unfinished: no summary
     out = tmp_path / "recovered.mcap"
-    from services.cli.main import main as grains
+    from services.tools.cli.main import main as grains
     assert grains(["bag", "recover", str(file), "--out", str(out)]) == 0
     with open(out, "rb") as f:
         reader = make_reader(f)

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.cli.main import main as grains
+from services.tools.cli.main import main as grains
 from services.jamming_detector.core import run_trace
 from services.jamming_detector.replay import Z_TOLERANCE, config_from_dict, load_rake, replay_bag, replay_rake
 from services.logger.core import McapRecorder

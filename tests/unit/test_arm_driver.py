@@ -14,7 +14,7 @@ import pytest
 
 from services.arm_driver.core import ArmDriverCore, DriverConfig, Limits, validate
 from services.sim.hardware import SimArmController
-from shared.arm_backend import SimArmBackend
+from services.arm_driver.backend import SimArmBackend
 from shared.bus import FakeNetwork
 from shared.clock import ManualClock
 from shared.messages import (ArmHwState, Heartbeat, RakeCommand, RakeOutcome, RakeState, StopCommand,

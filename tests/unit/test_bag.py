@@ -11,7 +11,7 @@ from mcap.reader import make_reader
 
 from shared import bag
 from shared import topics as T
-from services.cli.main import main as grains
+from services.tools.cli.main import main as grains
 from services.jamming_detector.csvio import read_force_csv
 from tests.unit.logger_examples import key_of, record_all
 

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from services.cli.main import main
+from services.tools.cli.main import main
 from services.jamming_detector.csvio import ForceCsvError, read_force_csv, write_force_csv
 from services.jamming_detector.synthetic import synthetic_trace
 from shared.trajectory import period_prior_samples
@@ -141,7 +141,7 @@ def test_bad_calibration_file(tmp_path, capsys):
 
 def test_sim_calibration_hook(capsys):
     try:
-        import services.jamming_detector.sim_calibration  # noqa: F401
+        import services.tools.worlds.sim_calibration  # noqa: F401
     except ImportError:
         _assert_one_line_error(*run_cli(capsys, "calibrate", "--material", "sand"), "sim calibration not available")
     else:

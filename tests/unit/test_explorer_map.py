@@ -9,7 +9,7 @@ from services.explorer import (
     iou, mask_polygon, object_mask, outlines, rasterize,
 )
 from services.explorer.oracle import Circle, square
-from services.explorer.plotting import plot_map
+from services.tools.plotting import plot_map
 
 BOUNDS = ((0.0, 0.30), (0.0, 0.25))
 
@@ -148,7 +148,7 @@ def test_estimate_mean_can_place_the_presence_points_elsewhere():
 
 
 def test_the_bench_empty_sandbox_is_the_sandbox_without_its_brick():
-    from services.explorer.bench import EMPTY, _scene, truth_shapes
+    from services.tools.bench.explore import EMPTY, _scene, truth_shapes
 
     empty, sandbox = _scene(EMPTY), _scene("sandbox_square")
     assert empty.objects == [] and sandbox.objects and truth_shapes(empty) == []

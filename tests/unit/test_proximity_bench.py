@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from services.jamming_detector.proximity_bench import METHODS, bench_proximity
+from services.tools.bench.proximity import METHODS, bench_proximity
 from tests.helpers import REPO
 
 

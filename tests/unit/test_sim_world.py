@@ -3,7 +3,7 @@ import numpy as np
 
 from services.explorer import Explorer, ExplorerConfig, MapConfig, SafetyPolicy, run_exploration
 from services.explorer.safety import blind_advance_m
-from services.explorer.sim_world import SimWorld
+from services.tools.worlds.sim_world import SimWorld
 from services.jamming_detector.calibration import Calibration
 from services.sim.scene import load_scene
 

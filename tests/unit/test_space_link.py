@@ -6,7 +6,7 @@ import pytest
 from shared.clock import ManualClock
 from shared.messages import DownlinkSummary, LinkAck
 from services.ground_station.core import GroundLedger, validate
-from services.space_link.bench import make_summary, simulate
+from services.tools.bench.link import make_summary, simulate
 from services.space_link.core import NS, Channel, LinkParams, Outbox, SpaceLink, parse_delay
 
 

@@ -1,7 +1,9 @@
-"""`grains demo`: the whole mission in the sim from one command (services/demo/mission.py)."""
+"""`grains demo`: the whole mission in the sim from one command (services/tools/harness/mission.py)."""
 from __future__ import annotations
 
 from pathlib import Path
+
+from services.tools.cli.errors import CliError
 
 
 def register(sub) -> None:
@@ -20,9 +22,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from services.cli.main import CliError
-    from services.demo.harness import MissionError
-    from services.demo.mission import DemoOptions, run_demo
+    from services.tools.harness.harness import MissionError
+    from services.tools.harness.mission import DemoOptions, run_demo
 
     if args.slides < 1:
         raise CliError("--slides must be >= 1")

@@ -16,6 +16,8 @@ import os
 import threading
 import time
 
+from services.tools.cli.errors import CliError
+
 
 def register(sub) -> None:
     p = sub.add_parser("explore", help="BPES exploration on the sim graph; writes the map PNG/JSON")
@@ -34,11 +36,10 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from services.cli.main import CliError
-    from services.demo.harness import GraphSession, MissionError
+    from services.tools.harness.harness import GraphSession, MissionError
     from shared.procs import free_port_block
-    from services.explorer.bench import truth_shapes
-    from services.explorer.plotting import plot_map
+    from services.tools.bench.explore import truth_shapes
+    from services.tools.plotting import plot_map
     from services.sim.scene import load_scene
     from services.supervisor.main import GraphError, SupervisedGraph
     from shared import credentials

@@ -11,14 +11,14 @@ import importlib
 import json
 
 BENCHES: dict[str, str] = {
-    "sensor": "services.ft_reader.bench:bench_sensor",
-    "stop": "services.arm_driver.bench:bench_stop",
-    "bus": "services.router.bench:bench_bus",
-    "gp": "services.jamming_detector.bench:bench_gp",
-    "logger": "services.logger.bench:bench_logger",
-    "link": "services.space_link.bench:bench_link",
-    "explore": "services.explorer.bench:bench_explore",
-    "proximity": "services.jamming_detector.proximity_bench:bench_proximity",
+    "sensor": "services.tools.bench.sensor:bench_sensor",
+    "stop": "services.tools.bench.stop:bench_stop",
+    "bus": "services.tools.bench.bus:bench_bus",
+    "gp": "services.tools.bench.gp:bench_gp",
+    "logger": "services.tools.bench.logger:bench_logger",
+    "link": "services.tools.bench.link:bench_link",
+    "explore": "services.tools.bench.explore:bench_explore",
+    "proximity": "services.tools.bench.proximity:bench_proximity",
 }
 
 

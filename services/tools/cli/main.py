@@ -1,6 +1,6 @@
 """`grains`: the one command-line entry point.
 
-Each sub-command lives in its own module under services/cli/ and exposes
+Each sub-command lives in its own module under services/tools/cli/ and exposes
 `register(subparsers)`, which adds its parser and sets `func(args) -> int`.
 Modules import their heavy dependencies (sklearn, zenoh, matplotlib) inside the handler so that
 `grains --help` and quick commands stay fast.
@@ -12,27 +12,25 @@ import importlib
 import os
 import sys
 
+from services.tools.cli.errors import CliError
+
 # One service process per core: BLAS threads would only fight each other on a 2-core rover computer.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 COMMAND_MODULES = [
-    "services.cli.cmd_trajectory",
-    "services.cli.cmd_sim_trace",
-    "services.cli.cmd_up",
-    "services.cli.cmd_demo",
-    "services.cli.cmd_ground",
-    "services.cli.cmd_topic",
-    "services.cli.cmd_bench",
-    "services.cli.cmd_detect",
-    "services.cli.cmd_bag",
-    "services.cli.cmd_rake",
-    "services.cli.cmd_explore",
+    "services.tools.cli.cmd_trajectory",
+    "services.tools.cli.cmd_sim_trace",
+    "services.tools.cli.cmd_up",
+    "services.tools.cli.cmd_demo",
+    "services.tools.cli.cmd_ground",
+    "services.tools.cli.cmd_topic",
+    "services.tools.cli.cmd_bench",
+    "services.tools.cli.cmd_detect",
+    "services.tools.cli.cmd_bag",
+    "services.tools.cli.cmd_rake",
+    "services.tools.cli.cmd_explore",
 ]
-
-
-class CliError(Exception):
-    """A user-facing error: printed as one line, exit code 2, never a traceback."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -57,5 +55,5 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     # Run through the package module so `CliError` is one class, not a __main__ copy.
-    from services.cli.main import main as _main
+    from services.tools.cli.main import main as _main
     sys.exit(_main())

@@ -11,6 +11,8 @@ import json
 import threading
 import time
 
+from services.tools.cli.errors import CliError
+
 RAN = {"reached_goal", "stopped_by_detector", "stopped_by_operator"}
 
 
@@ -38,7 +40,6 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from services.cli.main import CliError
     from shared import topics as T
     from shared.bus import open_cli_bus
     from shared.messages import RakeCommand

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 
+from services.tools.cli.errors import CliError
+
 
 def register(sub) -> None:
     p = sub.add_parser("trajectory", help="period prior and speed of a spiral (paper eq. S2)")
@@ -15,7 +17,6 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from services.cli.main import CliError
     from shared.trajectory import period_prior
 
     try:

@@ -35,7 +35,7 @@ from services.sim.ft_model import FTSensorModel
 from services.sim.physics import ROD_RADIUS_M, GranularBed, simulate_trace
 from services.sim.scene import Scene
 
-from .workflow import RakeOutcome
+from services.explorer.workflow import RakeOutcome
 
 HEADING_SAMPLES = 4     # heading at the stop: displacement over the last few samples (noise-free path)
 

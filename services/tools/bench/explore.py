@@ -2,7 +2,7 @@
 
 Per scene (sandbox_square, cassia_two_objects, `--random` random sand beds with 1-2 boxes or
 cylinders, built in code, and the sandbox emptied of its brick, BPES only: an outline there is
-invented) the explorer rakes a `SimWorld` (services/explorer/sim_world.py: the
+invented) the explorer rakes a `SimWorld` (services/tools/worlds/sim_world.py: the
 granular simulator with the calibrated GP detector in the loop) for up to max(--slides) slides;
 the IoU of its outline mask with the true footprints is taken after each of --slides (10,15,20).
 The raster baseline runs once per slide count (its line spacing depends on the budget). Figures
@@ -84,9 +84,9 @@ def _scene(name: str):
 def run_job(job: dict) -> dict:
     """One exploration (planner "bpes" or "raster") of one scene; IoU at each checkpoint."""
     from services.explorer import Explorer, ExplorerConfig, MapConfig, RasterPlanner, iou, rasterize
-    from services.explorer.plotting import plot_map
+    from services.tools.plotting import plot_map
     from services.explorer.safety import SafetyPolicy, blind_advance_m
-    from services.explorer.sim_world import SimWorld
+    from services.tools.worlds.sim_world import SimWorld
     from services.explorer.workflow import PRESENCE_OFFSET_M, run_exploration
     from services.jamming_detector.calibration import Calibration
 

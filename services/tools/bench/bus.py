@@ -51,7 +51,7 @@ def bench_bus(args) -> dict:
     echo = None
     try:
         bus = ZenohBus("bench-ping", client_config(ep), retry_s=10.0)
-        echo = spawn([sys.executable, "-m", "services.router.bench", "--echo", ep], stdout=None, stderr=None)
+        echo = spawn([sys.executable, "-m", "services.tools.bench.bus", "--echo", ep], stdout=None, stderr=None)
         deadline = time.monotonic() + 15
         while not bus.liveliness_get(liveliness_key("bench-echo"), timeout_s=0.5):
             if time.monotonic() > deadline:

@@ -5,6 +5,8 @@ import json
 import threading
 import time
 
+from services.tools.cli.errors import CliError
+
 
 def _connect_arg(p) -> None:
     p.add_argument("--connect", default=None, help="router endpoint (default: the rover router of the registry)")
@@ -41,7 +43,6 @@ def register(sub) -> None:
 
 
 def _bus(args, name: str):
-    from services.cli.main import CliError
     from shared.bus import open_cli_bus
     from shared.process_registry import load_registry
     from shared.zenoh_config import endpoint
@@ -156,7 +157,6 @@ def run_status(args) -> int:
     from shared.process_registry import load_registry
     from shared.zenoh_config import endpoint
 
-    from services.cli.main import CliError
 
     registry = load_registry()
     rover_ep = args.connect or endpoint(registry.routers["rover"].port)

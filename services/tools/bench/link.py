@@ -141,7 +141,7 @@ def real_run(n: int, port: int, *, delay_s: float = 0.3, loss: float = 0.1, outa
     """Routers, space_link and ground_station as real processes; this process plays the summariser."""
     import tempfile
 
-    from services.space_link.procs import LinkRig
+    from services.tools.harness.link_rig import LinkRig
 
     with tempfile.TemporaryDirectory(prefix="grains-bench-link-") as tmp, \
             LinkRig(Path(tmp), port, delay_s=delay_s, loss=loss, outage=outage, seed=seed) as rig:

@@ -17,7 +17,15 @@ import time
 
 import numpy as np
 
-from services.ft_reader.bench import _free_port, _start, _stop
+from shared.procs import free_port, grains_cmd, spawn, stop_process
+
+
+def _start(argv: list[str]):
+    return spawn(grains_cmd(*argv))
+
+
+def _stop(p) -> int:
+    return stop_process(p, 10.0)
 
 
 def bench_stop_arguments(p) -> None:
@@ -30,7 +38,7 @@ def bench_stop(args) -> dict:
     from shared.messages import RakeCommand, StopCommand
     from shared.zenoh_config import client_config, endpoint
 
-    port, can_channel = _free_port(), f"tcp/127.0.0.1:{_free_port()}"
+    port, can_channel = free_port(), f"tcp/127.0.0.1:{free_port()}"
     ep = endpoint(port)
     common = ["--connect", ep, "--clock", "sim"]
     procs = [_start(["router", "--port", str(port)])]

@@ -4,6 +4,8 @@ from __future__ import annotations
 import importlib
 import sys
 
+from services.tools.cli.errors import CliError
+
 
 def register(sub) -> None:
     p = sub.add_parser("up", help="start a profile's processes and supervise them")
@@ -33,7 +35,6 @@ def register(sub) -> None:
 
 
 def run_up(args) -> int:
-    from services.cli.main import CliError
     from services.supervisor.main import up
     from shared.process_registry import load_registry
 
@@ -46,7 +47,6 @@ def run_up(args) -> int:
 
 
 def run_service_cmd(args) -> int:
-    from services.cli.main import CliError
     from shared.process_registry import load_registry
 
     reg = load_registry(args.registry) if args.registry else load_registry()

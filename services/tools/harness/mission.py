@@ -23,7 +23,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.demo.harness import GraphSession, MissionError
+from services.tools.harness.harness import GraphSession, MissionError
 from shared.procs import free_port_block, port_free
 from shared.messages import RakeOutcome
 
@@ -304,7 +304,7 @@ def run_demo(opts: DemoOptions) -> DemoResult:
         timings["shutdown"] = took
         _say(f"stopped every process in {took:.2f} s")
     timings["total"] = time.monotonic() - t_start
-    from services.demo.report import write_report
+    from services.tools.harness.report import write_report
     write_report(mission)
     r = mission.result
     prox, expl = r.figures.get("proximity", {}), r.figures.get("exploration", {})

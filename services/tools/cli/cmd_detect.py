@@ -1,7 +1,7 @@
 """`grains calibrate` (Table 2 from object-free rakes) and `grains detect` (offline jamming detection).
 
 calibrate: CSV mode `--csv PATH:MV ...` (columns t_s, fx_N, fy_N); without --csv but with --material
-the simulator's calibration is used (services.jamming_detector.sim_calibration:calibrate_in_sim).
+the simulator's calibration is used (services.tools.worlds.sim_calibration:calibrate_in_sim).
 detect: one trace (`--csv PATH`) against a calibration file; prints
 {"alarm", "alarm_index", "alarm_t_s", "max_z", "threshold"} with --json.
 detect --bag FILE [--rake-id N]: replays the live detector's rake from a flight recording on the
@@ -21,6 +21,8 @@ from __future__ import annotations
 import json
 import math
 import sys
+
+from services.tools.cli.errors import CliError
 
 ENGINE_CHOICES = ("fast", "sklearn")
 
@@ -91,7 +93,6 @@ def _progress(msg: str) -> None:
 
 
 def _parse_run_spec(spec: str) -> tuple[str, float]:
-    from services.cli.main import CliError
 
     path, sep, mv_text = spec.rpartition(":")
     if not sep or not path:
@@ -106,7 +107,6 @@ def _parse_run_spec(spec: str) -> tuple[str, float]:
 
 
 def _read_csv(path: str):
-    from services.cli.main import CliError
     from services.jamming_detector.csvio import ForceCsvError, read_force_csv
 
     try:
@@ -116,15 +116,14 @@ def _read_csv(path: str):
 
 
 def run_calibrate(args) -> int:
-    from services.cli.main import CliError
 
     if not args.csv:
         if not args.material:
             raise CliError("give --csv PATH:MV ... (recorded rakes) or --material NAME (simulator)")
         try:
-            from services.jamming_detector.sim_calibration import calibrate_in_sim
+            from services.tools.worlds.sim_calibration import calibrate_in_sim
         except ImportError:
-            raise CliError("sim calibration not available (services.jamming_detector.sim_calibration missing); "
+            raise CliError("sim calibration not available (services.tools.worlds.sim_calibration missing); "
                            "use --csv PATH:MV") from None
         try:
             cal = calibrate_in_sim(args.material, planet=args.planet, seed=args.seed, train_window=args.train_window,
@@ -154,7 +153,6 @@ def run_calibrate(args) -> int:
 def _rule_kwargs(args) -> dict:
     """The calibration rules the user chose (paper's Table 2: --threshold-rule paper --mv-rule paper
     --score-window 1 --min-consecutive 1 --no-trend)."""
-    from services.cli.main import CliError
 
     kw = {"threshold_rule": args.threshold_rule, "mv_rule": args.mv_rule}
     if args.score_window is not None:
@@ -174,7 +172,6 @@ def _rule_kwargs(args) -> dict:
 
 
 def _calibrate_csv(args):
-    from services.cli.main import CliError
     from services.jamming_detector.calibration import CalibrationRun, calibrate
     from services.jamming_detector.core import DEFAULT_MIN_CONSECUTIVE
 
@@ -200,7 +197,6 @@ def _calibrate_csv(args):
 
 def _load_trace(args):
     """The trace to run the synchronous detector on: a CSV, or a bag's wrench samples of --rake-id."""
-    from services.cli.main import CliError
 
     if args.csv:
         return _read_csv(args.csv)
@@ -226,7 +222,6 @@ def _bag_live_stop_seq(args) -> int | None:
 
 
 def _replay_bag(args) -> int:
-    from services.cli.main import CliError
     from services.jamming_detector.replay import ReplayError, load_rake, replay_rake
     from shared.bag import BagError
 
@@ -254,7 +249,6 @@ def _replay_bag(args) -> int:
 
 
 def run_detect(args) -> int:
-    from services.cli.main import CliError
     from services.jamming_detector.calibration import Calibration
     from services.jamming_detector.core import run_trace
 

@@ -90,13 +90,13 @@ def bench_processes(rates: list[float], step_s: float, out_dir: Path) -> dict:
     from shared import bag
     from shared.bus import ZenohBus
     from shared.zenoh_config import client_config, endpoint
-    from services.router.bench import free_port
+    from shared.procs import free_port
 
     port = free_port()
     ep = endpoint(port)
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
     quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
-    router = subprocess.Popen([sys.executable, "-m", "services.cli.main", "router", "--port", str(port)], env=env, **quiet)
+    router = subprocess.Popen([sys.executable, "-m", "services.tools.cli.main", "router", "--port", str(port)], env=env, **quiet)
     logger = subprocess.Popen([sys.executable, "-m", "services.logger.main", "--connect", ep, "--out",
                                str(out_dir / "proc"), "--log-level", "WARNING"], env=env, **quiet)
     bus = None

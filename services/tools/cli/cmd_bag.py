@@ -11,6 +11,8 @@ from __future__ import annotations
 import json
 import math
 
+from services.tools.cli.errors import CliError
+
 
 def register(sub) -> None:
     p = sub.add_parser("bag", help="inspect, export, replay and recover MCAP recordings")
@@ -44,14 +46,12 @@ def register(sub) -> None:
 def _existing(path: str) -> str:
     from pathlib import Path
 
-    from services.cli.main import CliError
     if not Path(path).is_file():
         raise CliError(f"no such file: {path}")
     return path
 
 
 def run_info(args) -> int:
-    from services.cli.main import CliError
     from shared import bag
 
     try:
@@ -63,7 +63,6 @@ def run_info(args) -> int:
 
 
 def run_export(args) -> int:
-    from services.cli.main import CliError
     from shared import bag
 
     try:
@@ -75,7 +74,6 @@ def run_export(args) -> int:
 
 
 def parse_rate(text: str) -> float:
-    from services.cli.main import CliError
 
     if text.lower() in ("max", "inf"):
         return math.inf
@@ -92,7 +90,6 @@ def run_replay(args) -> int:
     import signal
     import threading
 
-    from services.cli.main import CliError
     from shared import bag
     from shared import topics as T
     from shared.bus import ZenohBus
@@ -134,7 +131,6 @@ def run_replay(args) -> int:
 def run_recover(args) -> int:
     from pathlib import Path
 
-    from services.cli.main import CliError
     from shared import bag
 
     src = Path(_existing(args.file))

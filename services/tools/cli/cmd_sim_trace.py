@@ -1,6 +1,8 @@
 """`grains sim-trace`: simulate one rake in a scene and write its force trace (CSV, optional plot)."""
 from __future__ import annotations
 
+from services.tools.cli.errors import CliError
+
 
 def _xy(text: str) -> tuple[float, float]:
     try:
@@ -59,7 +61,6 @@ def _plot(trace, path: str, title: str) -> None:
 
 
 def run(args) -> int:
-    from services.cli.main import CliError
     from services.sim import PenetrationError, load_scene, simulate_trace
 
     try:

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import sys
 
+from services.tools.cli.errors import CliError
+
 
 def register(sub) -> None:
     p = sub.add_parser("ground", help="ground dashboard (live) or --report OUT (HTML digest of the archive)")
@@ -23,7 +25,6 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from services.cli.main import CliError
     from services.ground_station.main import DEFAULT_ARCHIVE_DIR
 
     if args.report:
@@ -43,7 +44,6 @@ def _dashboard(args) -> int:
     import threading
     import time
 
-    from services.cli.main import CliError
     from services.ground_station.core import GroundView, validate
     from services.space_link.core import parse_delay
     from shared import credentials

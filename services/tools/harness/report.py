@@ -84,8 +84,8 @@ def detection_plot(rake_id: int | None, bag_dir: Path) -> tuple[bytes | None, di
 
 
 def write_report(mission) -> Path:
-    from services.explorer.bench import truth_shapes
-    from services.explorer.plotting import plot_map
+    from services.tools.bench.explore import truth_shapes
+    from services.tools.plotting import plot_map
     from services.ground_station.report import write_report as ground_report
     from services.jamming_detector.calibration import format_table
     from services.sim.scene import load_scene

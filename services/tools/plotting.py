@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402  (backend first)
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from .workflow import decode_grid  # noqa: E402
+from services.explorer.workflow import decode_grid  # noqa: E402
 
 
 def _closed(poly) -> np.ndarray:
