@@ -154,6 +154,9 @@ class RakeResult(Message):
     halt_latency_ns: int | None = None  # stop received -> arm halted
 
 
+STOP_REASON_ALARM = "granular jamming"   # the detector's StopCommand.reason for an alarm (read back by replay and tools)
+
+
 class StopCommand(Message):
     """The low-latency stop key: the arm halts within one control tick."""
     SCHEMA: ClassVar[str] = "grains.StopCommand"

@@ -10,6 +10,8 @@ import socket
 import subprocess
 import sys
 
+from shared.zenoh_config import SIM_CAN_PORT_OFFSET
+
 
 def grains_cmd(*args: str) -> list[str]:
     """`grains ARGS` as this interpreter runs it (no dependence on PATH or on a console script)."""
@@ -40,8 +42,9 @@ def port_open(port: int, timeout_s: float = 0.2) -> bool:
         return False
 
 
-def free_port_block(span: int = 14, attempts: int = 100) -> int:
-    """A port P with P .. P+span-1 all free (rover router P, ground router P+1, sim CAN hub P+13)."""
+def free_port_block(span: int = SIM_CAN_PORT_OFFSET + 1, attempts: int = 100) -> int:
+    """A port P with P .. P+span-1 all free (rover router P, ground router P+1, sim CAN hub P+13:
+    shared/zenoh_config.py)."""
     for _ in range(attempts):
         base = free_port()
         if base + span < 65535 and all(port_free(base + k) for k in range(span)):

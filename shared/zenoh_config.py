@@ -21,8 +21,11 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+# The port layout, one home: rover router P, ground router P + 1, the sim's CAN hub P + 13.
 DEFAULT_ROVER_PORT = 7447
-DEFAULT_GROUND_PORT = 7448
+GROUND_PORT_OFFSET = 1
+SIM_CAN_PORT_OFFSET = 13
+DEFAULT_GROUND_PORT = DEFAULT_ROVER_PORT + GROUND_PORT_OFFSET
 
 _LOOPBACK_ENDPOINT = re.compile(r"^(tcp|tls|quic)/(127\.\d+\.\d+\.\d+|localhost|\[::1\]):\d+(#.*)?$|^unix-sock(stream)?/.+")
 

@@ -1,6 +1,7 @@
 """Test helpers: free loopback ports, waiting on conditions with deadlines, processes stopped by PID."""
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -12,6 +13,22 @@ from shared.procs import free_port, grains_cmd, grains_env, stop_process  # noqa
 REPO = Path(__file__).resolve().parent.parent
 
 
+
+
+def registry_toml(port: int, *, clock: str, defaults: dict, processes: list[dict]) -> str:
+    """A private process registry (deploy/processes.toml's format) for a test: profile "sim" with the
+    rover router on `port` (the ground router's port is port + 1). Each process is a dict of its
+    fields; `module` defaults to services.<name>.main, `profiles` to ["sim"]."""
+    def value(v):
+        return json.dumps(v) if isinstance(v, (str, list)) else str(v)   # JSON strings/arrays are TOML
+
+    lines = ["[profiles.sim]", f"clock = {value(clock)}", 'routers = ["rover"]',
+             "[routers.rover]", f"port = {port}", "[routers.ground]", f"port = {port + 1}", "[defaults]"]
+    lines += [f"{k} = {value(v)}" for k, v in defaults.items()]
+    for proc in processes:
+        proc = {"module": f"services.{proc['name']}.main", "profiles": ["sim"], **proc}
+        lines += ["[[process]]"] + [f"{k} = {value(v)}" for k, v in proc.items()]
+    return "\n".join(lines) + "\n"
 
 
 def free_port_pair() -> int:

@@ -53,6 +53,7 @@ from services.jamming_detector.calibration_store import CalibrationRejected, sav
 from services.jamming_detector.core import Detector, DetectorConfig, Prediction
 from services.jamming_detector.replay import config_to_dict, decision_score, deterministic_refit
 from shared.lifecycle import Service, run_service
+from shared.messages import STOP_REASON_ALARM
 from shared.messages import (CalibrationInfo, CalibrationRow, CalibrationUpload, DetectorRake, DetectorRefit,
                              DetectorStatus, FlowAck, JammingAlarm, ProbeState, RakeCommand, RakeState, StopCommand,
                              WrenchSample)
@@ -60,7 +61,7 @@ from shared.messages import (CalibrationInfo, CalibrationRow, CalibrationUpload,
 log = logging.getLogger("grains.jamming_detector")
 
 END_STATES = (RakeState.STOPPED, RakeState.RETRACTING, RakeState.IDLE, RakeState.FAULT)
-REASON_ALARM = "granular jamming"
+REASON_ALARM = STOP_REASON_ALARM
 REASON_BEHIND = "detector_behind"
 
 

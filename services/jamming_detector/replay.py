@@ -35,9 +35,10 @@ from pathlib import Path
 from typing import Literal
 
 from services.jamming_detector.core import Detector, DetectorConfig, Prediction, TrainingWindow
+from shared.messages import STOP_REASON_ALARM
 from services.jamming_detector.engines import Hyper
 
-REASON_ALARM = "granular jamming"      # the live service's stop reason for an alarm
+REASON_ALARM = STOP_REASON_ALARM      # the live service's stop reason for an alarm
 Z_TOLERANCE = 1e-9
 HYPER_RTOL = 1e-9
 

@@ -22,13 +22,13 @@ from dataclasses import dataclass, field
 
 from shared.process_registry import ProcessSpec, Registry, REPO_ROOT
 from shared.procs import grains_cmd, port_open
+from shared.zenoh_config import SIM_CAN_PORT_OFFSET
 from shared.zenoh_config import endpoint
 
 log = logging.getLogger("grains.supervisor")
 
 STOP_SERVICES_S = 3.0   # SIGINT -> SIGKILL for services
 STOP_ROUTERS_S = 1.0    # then the same for routers
-SIM_CAN_PORT_OFFSET = 13  # rover router 7447 -> sim CAN hub 7460
 
 
 @dataclass

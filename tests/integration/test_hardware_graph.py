@@ -11,46 +11,26 @@ import pytest
 from shared.bus import ZenohBus
 from shared.messages import Heartbeat
 from shared.zenoh_config import client_config, endpoint
-from tests.helpers import children_of, free_port, free_port_pair, grains_cmd, pid_alive, wait_until
+from tests.helpers import children_of, free_port, free_port_pair, grains_cmd, pid_alive, registry_toml, wait_until
 
 pytestmark = pytest.mark.integration
 
-REGISTRY = """
-[profiles.sim]
-clock = "sim"
-routers = ["rover"]
-[routers.rover]
-port = {port}
-[routers.ground]
-port = {ground}
-[defaults]
-restart = "never"
-startup_grace_s = 20.0
-watchdog_s = 10.0
-[[process]]
-name = "sim"
-module = "services.sim.main"
-profiles = ["sim"]
-args = ["--scene", "sandbox_square", "--speed", "2", "--can-channel", "{can}", "--flow-consumers", "ft_reader",
-        "--penetrate-speed", "0.05"]
-[[process]]
-name = "ft_reader"
-module = "services.ft_reader.main"
-profiles = ["sim"]
-args = ["--can-interface", "grains_loopback", "--can-channel", "{can}", "--flow-ack"]
-[[process]]
-name = "arm_driver"
-module = "services.arm_driver.main"
-profiles = ["sim"]
-args = ["--backend", "sim", "--require-detector", "true", "--penetrate-speed", "0.05"]
-"""
+def processes(can: str) -> list[dict]:
+    return [
+        {"name": "sim", "args": ["--scene", "sandbox_square", "--speed", "2", "--can-channel", can,
+                                 "--flow-consumers", "ft_reader", "--penetrate-speed", "0.05"]},
+        {"name": "ft_reader", "args": ["--can-interface", "grains_loopback", "--can-channel", can, "--flow-ack"]},
+        {"name": "arm_driver", "args": ["--backend", "sim", "--require-detector", "true", "--penetrate-speed", "0.05"]},
+    ]
 
 
 def test_one_rake_through_the_real_graph(tmp_path, procs):
     port = free_port_pair()
     can_channel = f"tcp/127.0.0.1:{free_port()}"
     reg = tmp_path / "processes.toml"
-    reg.write_text(REGISTRY.format(port=port, ground=port + 1, can=can_channel))
+    reg.write_text(registry_toml(port, clock="sim", defaults={"restart": "never", "startup_grace_s": 20.0,
+                                                               "watchdog_s": 10.0},
+                                 processes=processes(can_channel)))
     up = procs.start(grains_cmd("up", "--profile", "sim", "--registry", str(reg), "--port", str(port), "--quiet",
                                 "--log-dir", str(tmp_path / "logs")),
                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT)

@@ -10,34 +10,15 @@ import pytest
 from shared import topics as T
 from shared.bus import ZenohBus
 from shared.zenoh_config import client_config, endpoint
-from tests.helpers import children_of, free_port_pair, grains_cmd, pid_alive, wait_until
+from tests.helpers import children_of, free_port_pair, grains_cmd, pid_alive, registry_toml, wait_until
 
 pytestmark = pytest.mark.integration
 
-REGISTRY = """
-[profiles.sim]
-clock = "wall"
-routers = ["rover"]
-[routers.rover]
-port = {port}
-[routers.ground]
-port = {ground}
-[defaults]
-backoff_initial_s = 0.2
-startup_grace_s = 10.0
-[[process]]
-name = "dummy"
-module = "tests.integration.dummy_service"
-profiles = ["sim"]
-watchdog_s = 1.5
-[[process]]
-name = "staller"
-module = "tests.integration.dummy_service"
-profiles = ["sim"]
-watchdog_s = 1.5
-args = ["--stall-after", "2.0"]
-restart = "never"
-"""
+PROCESSES = [
+    {"name": "dummy", "module": "tests.integration.dummy_service", "watchdog_s": 1.5},
+    {"name": "staller", "module": "tests.integration.dummy_service", "watchdog_s": 1.5,
+     "args": ["--stall-after", "2.0"], "restart": "never"},
+]
 
 
 def _status(bus):
@@ -52,7 +33,8 @@ def test_supervisor_restarts_watchdogs_and_stops_cleanly(tmp_path, procs):
     port = free_port_pair()
     reg = tmp_path / "processes.toml"
     # The staller runs under another service name so both can be told apart.
-    reg.write_text(REGISTRY.format(port=port, ground=port + 1))
+    reg.write_text(registry_toml(port, clock="wall", defaults={"backoff_initial_s": 0.2, "startup_grace_s": 10.0},
+                                 processes=PROCESSES))
     up = procs.start(grains_cmd("up", "--profile", "sim", "--registry", str(reg), "--port", str(port),
                                 "--quiet"), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     bus = None

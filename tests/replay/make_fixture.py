@@ -29,7 +29,7 @@ sys.path.insert(0, str(REPO))
 from services.logger.core import McapRecorder          # noqa: E402
 from shared import bag                                 # noqa: E402
 from shared import topics as T                         # noqa: E402
-from tests.helpers import env, free_port, free_port_pair, grains_cmd   # noqa: E402
+from tests.helpers import env, free_port, free_port_pair, grains_cmd, registry_toml   # noqa: E402
 
 FIXTURE = REPO / "tests" / "replay" / "fixtures" / "sand_cylinder_stop.mcap"
 KEPT_TOPICS = ("wrench", "detector_rake", "detector_refit", "stop", "alarm", "rake_cmd", "rake_result", "calibration")
@@ -39,46 +39,16 @@ START, GOAL, MV, CR, AV, DEPTH = (0.04, 0.205), (0.45, 0.205), 0.7, 0.02, 0.01, 
 # last --hold-margin samples of a horizon); at 2x real time it lands ~200 samples late.
 SPEED = 2.0
 
-REGISTRY = """
-[profiles.sim]
-clock = "sim"
-routers = ["rover"]
-[routers.rover]
-port = {port}
-[routers.ground]
-port = {ground}
-[defaults]
-restart = "never"
-startup_grace_s = 30.0
-watchdog_s = 20.0
-[[process]]
-name = "sim"
-module = "services.sim.main"
-profiles = ["sim"]
-args = ["--scene", "four_cylinders_sand", "--seed", "0", "--speed", "{speed}", "--can-channel", "{can}",
-        "--flow-consumers", "ft_reader,jamming_detector,logger", "--penetrate-speed", "0.05"]
-[[process]]
-name = "ft_reader"
-module = "services.ft_reader.main"
-profiles = ["sim"]
-args = ["--can-interface", "grains_loopback", "--can-channel", "{can}", "--flow-ack"]
-[[process]]
-name = "arm_driver"
-module = "services.arm_driver.main"
-profiles = ["sim"]
-args = ["--backend", "sim", "--require-detector", "true", "--penetrate-speed", "0.05",
-        "--workspace", "0.02,0.60,0.02,0.62"]
-[[process]]
-name = "jamming_detector"
-module = "services.jamming_detector.main"
-profiles = ["sim"]
-args = ["--material", "sand", "--calibration-dir", "{cal_dir}"]
-[[process]]
-name = "logger"
-module = "services.logger.main"
-profiles = ["sim"]
-args = ["--out", "{bag_dir}"]
-"""
+def processes(can: str, cal_dir: Path, bag_dir: Path, speed: float) -> list[dict]:
+    return [
+        {"name": "sim", "args": ["--scene", "four_cylinders_sand", "--seed", "0", "--speed", str(speed), "--can-channel", can,
+                                 "--flow-consumers", "ft_reader,jamming_detector,logger", "--penetrate-speed", "0.05"]},
+        {"name": "ft_reader", "args": ["--can-interface", "grains_loopback", "--can-channel", can, "--flow-ack"]},
+        {"name": "arm_driver", "args": ["--backend", "sim", "--require-detector", "true", "--penetrate-speed", "0.05",
+                                        "--workspace", "0.02,0.60,0.02,0.62"]},
+        {"name": "jamming_detector", "args": ["--material", "sand", "--calibration-dir", str(cal_dir)]},
+        {"name": "logger", "args": ["--out", str(bag_dir)]},
+    ]
 
 
 def _wait_ready(ep: str, deadline_s: float) -> None:
@@ -127,8 +97,8 @@ def record(out: Path, keep: bool, speed: float) -> None:
     port, can = free_port_pair(), f"tcp/127.0.0.1:{free_port()}"
     ep = f"tcp/127.0.0.1:{port}"
     reg = work / "processes.toml"
-    reg.write_text(REGISTRY.format(port=port, ground=port + 1, can=can, cal_dir=REPO / "deploy" / "calibration",
-                                   bag_dir=work / "bag", speed=speed))
+    reg.write_text(registry_toml(port, clock="sim", defaults={"restart": "never", "startup_grace_s": 30.0, "watchdog_s": 20.0},
+                                 processes=processes(can, REPO / "deploy" / "calibration", work / "bag", speed)))
     up = subprocess.Popen(grains_cmd("up", "--profile", "sim", "--registry", str(reg), "--port", str(port),
                                      "--quiet", "--log-dir", str(work / "logs")),
                           cwd=REPO, env=env(), stdin=subprocess.DEVNULL)

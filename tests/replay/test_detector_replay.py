@@ -31,6 +31,7 @@ from services.jamming_detector.core import run_trace
 from services.jamming_detector.replay import Z_TOLERANCE, config_from_dict, load_rake, replay_bag, replay_rake
 from services.logger.core import McapRecorder
 from shared import topics as T
+from shared.messages import STOP_REASON_ALARM
 from tests.helpers import wait_until
 from tests.unit.test_detector_service import HORIZON, SKIP, WINDOW, Harness, small_calibration, trace
 
@@ -45,7 +46,7 @@ def live():
 
 def test_the_fixture_is_a_rake_the_live_detector_stopped(live):
     assert FIXTURE.stat().st_size < 1_000_000
-    assert live.end is not None and live.end.stop_reason == "granular jamming"
+    assert live.end is not None and live.end.stop_reason == STOP_REASON_ALARM
     assert live.live_alarm is not None and live.refits and all(r.ok for r in live.refits)
     assert len(live.samples) == live.end.n_samples and live.samples[-1].seq == live.end.last_seq
 
@@ -110,7 +111,7 @@ def test_late_refits_are_replayed_where_they_landed(tmp_path):
         gate.set()
         h.close()
     stop = h.net.messages("stop")[-1]
-    assert stop.reason == "granular jamming"
+    assert stop.reason == STOP_REASON_ALARM
     refits = h.net.messages("detector_refit")
     assert len(refits) >= 4 and len({r.lag_samples for r in refits}) > 2
     res = replay_bag(_record(h.net, tmp_path / "bag"), 11)

@@ -23,6 +23,7 @@ import math
 import sys
 
 from services.tools.cli.errors import CliError
+from shared.messages import STOP_REASON_ALARM
 
 ENGINE_CHOICES = ("fast", "sklearn")
 
@@ -217,7 +218,7 @@ def _bag_live_stop_seq(args) -> int | None:
     from shared.bag import iter_messages
 
     seqs = [m.trigger_seq for _k, _t, m in iter_messages(args.bag, ["stop"])
-            if m.reason == "granular jamming" and (args.rake_id is None or m.rake_id == args.rake_id)]
+            if m.reason == STOP_REASON_ALARM and (args.rake_id is None or m.rake_id == args.rake_id)]
     return seqs[0] if seqs else None
 
 

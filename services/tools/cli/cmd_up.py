@@ -5,6 +5,7 @@ import importlib
 import sys
 
 from services.tools.cli.errors import CliError
+from shared.zenoh_config import DEFAULT_ROVER_PORT
 
 
 def register(sub) -> None:
@@ -27,7 +28,7 @@ def register(sub) -> None:
     s.set_defaults(func=run_service_cmd)
 
     r = sub.add_parser("router", help="a zenoh router in this process (loopback only)")
-    r.add_argument("--port", type=int, default=7447)
+    r.add_argument("--port", type=int, default=DEFAULT_ROVER_PORT)
     r.add_argument("--name", default="rover")
     r.add_argument("--dictionary-file", default=None, help="user:password lines; only those users get in")
     r.add_argument("--config", default=None, help="a JSON5 router config (checked: loopback only)")

@@ -76,7 +76,7 @@ def validate(opts: DemoOptions) -> None:
     if opts.speed < 0:
         raise MissionError("--speed must be >= 0 (0 = as fast as the graph keeps up)")
     if opts.port is not None:
-        from services.supervisor.core import SIM_CAN_PORT_OFFSET
+        from shared.zenoh_config import SIM_CAN_PORT_OFFSET
         for p in (opts.port, opts.port + 1, opts.port + SIM_CAN_PORT_OFFSET):
             if not port_free(p):
                 raise MissionError(f"port {p} is in use (rover router {opts.port}, ground {opts.port + 1}, "
