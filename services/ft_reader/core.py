@@ -2,8 +2,9 @@
 
 No bus, no zenoh, no CAN I/O: services/ft_reader/main.py feeds it python-can messages and the
 service clock. Pieces:
-  FrameDecoder   cantools decoding of shared/ft300.dbc; assembles FT_FORCE + FT_TORQUE + FT_STAMP
-                 with the same 16-bit counter into one RawSample; unwraps the counter and the
+  FrameDecoder   (shared/ft300.py, re-exported: the sim encodes with the same codec) cantools
+                 decoding of shared/ft300.dbc; assembles FT_FORCE + FT_TORQUE + FT_STAMP with the same
+                 16-bit counter into one RawSample; unwraps the counter and the
                  sensor's 32-bit microsecond clock; counts lost samples (counter gaps), orphan and
                  undecodable frames.
   SensorTimeMap  sensor clock -> bus clock: the offset is the smallest (bus now - sensor time) seen,

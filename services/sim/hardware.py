@@ -14,7 +14,8 @@ says so); `tick(t_ns)` advances one control cycle; `state()` is the report. Moti
   servo      straight line to a pose at `servo_speed_m_s`.
 The bed is live (`begin_rake` .. `end_rake`) from the end of the penetration to the retraction.
 
-FtCanEncoder turns one sensor reading into the three frames of shared/ft300.dbc.
+FtCanEncoder (shared/ft300.py, re-exported) turns one sensor reading into the three frames of
+shared/ft300.dbc.
 """
 from __future__ import annotations
 
