@@ -1,16 +1,19 @@
 """Back-pressure for a faster-than-real-time sim: a consumer tells how far it has got in a stream.
 
-The sim (services/sim/main.py FlowGate) never emits sample n while a declared consumer has
+The sim (FlowGate below) never emits sample n while a declared consumer has
 acknowledged less than n - lag. A consumer calls `processed(seq)` after handling each sample and
 `tick()` now and then: it acks every `every` samples and, when idle, at least every `idle_s` wall
 seconds (so the sim learns that it is there, and where it is).
 """
 from __future__ import annotations
 
+import logging
 import threading
 import time
 
 from shared.messages import FlowAck
+
+log = logging.getLogger("grains.sim")
 
 
 class FlowAcker:
@@ -41,3 +44,78 @@ class FlowAcker:
     def tick(self) -> None:
         if time.monotonic() - self._last_wall >= self.idle_s:
             self.ack()
+
+
+class FlowGate:
+    """Back-pressure: sample n waits until every declared consumer acknowledged >= n - lag.
+
+    No consumer can hold the sim forever: one whose liveliness token is gone (it died) is released
+    at once, one that has not acked for `release_s` of wall time (hung, or restarted and not acking)
+    is released then; a released consumer rejoins, caught up, with its next ack.
+    """
+
+    def __init__(self, consumers: list[str], lag: int, release_s: float = 3.0, monotonic=time.monotonic):
+        self._now = monotonic
+        self.consumers = consumers
+        self.lag = lag
+        self.release_s = release_s
+        self.acks = {c: 0 for c in consumers}
+        self._joined: set[str] = set()
+        self._released: set[str] = set()
+        self._last_raw = {c: 0 for c in consumers}
+        self._last_ack_wall = {c: monotonic() for c in consumers}
+        self.sent = 0                   # the last sample the sim has emitted
+        self._cond = threading.Condition()
+        self.waits = 0
+        self.releases = 0
+
+    def on_liveliness(self, consumer: str, alive: bool) -> None:
+        if consumer in self.acks and not alive:
+            with self._cond:
+                self._release(consumer, "it is gone (liveliness lost)")
+                self._cond.notify_all()
+
+    def _release(self, consumer: str, why: str) -> None:
+        if consumer not in self._released:
+            self._released.add(consumer)
+            self.releases += 1
+            log.warning("flow control no longer waits for %s: %s", consumer, why)
+
+    def on_ack(self, consumer: str, last_seq: int) -> None:
+        if consumer not in self.acks:
+            return
+        with self._cond:
+            self._last_ack_wall[consumer] = self._now()
+            if consumer in self._released:
+                self._released.discard(consumer)
+                self._joined.discard(consumer)      # rejoins below, caught up at this moment
+                log.info("flow control waits for %s again", consumer)
+            if consumer not in self._joined or last_seq < self._last_raw[consumer]:
+                # A consumer that (re)appears cannot have seen what was sent before: count it as
+                # caught up at this moment, or it would wait for samples the sim never sends.
+                self._joined.add(consumer)
+                self.acks[consumer] = max(last_seq, self.sent)
+            else:
+                self.acks[consumer] = max(self.acks[consumer], last_seq)
+            self._last_raw[consumer] = last_seq
+            self._cond.notify_all()
+
+    def wait_for(self, seq: int, stop: threading.Event) -> bool:
+        if not self.consumers:
+            return True
+        with self._cond:
+            self.sent = seq - 1
+            waited_since = None
+            while True:
+                slow = [c for c, a in self.acks.items() if a < seq - self.lag and c not in self._released]
+                if not slow:
+                    return True
+                if stop.is_set():
+                    return False
+                now = self._now()
+                if waited_since is None:
+                    waited_since, self.waits = now, self.waits + 1
+                for c in slow:
+                    if now - max(waited_since, self._last_ack_wall[c]) > self.release_s:
+                        self._release(c, f"no ack for {self.release_s:g} s of wall time (hung?)")
+                self._cond.wait(0.1)

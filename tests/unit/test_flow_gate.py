@@ -1,7 +1,7 @@
 """The sim's flow gate: back-pressure that no dead, hung or restarted consumer can hold forever."""
 import threading
 
-from services.sim.main import FlowGate
+from shared.flow import FlowGate
 
 
 class FakeWall:

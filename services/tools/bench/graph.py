@@ -69,7 +69,7 @@ def _losses(session) -> dict[str, float]:
 
 def _run_graph(speed: float, idle_s: float, rake_s: float) -> dict:
     from services.jamming_detector.calibration import Calibration
-    from services.demo.harness import GraphSession
+    from services.tools.harness.harness import GraphSession
     from services.supervisor.main import SupervisedGraph
     from shared.messages import RakeCommand, RakeState
     from shared.procs import free_port_block
@@ -100,7 +100,7 @@ def _run_graph(speed: float, idle_s: float, rake_s: float) -> dict:
             s._rake_seq += 1
             cmd = RakeCommand(rake_id=s._rake_seq, start=RAKE_START, goal=RAKE_GOAL, kind="spiral", cr=cal.cr,
                               av=cal.av, mv=cal.mv_star, depth=0.04, purpose="survey", requester=s.bus.source)
-            from services.demo.harness import RakeRecord
+            from services.tools.harness.harness import RakeRecord
             rec = RakeRecord(cmd)
             s.rakes[cmd.rake_id] = rec
             s._current = rec

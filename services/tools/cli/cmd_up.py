@@ -4,6 +4,9 @@ from __future__ import annotations
 import importlib
 import sys
 
+from services.tools.cli.errors import CliError
+from shared.zenoh_config import DEFAULT_ROVER_PORT
+
 
 def register(sub) -> None:
     p = sub.add_parser("up", help="start a profile's processes and supervise them")
@@ -25,7 +28,7 @@ def register(sub) -> None:
     s.set_defaults(func=run_service_cmd)
 
     r = sub.add_parser("router", help="a zenoh router in this process (loopback only)")
-    r.add_argument("--port", type=int, default=7447)
+    r.add_argument("--port", type=int, default=DEFAULT_ROVER_PORT)
     r.add_argument("--name", default="rover")
     r.add_argument("--dictionary-file", default=None, help="user:password lines; only those users get in")
     r.add_argument("--config", default=None, help="a JSON5 router config (checked: loopback only)")
@@ -33,7 +36,6 @@ def register(sub) -> None:
 
 
 def run_up(args) -> int:
-    from services.cli.main import CliError
     from services.supervisor.main import up
     from shared.process_registry import load_registry
 
@@ -46,7 +48,6 @@ def run_up(args) -> int:
 
 
 def run_service_cmd(args) -> int:
-    from services.cli.main import CliError
     from shared.process_registry import load_registry
 
     reg = load_registry(args.registry) if args.registry else load_registry()

@@ -23,7 +23,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.demo.harness import GraphSession, MissionError
+from services.tools.harness.harness import GraphSession, MissionError
 from shared.procs import free_port_block, port_free
 from shared.messages import RakeOutcome
 
@@ -76,7 +76,7 @@ def validate(opts: DemoOptions) -> None:
     if opts.speed < 0:
         raise MissionError("--speed must be >= 0 (0 = as fast as the graph keeps up)")
     if opts.port is not None:
-        from services.supervisor.core import SIM_CAN_PORT_OFFSET
+        from shared.zenoh_config import SIM_CAN_PORT_OFFSET
         for p in (opts.port, opts.port + 1, opts.port + SIM_CAN_PORT_OFFSET):
             if not port_free(p):
                 raise MissionError(f"port {p} is in use (rover router {opts.port}, ground {opts.port + 1}, "
@@ -305,7 +305,7 @@ def run_demo(opts: DemoOptions) -> DemoResult:
         timings["shutdown"] = took
         _say(f"stopped every process in {took:.2f} s")
     timings["total"] = time.monotonic() - t_start
-    from services.demo.report import write_report
+    from services.tools.harness.report import write_report
     write_report(mission)
     r = mission.result
     prox, expl = r.figures.get("proximity", {}), r.figures.get("exploration", {})
