@@ -130,6 +130,7 @@ class ArmDriverCore:
         self.calibration_rake = False   # the running rake is a calibration rake (no detector needed)
         self._last_state_t_ns: int | None = None
         self._state_lock = threading.Lock()
+        self._stop = threading.Event()        # the worker's stop (set at shutdown)
         self.counters = {"rakes": 0, "refused": 0, "stops": 0, "aborts": 0, "halts": 0}
         backend.on_status(self._on_arm_status)
 
@@ -275,6 +276,7 @@ class ArmDriverCore:
 
     # --- execution (worker thread) ----------------------------------------------------------------
     def run(self, stop: threading.Event) -> None:
+        self._stop = stop
         while not stop.is_set():
             try:
                 cmd, wp = self._queue.get(timeout=0.05)
@@ -350,15 +352,18 @@ class ArmDriverCore:
 
     def _finish(self, cmd: RakeCommand, outcome: RakeOutcome, reason: str, t0_ns: int) -> None:
         latency = None
+        # Shutting down: the halt and the retract are sent, but not waited for (the controller, or
+        # the sim, may be stopping too): the process must exit within seconds.
+        shutting_down = self._stop.is_set()
         if self._abort is not None:
             _o, _r, halt_id, t_mono = self._abort
-            st = self.backend.wait_halted(halt_id, self.config.halt_confirm_s)
+            st = None if shutting_down else self.backend.wait_halted(halt_id, self.config.halt_confirm_s)
             if st is not None:
                 latency = max(0, st.received_mono_ns - t_mono)
             self._set_phase(RakeState.STOPPED)
         end = self.backend.status()
         self._set_phase(RakeState.RETRACTING)
-        if not self.backend.retract(timeout_s=5.0):
+        if not self.backend.retract(timeout_s=5.0, stop=self._stop) and not shutting_down:
             log.error("rake %s: retract did not finish", cmd.rake_id)
         with self._lock:
             self.busy = False

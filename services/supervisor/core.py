@@ -119,8 +119,11 @@ class Supervisor:
         if self.log_dir:
             os.makedirs(self.log_dir, exist_ok=True)
             out = open(os.path.join(self.log_dir, f"{m.name}.log"), "ab")
+        # Own session: a terminal's Ctrl-C reaches the supervisor alone, which stops the graph in order
+        # (no child exits on its own and gets restarted mid-shutdown); GRAINS_PARENT_PID keeps orphans out.
         m.proc = subprocess.Popen(m.argv, env=self._env(), cwd=str(REPO_ROOT), stdin=subprocess.DEVNULL,
-                                  stdout=out or subprocess.DEVNULL, stderr=subprocess.STDOUT if out else None)
+                                  stdout=out or subprocess.DEVNULL, stderr=subprocess.STDOUT if out else None,
+                                  start_new_session=True)
         if out:
             out.close()
         m.state = "starting"

@@ -204,3 +204,29 @@ def test_every_module_imports(top):
         except Exception as exc:  # any import-time error is what this test reports
             failed.append(f"{name}: {type(exc).__name__}: {exc}")
     assert failed == []
+
+
+def test_every_import_statement_names_something_that_exists():
+    # Function-local imports run only when their code path does (a demo phase, a bench): check every
+    # `from services.x import y` / `import services.x.y` of the tree resolves, whatever runs it.
+    import importlib.util
+
+    missing = []
+    for name, source in repo_sources().items():
+        for node in ast.walk(ast.parse(source)):
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module \
+                    and node.module.split(".")[0] in ("services", "shared"):
+                try:
+                    mod = importlib.import_module(node.module)
+                except ImportError as exc:
+                    missing.append(f"{name}: from {node.module}: {exc}")
+                    continue
+                for alias in node.names:
+                    if alias.name != "*" and not hasattr(mod, alias.name) \
+                            and importlib.util.find_spec(f"{node.module}.{alias.name}") is None:
+                        missing.append(f"{name}: from {node.module} import {alias.name}")
+            elif isinstance(node, ast.Import):
+                for alias in node.names:
+                    if alias.name.split(".")[0] in ("services", "shared") and importlib.util.find_spec(alias.name) is None:
+                        missing.append(f"{name}: import {alias.name}")
+    assert missing == []

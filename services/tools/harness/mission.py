@@ -62,6 +62,7 @@ class DemoResult:
     figures: dict = field(default_factory=dict)
     timings_s: dict = field(default_factory=dict)
     ok: bool = False
+    interrupted: str | None = None     # the phase Ctrl-C or SIGTERM interrupted
 
 
 def validate(opts: DemoOptions) -> None:
@@ -105,6 +106,7 @@ class Mission:
         self.result = DemoResult(run_dir)
         self.calibration = None
         self.proximity = None
+        self.current_phase: str | None = None
 
     # --- graph ---------------------------------------------------------------------------------------
     def extra_args(self) -> dict[str, list[str]]:
@@ -133,7 +135,7 @@ class Mission:
     # --- phases --------------------------------------------------------------------------------------
     def calibrate(self):
         """Calibration rakes in the sample container, through the graph, then Table 2."""
-        from services.jamming_detector import sim_calibration as sc
+        from services.tools.worlds import sim_calibration as sc
         from services.jamming_detector.calibration import CalibrationRun, calibrate, format_table
         from services.jamming_detector.core import DEFAULT_HORIZON, DEFAULT_TRAIN_WINDOW, DetectorConfig
 
@@ -269,47 +271,92 @@ def run_demo(opts: DemoOptions) -> DemoResult:
         graph.start()
     except GraphError as exc:
         raise MissionError(str(exc)) from None
+    import signal
     import threading
     stop = threading.Event()
     graph.supervise_in_background(stop)
     timings = mission.result.timings_s
+    phases = mission.result.figures.setdefault("phases", {})
+    timings["startup"] = 0.0
+    # SIGTERM ends the mission the way Ctrl-C does: the graph stops, the report says "interrupted"
+    old_term = signal.signal(signal.SIGTERM, _raise_interrupt) if threading.current_thread() is threading.main_thread() else None
     try:
         with GraphSession(connect=graph.sup.endpoint_for("rover"), credentials=graph.credentials_for("rover"),
                           name="demo") as session:
             mission.session = session
             session.on_wait_tick = mission.progress_tick
-            rover_services = [p.name for p in graph.registry.for_profile("sim") if p.segment == "rover"]
-            session.wait_ready(rover_services)
-            timings["startup"] = time.monotonic() - t_start
-            _say(f"all {len(rover_services)} rover services are up ({timings['startup']:.1f} s)")
-            t0 = time.monotonic()
-            if opts.calibration is not None:
-                from services.jamming_detector.calibration import Calibration
-                mission.calibration = Calibration.load(opts.calibration)
-                _say(f"using calibration {opts.calibration}")
-            else:
-                mission.calibration = mission.calibrate()
-            mission.arm_detector(mission.calibration)
-            timings["calibration"] = time.monotonic() - t0
-            t0 = time.monotonic()
-            mission.result.figures["proximity"] = mission.proximity_rake()
-            timings["proximity_rake"] = time.monotonic() - t0
-            t0 = time.monotonic()
-            mission.result.figures["exploration"] = mission.explore()
-            timings["exploration"] = time.monotonic() - t0
-            mission.result.figures["sim_time_s"] = session.clock.now_ns() / 1e9
-            mission.map_state = session.map_state(getattr(mission, "final_map", None))
+            try:
+                rover_services = [p.name for p in graph.registry.for_profile("sim") if p.segment == "rover"]
+                with _phase(mission, "startup", t0=t_start):
+                    session.wait_ready(rover_services)
+                _say(f"all {len(rover_services)} rover services are up ({timings['startup']:.1f} s)")
+                with _phase(mission, "calibration"):
+                    if opts.calibration is not None:
+                        from services.jamming_detector.calibration import Calibration
+                        mission.calibration = Calibration.load(opts.calibration)
+                        _say(f"using calibration {opts.calibration}")
+                    else:
+                        mission.calibration = mission.calibrate()
+                    mission.arm_detector(mission.calibration)
+                with _phase(mission, "proximity_rake"):
+                    mission.result.figures["proximity"] = mission.proximity_rake()
+                with _phase(mission, "exploration"):
+                    mission.result.figures["exploration"] = mission.explore()
+            except KeyboardInterrupt:
+                mission.result.interrupted = mission.current_phase or "startup"
+                _say(f"interrupted during {mission.result.interrupted}: stopping the graph, writing what was done")
+            finally:
+                mission.result.figures["sim_time_s"] = session.clock.now_ns() / 1e9
+                # the map the final status names; interrupted: the newest map so far
+                mission.map_state = session.map_state(getattr(mission, "final_map", None))
+    except KeyboardInterrupt:            # a second Ctrl-C while leaving the session
+        mission.result.interrupted = mission.result.interrupted or mission.current_phase or "startup"
     finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
         stop.set()
         took = graph.stop()
         timings["shutdown"] = took
+        phases["shutdown"] = {"wall_s": round(took, 2)}
         _say(f"stopped every process in {took:.2f} s")
     timings["total"] = time.monotonic() - t_start
     from services.tools.harness.report import write_report
     write_report(mission)
     r = mission.result
     prox, expl = r.figures.get("proximity", {}), r.figures.get("exploration", {})
-    r.ok = bool(prox.get("stopped_before_contact")) and expl.get("state") == "done" and expl.get("outlines", 0) > 0
-    _say(f"report: {run_dir / 'report.html'}  ({'mission accomplished' if r.ok else 'mission INCOMPLETE'}, "
-         f"{timings['total']:.0f} s)")
+    r.ok = (not r.interrupted and bool(prox.get("stopped_before_contact")) and expl.get("state") == "done"
+            and expl.get("outlines", 0) > 0)
+    verdict = f"INTERRUPTED during {r.interrupted}" if r.interrupted else \
+        "mission accomplished" if r.ok else "mission INCOMPLETE"
+    _say(f"report: {run_dir / 'report.html'}  ({verdict}, {timings['total']:.0f} s)")
     return r
+
+
+def _raise_interrupt(_signum, _frame):
+    raise KeyboardInterrupt
+
+
+class _phase:
+    """Times one phase of the mission: wall seconds, sim seconds and their ratio, into the figures."""
+
+    def __init__(self, mission, name: str, t0: float | None = None):
+        self.mission, self.name, self.t0 = mission, name, t0
+
+    def __enter__(self):
+        m = self.mission
+        m.current_phase = self.name
+        self.t0 = time.monotonic() if self.t0 is None else self.t0
+        self.sim0 = m.session.clock.now_ns()
+        return self
+
+    def __exit__(self, exc_type, *_exc):
+        m = self.mission
+        wall = time.monotonic() - self.t0
+        sim = (m.session.clock.now_ns() - self.sim0) / 1e9
+        m.result.timings_s[self.name] = wall
+        m.result.figures["phases"][self.name] = {
+            "wall_s": round(wall, 2), "sim_s": round(sim, 2), "sim_per_wall": round(sim / wall, 2) if wall > 0 else None,
+            "completed": exc_type is None}
+        if exc_type is None:
+            m.current_phase = None
+        return False

@@ -118,6 +118,8 @@ def write_report(mission) -> Path:
     state = getattr(mission, "map_state", None)
     expl = figs.get("exploration")
     if state is not None:
+        if expl is None:            # interrupted while exploring: the map so far
+            expl = figs["exploration"] = {"state": "interrupted"}
         scene = load_scene("sandbox_square")
         paths = [mission.session.paths[k] for k in sorted(mission.session.paths)] if mission.session else []
         png = plot_map(state, truth_shapes(scene), paths, title="sandbox_square")
@@ -152,17 +154,25 @@ def write_report(mission) -> Path:
     figs["bag_files"] = [b.name for b in bags]
     figs["bag_bytes"] = sum(b.stat().st_size for b in bags)
     timings = r.timings_s
-    (run / "figures.json").write_text(json.dumps({"figures": figs, "timings_s": timings}, indent=1, default=str),
-                                      encoding="utf-8")
+    interrupted = getattr(r, "interrupted", None)
+    (run / "figures.json").write_text(json.dumps({"figures": figs, "timings_s": timings, "interrupted": interrupted},
+                                                 indent=1, default=str), encoding="utf-8")
     o = mission.opts
-    head = (f"<p>material <b>{html.escape(o.material)}</b>, planet <b>{html.escape(o.planet)}</b>, "
+    phases = figs.get("phases", {})
+    head = (f"<p class='interrupted'><b>INTERRUPTED</b> during {html.escape(interrupted)}: this report holds "
+            "what was done until then.</p>" if interrupted else "")
+    head += (f"<p>material <b>{html.escape(o.material)}</b>, planet <b>{html.escape(o.planet)}</b>, "
             f"sim speed {'max' if o.speed == 0 else f'{o.speed:g}x'}, seed {o.seed}; "
             f"sim time {figs.get('sim_time_s', 0):.0f} s in {timings.get('total', 0):.0f} s wall.</p>"
-            "<table>" + "".join(f"<tr><th>{k}</th><td>{v:.1f} s</td></tr>" for k, v in timings.items()) + "</table>"
+            "<table><tr><th>phase</th><th>wall</th><th>sim</th><th>sim/wall</th></tr>"
+            + "".join(f"<tr><th>{html.escape(k)}</th><td>{v:.1f} s</td>"
+                      f"<td>{phases.get(k, {}).get('sim_s', '')}</td><td>{phases.get(k, {}).get('sim_per_wall') or ''}</td></tr>"
+                      for k, v in timings.items()) + "</table>"
             f"<p>bag: {', '.join(html.escape(b) for b in figs['bag_files'])} ({figs['bag_bytes'] / 1e6:.1f} MB)</p>")
     page = ["<!doctype html><html><head><meta charset='utf-8'><title>GRAINS demo report</title>",
             "<style>body{font-family:sans-serif;max-width:1100px;margin:auto}th{text-align:left;padding-right:1em}"
-            "img{max-width:100%}pre{background:#f4f4f4;padding:.5em}</style></head><body>",
+            "img{max-width:100%}pre{background:#f4f4f4;padding:.5em}.interrupted{background:#fdd;padding:.5em}"
+            "</style></head><body>",
             "<h1>GRAINS demo report</h1>", head]
     for title, body in sections:
         page += [f"<h2>{html.escape(title)}</h2>", body]
