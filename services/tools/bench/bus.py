@@ -50,7 +50,8 @@ def bench_bus(args) -> dict:
     router = spawn(grains_cmd("router", "--port", str(port)))
     echo = None
     try:
-        bus = ZenohBus("bench-ping", client_config(ep), retry_s=10.0)
+        # its own router may take a while to start on a loaded machine
+        bus = ZenohBus("bench-ping", client_config(ep), retry_s=60.0)
         echo = spawn([sys.executable, "-m", "services.tools.bench.bus", "--echo", ep], stdout=None, stderr=None)
         deadline = time.monotonic() + 15
         while not bus.liveliness_get(liveliness_key("bench-echo"), timeout_s=0.5):

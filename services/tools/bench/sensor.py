@@ -46,7 +46,8 @@ def bench_sensor(args) -> dict:
     out: dict = {"method": "this process sends FT300-like CAN frames on grains_loopback; a real ft_reader "
                            "process decodes and publishes; latency = last frame sent -> WrenchSample received "
                            "here (router hop included)", "rates": {}}
-    bus = ZenohBus("bench_sensor", client_config(ep), retry_s=15.0)
+    # its own router may take a while to start on a loaded machine
+    bus = ZenohBus("bench_sensor", client_config(ep), retry_s=60.0)
     try:
         received: dict[int, int] = {}
         counters: dict = {}

@@ -48,7 +48,8 @@ def bench_stop(args) -> dict:
                          "--can-channel", can_channel]))
     procs.append(_start(["service", "arm_driver", *common, "--require-detector", "false", "--tare-dwell-s", "0.02",
                          "--penetrate-speed", "1.0"]))
-    bus = ZenohBus("bench_stop", client_config(ep), retry_s=15.0)
+    # its own router may take a while to start on a loaded machine
+    bus = ZenohBus("bench_stop", client_config(ep), retry_s=60.0)
     cond = threading.Condition()
     seen = {"moving_cmd": 0, "halt_id": None, "halt_t": 0, "results": {}, "driver_ready": False}
 

@@ -23,6 +23,18 @@ BENCHES: dict[str, str] = {
 }
 
 
+# `--quick` of a bench that has no such option of its own: the CI size (tests/smoke/test_benches.py
+# runs every bench so; a bench no test runs can break unnoticed).
+QUICK_ARGS: dict[str, list[str]] = {
+    "sensor": ["--rate", "100", "--seconds", "1"],
+    "stop": ["--stops", "20"],
+    "bus": ["--trips", "200", "--stream-hz", "200", "--stream-s", "1"],
+    "gp": ["--windows", "500", "--n", "1"],
+    "logger": ["--core-messages", "2000", "--rates", "500", "--step-s", "1"],
+    "link": ["--n", "40", "--real-n", "0"],
+}
+
+
 def register(sub) -> None:
     p = sub.add_parser("bench", help=f"benchmarks: {', '.join(sorted(BENCHES))}")
     p.add_argument("name", choices=sorted(BENCHES))
@@ -38,7 +50,12 @@ def run(args) -> int:
     add_args = getattr(module, f"{func_name}_arguments", None)
     if add_args is not None:
         add_args(parser)
-    bench_args = parser.parse_args(args.rest)
+    rest = list(args.rest)
+    if args.name in QUICK_ARGS:
+        parser.add_argument("--quick", action="store_true", help=f"CI size: {' '.join(QUICK_ARGS[args.name])}")
+        if "--quick" in rest:           # the preset first: options given on the command line win
+            rest = QUICK_ARGS[args.name] + [a for a in rest if a != "--quick"]
+    bench_args = parser.parse_args(rest)
     result = getattr(module, func_name)(bench_args)
     if bench_args.json:
         print(json.dumps(result, indent=1, default=float))
