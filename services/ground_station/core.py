@@ -51,7 +51,9 @@ class GroundLedger:
             "CREATE TABLE IF NOT EXISTS watermark (epoch TEXT PRIMARY KEY, upto INTEGER NOT NULL)",
             "CREATE TABLE IF NOT EXISTS held (epoch TEXT, seq INTEGER, payload BLOB, PRIMARY KEY (epoch, seq))",
             "CREATE TABLE IF NOT EXISTS delivered (epoch TEXT, seq INTEGER, payload BLOB, "
-            "arrived_wall_ns INTEGER, PRIMARY KEY (epoch, seq))")
+            "arrived_wall_ns INTEGER, PRIMARY KEY (epoch, seq))",
+            "CREATE TABLE IF NOT EXISTS operator_acks (alarm_id INTEGER, severity TEXT, kind TEXT, text TEXT, "
+            "operator TEXT, acked_wall_ns INTEGER, alarm_ert_ns INTEGER, alarm_rover_ns INTEGER)")
         self.duplicates = 0
         self.held_back = 0
 
@@ -89,6 +91,19 @@ class GroundLedger:
         with self._lock:
             q = "SELECT epoch, seq FROM delivered" + (" WHERE epoch=?" if epoch else "") + " ORDER BY rowid"
             return list(self._db.execute(q, (epoch,) if epoch else ()))
+
+    def record_ack(self, rec: dict) -> None:
+        """An operator's acknowledgement of an alarm on the live page (services/ground_station/live.py)."""
+        with self._lock:
+            self._db.execute("INSERT INTO operator_acks VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                             (rec["alarm_id"], rec["severity"], rec["kind"], rec["text"], rec["operator"],
+                              rec["acked_wall_ns"], rec["alarm_ert_ns"], rec["alarm_rover_ns"]))
+
+    def acks(self) -> list[dict]:
+        with self._lock:
+            cur = self._db.execute("SELECT * FROM operator_acks ORDER BY rowid")
+            names = [c[0] for c in cur.description]
+            return [dict(zip(names, row)) for row in cur]
 
     def close(self) -> None:
         with self._lock:
