@@ -115,7 +115,7 @@ _TOPICS: list[Topic] = [
     # detection
     Topic("alarm", "rover/detector/alarm", m.JammingAlarm, COMMAND, None, True, True,
           "granular jamming alarm (after the stop key)"),
-    Topic("detector_status", "rover/detector/status", m.DetectorStatus, LATEST, 2.0, True, False,
+    Topic("detector_status", "rover/detector/status", m.DetectorStatus, LATEST, 2.0, True, True,
           "detector armed/trained state per refit"),
     Topic("calibration", "rover/detector/calibration", m.CalibrationInfo, COMMAND, None, True, True,
           "the calibration the detector loaded"),

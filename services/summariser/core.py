@@ -3,7 +3,9 @@
 Input: every message on a topic the registry marks `summarised` (shared/topics.py). Each becomes a
 compact `SummaryItem` (a digest, not the message: the rover's MCAP keeps the full record):
   priority 0  alarm, stop, fault (a rake ending in a fail-safe, a process failed or in backoff)
-  priority 1  rake_result, rake_cmd, calibration
+  priority 1  rake_result, rake_cmd, calibration; detection: the trace of a rake the detector stopped
+              (f_xy binned to its max over the last DETECTION_SPAN_S before the stop, and the z scores the
+              detector's status reported: one per refit, the stop's own z last), at most a quarter budget
   priority 2  map (quantised to one digit per cell, downsampled until it fits half the budget)
   priority 3  health (per service), supervisor
   priority 4  force_stats: mean / max / SD of f_xy over the window (from wrench; no samples kept)
@@ -19,10 +21,12 @@ re-offer, and it takes them in the summariser's order.
 """
 from __future__ import annotations
 
+import json
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
-from shared.messages import (CalibrationInfo, DownlinkSummary, Header, Heartbeat, JammingAlarm, MapSummary,
+from shared.messages import (CalibrationInfo, DetectorStatus, DownlinkSummary, Header, Heartbeat, JammingAlarm, MapSummary,
                              Message, RakeCommand, RakeOutcome, RakeResult, StopCommand, SummaryItem,
                              SupervisorStatus, WrenchSample)
 
@@ -32,6 +36,10 @@ FAIL_SAFE_OUTCOMES = {RakeOutcome.STALE_FORCE, RakeOutcome.DETECTOR_DEADMAN, Rak
 # A stamped header at its largest plausible size, so the budget covers the envelope too.
 _HEADER_RESERVE = Header(schema_name=DownlinkSummary.SCHEMA, schema_version=DownlinkSummary.VERSION, stamp_ns=10**19, wall_ns=10**19,
                          seq=10**9, source="summariser_xxxxxxxx", valid=False)
+
+
+DETECTION_SPAN_S = 10.0       # of force and z before a stop, in the detection trace
+DETECTION_BINS = 60
 
 
 def _r(x: float | None, nd: int = 3) -> float | None:
@@ -92,6 +100,37 @@ class ForceWindow:
         return {"n": self.n, "mean": _r(mean), "max": _r(self.peak), "sd": _r(sd), "rake_ids": sorted(self.rake_ids)}
 
 
+@dataclass
+class DetectionTrace:
+    """Recent f_xy samples and detector z scores, cut into a `detection` item when the detector stops a rake."""
+    force: deque = field(default_factory=lambda: deque(maxlen=1000))    # (sample_ns, f_xy, rake_id): 16 s at 62.5 Hz
+    z: deque = field(default_factory=lambda: deque(maxlen=200))         # (stamp_ns, z, rake_id)
+    threshold: float | None = None
+    pending: list = field(default_factory=list)                        # stops not yet cut: (rake_id, stamp_ns, z)
+
+    def body(self, rake_id, stop_ns: int, stop_z, max_bytes: int) -> dict:
+        lo = stop_ns - int(DETECTION_SPAN_S * NS)
+        f = [(t, v) for t, v, r in self.force if r == rake_id and lo <= t <= stop_ns]
+        z = [((t - stop_ns) / NS, v) for t, v, r in self.z if r == rake_id and lo <= t < stop_ns]
+        if stop_z is not None:
+            z.append((0.0, stop_z))
+        bins = DETECTION_BINS
+        while True:
+            dt = DETECTION_SPAN_S / bins
+            peaks: dict[int, float] = {}
+            for t, v in f:      # the max per bin: a spike the detector saw stays visible
+                i = min(bins - 1, int((t - lo) / NS / dt))
+                peaks[i] = max(peaks.get(i, v), v)
+            first = min(peaks, default=0)
+            body = {"rake_id": rake_id, "f_t0_s": _r(-DETECTION_SPAN_S + (first + 0.5) * dt), "f_dt_s": _r(dt),
+                    "f": [_r(peaks.get(i), 2) for i in range(first, max(peaks, default=-1) + 1)],
+                    "z_t": [_r(t, 2) for t, _ in z[-40:]], "z": [_r(v, 2) for _, v in z[-40:]],
+                    "threshold": _r(self.threshold), "stop_z": _r(stop_z), "stop_t_s": 0.0}
+            if len(json.dumps(body)) <= max_bytes or bins <= 10:
+                return body
+            bins //= 2
+
+
 class Summariser:
     """Feed it messages with `on_message`, call `close_window(now_ns)` every window."""
 
@@ -104,6 +143,7 @@ class Summariser:
         self._events: list[SummaryItem] = []
         self._state: dict[tuple[str, str], SummaryItem] = {}
         self._force = ForceWindow()
+        self._trace = DetectionTrace()
         self.superseded = 0
         self.dropped_total = 0
 
@@ -119,12 +159,21 @@ class Summariser:
     def on_message(self, topic_name: str, msg: Message) -> None:
         if isinstance(msg, WrenchSample):
             self._force.add(msg)
+            self._trace.force.append((msg.sample_ns, msg.f_xy, msg.rake_id))
+        elif isinstance(msg, DetectorStatus):
+            if msg.last_z is not None and msg.rake_id is not None:
+                self._trace.z.append((msg.header.stamp_ns, msg.last_z, msg.rake_id))
+            self._latest("detector_status", "", 3, msg, {"armed": msg.armed, "reason": msg.reason[:60],
+                                                         "rake_id": msg.rake_id, "trained": msg.trained,
+                                                         "last_z": _r(msg.last_z), "refits": msg.refits})
         elif isinstance(msg, JammingAlarm):
+            self._trace.threshold = msg.threshold
             self._event("alarm", 0, msg, {"rake_id": msg.rake_id, "x": _r(msg.x), "y": _r(msg.y), "z": _r(msg.z_score), "score": _r(msg.score),
                                           "f_xy": _r(msg.f_xy), "threshold": _r(msg.threshold),
                                           "trigger_seq": msg.trigger_seq})
         elif isinstance(msg, StopCommand):
             self._event("stop", 0, msg, {"reason": msg.reason[:80], "rake_id": msg.rake_id, "z": _r(msg.z)})
+            self._trace.pending.append((msg.rake_id, msg.header.stamp_ns, msg.z))
         elif isinstance(msg, RakeResult):
             body = {"rake_id": msg.rake_id, "outcome": msg.outcome.value, "reason": msg.reason[:80],
                     "stop_xy": None if msg.stop_xy is None else [_r(v) for v in msg.stop_xy],
@@ -138,6 +187,7 @@ class Summariser:
                                              "start": [_r(v) for v in msg.start], "goal": [_r(v) for v in msg.goal],
                                              "mv": _r(msg.mv), "depth": _r(msg.depth)})
         elif isinstance(msg, CalibrationInfo):
+            self._trace.threshold = msg.threshold
             self._latest("calibration", "", 1, msg, {"material": msg.material, "mv_star": _r(msg.mv_star),
                                                      "t_star": _r(msg.t_star), "threshold": _r(msg.threshold)})
         elif isinstance(msg, MapSummary):
@@ -162,6 +212,10 @@ class Summariser:
     # --- packing --------------------------------------------------------------------------------
     def close_window(self, now_ns: int) -> DownlinkSummary:
         items = list(self._events) + list(self._state.values())
+        for rake_id, stop_ns, z in self._trace.pending[-1:]:      # the last stopped rake of the window
+            items.append(SummaryItem(kind="detection", priority=1, rover_ns=stop_ns,
+                                     body=self._trace.body(rake_id, stop_ns, z, self.budget_bytes // 4)))
+        self._trace.pending.clear()
         if self._force.n:
             items.append(SummaryItem(kind="force_stats", priority=4, rover_ns=now_ns, body=self._force.body()))
         items.sort(key=lambda it: (it.priority, it.rover_ns))

@@ -59,7 +59,8 @@ def test_alarms_first_and_budget_respected():
     assert len(stamped.model_dump_json()) <= 1024
     kinds = [it.kind for it in out.items]
     assert kinds and set(kinds) <= {"alarm", "stop"}        # health did not fit: alarms come first
-    assert out.dropped_items == 44 - len(out.items)
+    # 3 health, 40 alarms, the stop and the detection trace of its rake (priority 1)
+    assert out.dropped_items == 45 - len(out.items)
 
 
 def test_state_items_superseded_by_the_newest():
