@@ -9,7 +9,8 @@ earth-received time) and ticked with the ground's time; it keeps what the page s
                with its staleness rule: a key with a registry rate is stale when the rover wall time it
                speaks for is older than max(1/rate, summary window) + the link's light delay + GRACE_S
   alarms       jamming alarms, arm faults (fail-safe rake ends), process faults, detector disarmed,
-               services not ready / down, link outages; each with a severity, active or cleared, and
+               services not ready, services down (summaries still arrive but without their heartbeat
+               past its staleness limit), link outages (no summary for two windows + GRACE_S); each with a severity, active or cleared, and
                acknowledged by the operator (`ack`: the caller records it durably)
   commands     rake, stop and exploration commands with their outcome, both times of each
   gaps         after a link outage: the latest values before it and what changed since
@@ -267,7 +268,10 @@ class LiveModel:
                 if row["kind"] != "health":
                     continue
                 svc = key.rsplit("/", 1)[-1]
-                if self.is_stale(key, now_ns) and f"down:{svc}" not in self._active:
+                # down = summaries kept coming after its heartbeat was due, without one (a quiet link
+                # is a link outage, not every service down)
+                due_ns = row["rover_wall_ns"] + int(row["stale_after_s"] * NS)
+                if self.last_ert_ns > due_ns and self.is_stale(key, now_ns) and f"down:{svc}" not in self._active:
                     self._raise(f"down:{svc}", CRITICAL, "service down",
                                 f"no heartbeat of {svc} for {row['stale_after_s']:.1f} s", row["rover_ns"], now_ns)
 

@@ -143,3 +143,17 @@ def test_the_page_and_its_api_on_loopback():
             assert next(a for a in data["alarms"] if a["id"] == alarm["id"])["acked_by"] == "ana"
     finally:
         web.close()
+
+
+def test_a_quiet_link_is_not_every_service_down():
+    # window 2 s: a heartbeat is stale after 3 s, the link is out after 5 s without a summary
+    story, model = RoverStory(window_s=2.0), LiveModel()
+    story.heartbeats()
+    _deliver(model, story, T0)
+    model.tick(T0 + int(3.5 * NS))
+    assert model.is_stale("rover/health/explorer", T0 + int(3.5 * NS))
+    assert not model.link_down and not any(a.kind == "service down" for a in model.alarms)
+    story.heartbeats(skip=("explorer",))
+    _deliver(model, story, T0 + int(4.0 * NS))          # a summary came, without the explorer's heartbeat
+    model.tick(T0 + int(4.1 * NS))
+    assert [a.text for a in model.alarms if a.kind == "service down"] == ["no heartbeat of explorer for 3.0 s"]

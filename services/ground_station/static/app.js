@@ -191,8 +191,11 @@ function drawMap() {
       rakes++;
     } else if ((d.kind === "rake_result" || d.kind === "fault") && d.body.stop_xy && inside(d.body.stop_xy)) {
       const x = X(d.body.stop_xy[0]), y = Y(d.body.stop_xy[1]);
-      ctx.strokeStyle = d.body.outcome === "stopped_by_detector" ? "#f33" : "#fff";
-      ctx.beginPath(); ctx.moveTo(x - 4, y - 4); ctx.lineTo(x + 4, y + 4); ctx.moveTo(x + 4, y - 4); ctx.lineTo(x - 4, y + 4); ctx.stroke();
+      for (const [c, lw] of [["#000", 4], [d.body.outcome === "stopped_by_detector" ? "#f33" : "#fff", 2]]) {
+        ctx.strokeStyle = c; ctx.lineWidth = lw;
+        ctx.beginPath(); ctx.moveTo(x - 6, y - 6); ctx.lineTo(x + 6, y + 6); ctx.moveTo(x + 6, y - 6); ctx.lineTo(x - 6, y + 6); ctx.stroke();
+      }
+      ctx.lineWidth = 1;
     }
   }
   ctx.fillStyle = "#333"; ctx.font = "11px sans-serif";
@@ -200,7 +203,7 @@ function drawMap() {
   ctx.save(); ctx.translate(12, H - pad); ctx.rotate(-Math.PI / 2); ctx.fillText("y " + m.y0.toFixed(2) + " .. " + (m.y0 + h).toFixed(2) + " m", 0, 0); ctx.restore();
   cv.dataset.drawn = "yes";
   $("mapinfo").textContent = "slides " + m.slides_done + "/" + m.slides_budget + ", " + m.observations + " observations, " +
-    (m.outlines || []).length + " outline(s) (red), " + rakes + " rake(s) (white, × = stop); rover " + fmtRover(m.rover_ns) + ", ground " + fmtErt(m.ert_ns);
+    (m.outlines || []).length + " outline(s) (red), " + rakes + " rake(s) (white: start to goal; × where it stopped, red = the detector); rover " + fmtRover(m.rover_ns) + ", ground " + fmtErt(m.ert_ns);
 }
 
 function plot(ctx, box, xs, series, opts) {   // series: [{ys, colour, label, dash}]; box: [x, y, w, h]
@@ -208,7 +211,7 @@ function plot(ctx, box, xs, series, opts) {   // series: [{ys, colour, label, da
   const all = series.flatMap((s) => s.ys).concat(opts.hlines ? opts.hlines.map((l) => l.y) : []).filter(Number.isFinite);
   if (!xs.length || !all.length) return;
   let lo = Math.min(...all), hi = Math.max(...all); if (hi === lo) { hi += 1; lo -= 1; }
-  const x0 = Math.min(...xs), x1 = Math.max(...xs) === x0 ? x0 + 1 : Math.max(...xs);
+  const [x0, x1] = opts.xrange || [Math.min(...xs), Math.max(...xs) === Math.min(...xs) ? Math.min(...xs) + 1 : Math.max(...xs)];
   const X = (x) => bx + (x - x0) / (x1 - x0) * bw, Y = (y) => by + bh - (y - lo) / (hi - lo) * bh;
   ctx.strokeStyle = "#ccc"; ctx.strokeRect(bx, by, bw, bh);
   ctx.fillStyle = "#333"; ctx.font = "10px sans-serif";
@@ -216,6 +219,13 @@ function plot(ctx, box, xs, series, opts) {   // series: [{ys, colour, label, da
   ctx.fillText(opts.ylabel || "", bx + bw - 40, by + 10);
   for (const l of opts.hlines || []) {
     ctx.strokeStyle = l.colour; ctx.setLineDash([5, 3]); ctx.beginPath(); ctx.moveTo(bx, Y(l.y)); ctx.lineTo(bx + bw, Y(l.y)); ctx.stroke(); ctx.setLineDash([]);
+  }
+  if (opts.xticks) {
+    ctx.fillStyle = "#333";
+    for (let t = Math.ceil(x0 / opts.xticks) * opts.xticks; t <= x1 + 1e-9; t += opts.xticks) {
+      ctx.fillText(t.toFixed(0) + " s", X(t) - 8, by + bh + 10);
+      ctx.strokeStyle = "#eee"; ctx.beginPath(); ctx.moveTo(X(t), by); ctx.lineTo(X(t), by + bh); ctx.stroke();
+    }
   }
   for (const v of opts.vlines || []) { ctx.strokeStyle = "#e22"; ctx.beginPath(); ctx.moveTo(X(v), by); ctx.lineTo(X(v), by + bh); ctx.stroke(); }
   let ly = by + 12;
@@ -236,12 +246,14 @@ function drawDetection() {
   if (!d) { frame(ctx, W, H, "no stopped rake yet"); cv.dataset.drawn = "no"; $("detinfo").textContent = ""; return; }
   ctx.clearRect(0, 0, W, H);
   const ft = d.f.map((_, i) => d.f_t0_s + i * d.f_dt_s);
-  plot(ctx, [10, 8, W - 20, H / 2 - 18], ft, [{ ys: d.f, colour: "#27c", label: "|F_xy| (N), bin max" }],
-       { ylabel: "N", vlines: [d.stop_t_s] });
-  plot(ctx, [10, H / 2 + 2, W - 20, H / 2 - 22], d.z_t.length ? d.z_t : ft, [{ xs: d.z_t, ys: d.z, colour: "#2a4", label: "z score" }],
-       { ylabel: "z", hlines: [{ y: d.threshold, colour: "#e22" }], vlines: [d.stop_t_s] });
+  // both panels on one time axis: seconds to the stop (0, the red line)
+  const xrange = [Math.min(...ft, ...d.z_t, 0) - d.f_dt_s / 2, Math.max(...ft, ...d.z_t, 0) + d.f_dt_s / 2];
+  plot(ctx, [10, 8, W - 20, H / 2 - 26], ft, [{ ys: d.f, colour: "#27c", label: "|F_xy| (N), max per " + d.f_dt_s + " s bin" }],
+       { ylabel: "N", vlines: [d.stop_t_s], xrange, xticks: 2 });
+  plot(ctx, [10, H / 2 + 2, W - 20, H / 2 - 30], d.z_t.length ? d.z_t : ft, [{ xs: d.z_t, ys: d.z, colour: "#2a4", label: "z score (at each refit, the stop's last)" }],
+       { ylabel: "z", hlines: [{ y: d.threshold, colour: "#e22" }], vlines: [d.stop_t_s], xrange, xticks: 2 });
   ctx.fillStyle = "#333"; ctx.font = "11px sans-serif";
-  ctx.fillText("s before/after the stop (red line); dashed: threshold " + d.threshold, 12, H - 6);
+  ctx.fillText("time to the stop (red line); dashed: threshold " + d.threshold, 12, H - 4);
   cv.dataset.drawn = "yes";
   $("detinfo").textContent = "rake " + d.rake_id + ": stop z " + d.stop_z + ", threshold " + d.threshold +
     "; rover " + fmtRover(d.rover_ns) + ", ground " + fmtErt(d.ert_ns);
