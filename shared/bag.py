@@ -40,8 +40,8 @@ class BagError(Exception):
 # --- selection ----------------------------------------------------------------------------------------
 def key_filter(topics: Iterable[str] | None) -> Callable[[str], bool]:
     """A predicate on keys from registry names and/or key expressions (None = everything)."""
-    if topics is None:
-        return lambda _key: True
+    if topics is None:      # every registry key (not the logger's /foxglove/* views of them)
+        return lambda key: T.topic_for_key(key) is not None
     patterns = [T.TOPICS[t].pattern if t in T.TOPICS else t for t in topics]
     return lambda key: any(T.key_matches(p, key) for p in patterns)
 

@@ -12,6 +12,9 @@ File layout (what Foxglove and shared/bag.py expect):
     the OS every `flush_s` of log time, so a crash (SIGKILL, OOM) loses at most the records of the
     open chunk: a fraction of a second. The mcap Writer only bounds chunks by size; `Writer.flush()`
     (mcap >= 1.2) closes the open chunk, which gives the time bound.
+  * Foxglove views (services/logger/foxglove.py, on in the logger service): the map, the scene's objects and the probe pose
+    also go to /foxglove/* channels with Foxglove's well-known schemas (foxglove.Grid, SceneUpdate,
+    PoseInFrame), for its built-in panels; shared/bag.py reads only the registry's keys;
   * rotation when a file reaches `rotate_bytes` or spans `rotate_s`; files are named
     `grains_<run start YYYYmmdd-HHMMSS>_<NNN>.mcap`, NNN counting from 000 within the run, so the
     files of one recording sort together.
@@ -29,6 +32,7 @@ from pathlib import Path
 from mcap.writer import CompressionType, Writer
 
 from shared import topics as T
+from services.logger import foxglove
 
 PROFILE = ""                     # no ROS-style profile: plain JSON / JSON Schema
 LIBRARY = "grains-logger"
@@ -73,6 +77,7 @@ def file_name(run_stamp: str, index: int) -> str:
 @dataclass
 class RecorderStats:
     written: int = 0                         # messages in finished or open files
+    derived: int = 0                         # Foxglove view messages written beside them
     rejected: int = 0                        # payloads that were not a GRAINS message
     unknown_key: int = 0                     # keys the registry does not know
     files: int = 0
@@ -88,7 +93,8 @@ class McapRecorder:
     def __init__(self, out_dir: str | Path, topics: list[T.Topic] | None = None, *,
                  chunk_bytes: int = DEFAULT_CHUNK_BYTES, flush_s: float = DEFAULT_FLUSH_S,
                  rotate_bytes: int | None = None, rotate_s: float | None = None,
-                 run_stamp: str | None = None, progress_fields: dict[str, str] | None = None):
+                 run_stamp: str | None = None, progress_fields: dict[str, str] | None = None,
+                 foxglove_views: bool = False):
         """`progress_fields` {topic name: integer field}: remember that field of the last message
         written (e.g. the wrench `sensor_seq`, which the simulator's flow gate counts in)."""
         self.out_dir = Path(out_dir)
@@ -108,6 +114,7 @@ class McapRecorder:
         self._schemas: dict[str, int] = {}       # topic name -> schema id in the open file
         self._progress = {name: re.compile(_INT_FIELD.format(f).encode())
                           for name, f in (progress_fields or {}).items()}
+        self._foxglove = foxglove.FoxgloveView() if foxglove_views else None
         self._file_start_ns = 0
         self._unflushed = 0
         self._last_flush_ns = 0
@@ -136,6 +143,11 @@ class McapRecorder:
                                  sequence=seq & 0xFFFFFFFF)
         self._unflushed += 1
         st = self.stats
+        if self._foxglove is not None and topic.name in foxglove.SOURCES:
+            for fox_topic, schema_name, data in self._foxglove.derive(topic.name, payload):
+                self._writer.add_message(self._register_view(fox_topic, schema_name), log_time=log_time_ns,
+                                         data=data, publish_time=wall_ns, sequence=seq & 0xFFFFFFFF)
+                st.derived += 1
         st.written += 1
         st.per_topic[topic.name] = st.per_topic.get(topic.name, 0) + 1
         st.last_seq[topic.name] = seq
@@ -211,6 +223,18 @@ class McapRecorder:
             topic=key, message_encoding="json", schema_id=schema,
             metadata={"topic_name": topic.name, "schema_version": str(topic.type.VERSION)})
         self._channels[key] = channel
+        return channel
+
+    def _register_view(self, fox_topic: str, schema_name: str) -> int:
+        channel = self._channels.get(fox_topic)
+        if channel is None:
+            schema = self._schemas.get(schema_name)
+            if schema is None:
+                schema = self._writer.register_schema(name=schema_name, encoding="jsonschema",
+                                                      data=foxglove.schema_bytes(schema_name))
+                self._schemas[schema_name] = schema
+            channel = self._channels[fox_topic] = self._writer.register_channel(
+                topic=fox_topic, message_encoding="json", schema_id=schema, metadata={"view_of": "grains"})
         return channel
 
     def _close(self) -> None:

@@ -45,13 +45,16 @@ class Logger(Service):
         parser.add_argument("--flush-s", type=float, default=DEFAULT_FLUSH_S,
                             help="close the open chunk after this long: the most a crash can lose")
         parser.add_argument("--queue", type=int, default=100_000, help="receive queue capacity (records)")
+        parser.add_argument("--no-foxglove-views", dest="foxglove_views", action="store_false",
+                            help="do not add the /foxglove/* channels (map grid, scene, probe pose) for Foxglove's panels")
 
     def setup(self) -> None:
         a = self.args
         self.recorder = McapRecorder(
             a.out, T.logged_topics(self.segment), chunk_bytes=int(a.chunk_kib * 1024), flush_s=a.flush_s,
             rotate_bytes=int(a.rotate_mb * 1e6) if a.rotate_mb > 0 else None,
-            rotate_s=a.rotate_s if a.rotate_s > 0 else None, progress_fields={ACK_STREAM: ACK_FIELD})
+            rotate_s=a.rotate_s if a.rotate_s > 0 else None, progress_fields={ACK_STREAM: ACK_FIELD},
+            foxglove_views=a.foxglove_views)
         self.ingest = IngestQueue(a.queue)
         self._subs = [self.bus.subscribe_raw(t.pattern, self.ingest.offer) for t in self.recorder.topics]
         self._ack = self.bus.publisher("flow_ack", consumer=self.name)

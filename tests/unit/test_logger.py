@@ -137,7 +137,7 @@ def test_ingest_queue_counts_drops_and_high_water():
 
 
 def _logger_args(out, **kw):
-    base = dict(out=str(out), rotate_mb=0.0, rotate_s=0.0, chunk_kib=32.0, flush_s=0.25, queue=1000)
+    base = dict(out=str(out), rotate_mb=0.0, rotate_s=0.0, chunk_kib=32.0, flush_s=0.25, queue=1000, foxglove_views=True)
     return argparse.Namespace(**{**base, **kw})
 
 
@@ -166,7 +166,7 @@ def test_service_records_logged_keys_acks_wrench_and_finishes(tmp_path):
     assert (ack.consumer, ack.stream, ack.last_seq) == ("logger", "wrench", last_seq)
     assert svc.counters["written"] == len(records) and svc.counters["dropped"] == 0
     [path] = svc.recorder.paths
-    assert bag.info(path).messages == len(records)
+    assert bag.info(path).messages == len(records) + svc.recorder.stats.derived    # + the /foxglove/* views
 
 
 def test_service_reports_drops_when_its_queue_is_full(tmp_path):
