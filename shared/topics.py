@@ -115,8 +115,8 @@ _TOPICS: list[Topic] = [
     # detection
     Topic("alarm", "rover/detector/alarm", m.JammingAlarm, COMMAND, None, True, True,
           "granular jamming alarm (after the stop key)"),
-    Topic("detector_status", "rover/detector/status", m.DetectorStatus, LATEST, 2.0, True, True,
-          "detector armed/trained state per refit"),
+    Topic("detector_status", "rover/detector/status", m.DetectorStatus, LATEST, None, True, True,
+          "detector armed/trained state per refit (event driven: rake start and end, refits, uploads)"),
     Topic("calibration", "rover/detector/calibration", m.CalibrationInfo, COMMAND, None, True, True,
           "the calibration the detector loaded"),
     Topic("calibration_cmd", "rover/detector/cmd/calibration", m.CalibrationUpload, COMMAND, None, True, False,
