@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.demo.harness import GraphSession, MissionError
-from shared.procs import free_port_block, port_free
+from shared.procs import free_port, free_port_block, port_free
 from shared.messages import RakeOutcome
 
 log = logging.getLogger("grains.demo")
@@ -105,6 +105,7 @@ class Mission:
         self.result = DemoResult(run_dir)
         self.calibration = None
         self.proximity = None
+        self.web_port = free_port()          # the ground station's live page
 
     # --- graph ---------------------------------------------------------------------------------------
     def extra_args(self) -> dict[str, list[str]]:
@@ -117,7 +118,7 @@ class Mission:
             "explorer": ["--material", o.material],
             "logger": ["--out", str(self.run_dir / "bag")],
             "space_link": ["--delay", delay],
-            "ground_station": ["--delay", delay],
+            "ground_station": ["--delay", delay, "--web-port", str(self.web_port)],
         }
 
     def progress_tick(self) -> None:
@@ -260,6 +261,7 @@ def run_demo(opts: DemoOptions) -> DemoResult:
     port = opts.port or free_port_block()
     t_start = time.monotonic()
     _say(f"run folder {run_dir}")
+    _say(f"ground station live page: http://127.0.0.1:{mission.web_port}/ (served while the demo runs)")
     _say(f"starting the sim profile on tcp/127.0.0.1:{port} (material {opts.material}, planet {opts.planet}, "
          f"speed {'max' if opts.speed == 0 else f'{opts.speed:g}x'})")
     try:
@@ -299,6 +301,12 @@ def run_demo(opts: DemoOptions) -> DemoResult:
             mission.result.figures["sim_time_s"] = session.clock.now_ns() / 1e9
             mission.map_state = session.map_state()
     finally:
+        from services.ground_station.screenshot import screenshot
+        try:        # a picture for the report; the graph is stopped whatever happens
+            why = screenshot(f"http://127.0.0.1:{mission.web_port}/", run_dir / "ground_page.png", wait_ms=10_000)
+        except Exception as exc:
+            why = f"failed: {exc}"
+        _say(f"ground page screenshot: {why or run_dir / 'ground_page.png'}")
         stop.set()
         took = graph.stop()
         timings["shutdown"] = took
