@@ -32,4 +32,11 @@ def screenshot(url: str, out: Path, *, wait_ms: int = 20_000) -> str:
                 browser.close()
     except Error as exc:
         return f"the page could not be captured: {str(exc).splitlines()[0]}"
+    try:            # flat colours: a 64-colour palette keeps the picture a fraction of the size
+        from PIL import Image
+        with Image.open(out) as im:
+            small = im.convert("RGB").quantize(colors=64)
+        small.save(out, optimize=True)
+    except (ImportError, OSError):
+        pass
     return ""

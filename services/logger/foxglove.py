@@ -18,11 +18,13 @@ from __future__ import annotations
 import base64
 import json
 import math
+import re
 import struct
 
 PROBE_HZ = 20.0                 # the pose is for the 3D panel; the raw 100 Hz state stays in the bag
 OBJECT_HEIGHT_M = 0.10          # the sim's objects are 2D footprints under a top depth: drawn this tall
 FRAME = "bed"
+_STAMP = re.compile(rb'"stamp_ns":(-?\d+)')
 
 _TIME = {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0},
                                           "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
@@ -175,13 +177,16 @@ class FoxgloveView:
     def derive(self, topic_name: str, payload: bytes) -> list[tuple[str, str, bytes]]:
         if topic_name not in SOURCES:
             return []
+        if topic_name == "probe_state":
+            # decimate before decoding: the writer thread sees the whole 100 Hz stream
+            m = _STAMP.search(payload)
+            if m is not None and self._last_probe_ns is not None \
+                    and 0 <= int(m.group(1)) - self._last_probe_ns < self.probe_period_ns:
+                return []
         try:
             msg = json.loads(payload)
             if topic_name == "probe_state":
-                stamp = msg["header"]["stamp_ns"]
-                if self._last_probe_ns is not None and 0 <= stamp - self._last_probe_ns < self.probe_period_ns:
-                    return []
-                self._last_probe_ns = stamp
+                self._last_probe_ns = msg["header"]["stamp_ns"]
                 out = [("/foxglove/probe", probe_pose(msg))]
             elif topic_name == "map":
                 out = [("/foxglove/map", map_grid(msg)), ("/foxglove/map_outlines", map_outlines(msg))]

@@ -123,9 +123,13 @@ function renderGap() {
   const div = $("gap");
   if (!g) return;
   const head = document.createElement("p");
-  head.textContent = g.end_ert_ns === null
-    ? "LINK OUT since " + fmtErt(g.start_ert_ns) + " (values below are as of then)"
-    : "link out from " + fmtErt(g.start_ert_ns) + " to " + fmtErt(g.end_ert_ns) + ": " + g.changed.length + " key(s) changed";
+  if (g.end_ert_ns === null) {       // still out: nothing to compare yet
+    head.textContent = "LINK OUT since " + fmtErt(g.start_ert_ns) + ": the latest values are kept as they were, " +
+      "to show what changed when summaries arrive again";
+    div.replaceChildren(head);
+    return;
+  }
+  head.textContent = "link out from " + fmtErt(g.start_ert_ns) + " to " + fmtErt(g.end_ert_ns) + ": " + g.changed.length + " key(s) changed";
   const t = document.createElement("table");
   t.id = "gaptable";
   t.innerHTML = "<thead><tr><th>key</th><th>before the outage</th><th>now</th><th>rover time</th></tr></thead>";
@@ -235,7 +239,9 @@ function plot(ctx, box, xs, series, opts) {   // series: [{ys, colour, label, da
     let pen = false;
     s.ys.forEach((y, i) => { if (!Number.isFinite(y)) { pen = false; return; } if (pen) ctx.lineTo(X(sx[i]), Y(y)); else ctx.moveTo(X(sx[i]), Y(y)); pen = true; });
     ctx.stroke(); ctx.setLineDash([]);
-    ctx.fillStyle = s.colour; ctx.fillText(s.label, bx + 60, ly); ly += 12;
+    ctx.fillStyle = s.colour;
+    if (s.dots) s.ys.forEach((y, i) => { if (Number.isFinite(y)) { ctx.beginPath(); ctx.arc(X(sx[i]), Y(y), 3, 0, 2 * Math.PI); ctx.fill(); } });
+    ctx.fillText(s.label, bx + 60, ly); ly += 12;
   }
   return { X, Y };
 }
@@ -250,7 +256,7 @@ function drawDetection() {
   const xrange = [Math.min(...ft, ...d.z_t, 0) - d.f_dt_s / 2, Math.max(...ft, ...d.z_t, 0) + d.f_dt_s / 2];
   plot(ctx, [10, 8, W - 20, H / 2 - 26], ft, [{ ys: d.f, colour: "#27c", label: "|F_xy| (N), max per " + d.f_dt_s + " s bin" }],
        { ylabel: "N", vlines: [d.stop_t_s], xrange, xticks: 2 });
-  plot(ctx, [10, H / 2 + 2, W - 20, H / 2 - 30], d.z_t.length ? d.z_t : ft, [{ xs: d.z_t, ys: d.z, colour: "#2a4", label: "z score (at each refit, the stop's last)" }],
+  plot(ctx, [10, H / 2 + 2, W - 20, H / 2 - 30], d.z_t.length ? d.z_t : ft, [{ xs: d.z_t, ys: d.z, colour: "#2a4", dots: true, label: "z score (at each refit, the stop's last)" }],
        { ylabel: "z", hlines: [{ y: d.threshold, colour: "#e22" }], vlines: [d.stop_t_s], xrange, xticks: 2 });
   ctx.fillStyle = "#333"; ctx.font = "11px sans-serif";
   ctx.fillText("time to the stop (red line); dashed: threshold " + d.threshold, 12, H - 4);
