@@ -142,12 +142,12 @@ def write_report(mission) -> Path:
     try:
         n = ground_report(ground_dir, run / "ground_report.html")
         figs["ground_summaries"] = n
-        page = ('<p>The live ground page at the end of the mission: <a href="ground_page.png">ground_page.png</a></p>'
+        shot = ('<p>The live ground page at the end of the mission: <a href="ground_page.png">ground_page.png</a></p>'
                 '<a href="ground_page.png"><img src="ground_page.png" alt="ground page" style="max-width:100%"></a>'
                 if (run / "ground_page.png").is_file() else "<p>no screenshot of the live ground page</p>")
         sections.append(("The ground station's digest",
                          f'<p>{n} summaries arrived on the ground through the space link: '
-                         f'<a href="ground_report.html">ground_report.html</a></p>' + page))
+                         f'<a href="ground_report.html">ground_report.html</a></p>' + shot))
     except Exception as exc:
         log.warning("ground report failed: %s", exc)
         figs["ground_summaries"] = 0

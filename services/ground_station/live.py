@@ -105,7 +105,6 @@ class LiveModel:
     _next_datum: int = 1
     _next_alarm: int = 1
     _active: dict = field(default_factory=dict)     # condition -> Alarm
-    _ack_log: list = field(default_factory=list)
 
     # --- intake -------------------------------------------------------------------------------------
     def on_summary(self, s: DownlinkSummary, ert_ns: int) -> None:
@@ -238,7 +237,6 @@ class LiveModel:
         self.version += 1
         rec = {"alarm_id": a.id, "severity": a.severity, "kind": a.kind, "text": a.text, "operator": a.acked_by,
                "acked_wall_ns": now_ns, "alarm_ert_ns": a.ert_ns, "alarm_rover_ns": a.rover_ns}
-        self._ack_log.append(rec)
         return rec
 
     # --- time ---------------------------------------------------------------------------------------

@@ -3,10 +3,13 @@ folder with the bag, the calibration, the detection plot, the map, the ground di
 It checks what the mission must achieve: the stop happened before contact, the map has an outline,
 the ground station got summaries; and that every process is gone afterwards."""
 import json
+import shutil
 import signal
 import subprocess
 
+import jsonschema
 import pytest
+from mcap.reader import make_reader
 
 from tests.helpers import REPO, env, grains_cmd
 
@@ -46,6 +49,20 @@ def test_demo_quick_leaves_a_complete_run_folder(tmp_path):
     assert figs["exploration"]["state"] == "done" and figs["exploration"]["outlines"] >= 1, figs["exploration"]
     assert figs["ground_summaries"] > 0
     assert proc.returncode == 0, log
+    # the live ground page: its URL printed at the start, a screenshot linked from the report
+    assert "ground station live page: http://127.0.0.1:" in stdout, log
+    if shutil.which("chromium"):
+        assert (run / "ground_page.png").stat().st_size > 10_000, log
+        assert 'href="ground_page.png"' in (run / "report.html").read_text()
+    # the bag's Foxglove views: the first message of every foxglove.* channel matches its schema
+    firsts = {}
+    with open(sorted((run / "bag").glob("*.mcap"))[0], "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if schema.name.startswith("foxglove.") and channel.topic not in firsts:
+                jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+                firsts[channel.topic] = schema.name
+    assert firsts == {"/foxglove/map": "foxglove.Grid", "/foxglove/map_outlines": "foxglove.SceneUpdate",
+                      "/foxglove/objects": "foxglove.SceneUpdate", "/foxglove/probe": "foxglove.PoseInFrame"}
     # nothing left running from the demo's graph
     ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
     assert str(run) not in ps, "processes of the demo are still running"
