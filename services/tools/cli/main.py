@@ -30,6 +30,7 @@ COMMAND_MODULES = [
     "services.tools.cli.cmd_bag",
     "services.tools.cli.cmd_rake",
     "services.tools.cli.cmd_explore",
+    "services.tools.cli.cmd_foxglove",
 ]
 
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.tools.harness.harness import GraphSession, MissionError
-from shared.procs import free_port_block, port_free
+from shared.procs import free_port, free_port_block, port_free
 from shared.messages import RakeOutcome
 
 log = logging.getLogger("grains.demo")
@@ -107,6 +107,7 @@ class Mission:
         self.calibration = None
         self.proximity = None
         self.current_phase: str | None = None
+        self.web_port = free_port()          # the ground station's live page
 
     # --- graph ---------------------------------------------------------------------------------------
     def extra_args(self) -> dict[str, list[str]]:
@@ -119,7 +120,7 @@ class Mission:
             "explorer": ["--material", o.material],
             "logger": ["--out", str(self.run_dir / "bag")],
             "space_link": ["--delay", delay],
-            "ground_station": ["--delay", delay],
+            "ground_station": ["--delay", delay, "--web-port", str(self.web_port)],
         }
 
     def progress_tick(self) -> None:
@@ -263,6 +264,7 @@ def run_demo(opts: DemoOptions) -> DemoResult:
     port = opts.port or free_port_block()
     t_start = time.monotonic()
     _say(f"run folder {run_dir}")
+    _say(f"ground station live page: http://127.0.0.1:{mission.web_port}/ (served while the demo runs)")
     _say(f"starting the sim profile on tcp/127.0.0.1:{port} (material {opts.material}, planet {opts.planet}, "
          f"speed {'max' if opts.speed == 0 else f'{opts.speed:g}x'})")
     try:
@@ -314,6 +316,13 @@ def run_demo(opts: DemoOptions) -> DemoResult:
     finally:
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
+        if not mission.result.interrupted:   # interrupted: stop at once, no picture
+            from services.tools.harness.screenshot import screenshot
+            try:        # a picture for the report; the graph is stopped whatever happens
+                why = screenshot(f"http://127.0.0.1:{mission.web_port}/", run_dir / "ground_page.png", wait_ms=10_000)
+            except Exception as exc:
+                why = f"failed: {exc}"
+            _say(f"ground page screenshot: {why or run_dir / 'ground_page.png'}")
         stop.set()
         took = graph.stop()
         timings["shutdown"] = took
