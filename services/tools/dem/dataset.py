@@ -1,0 +1,167 @@
+"""The DEM validation set of issue 16 (tests/fixtures/dem/): plan, generate, manifest.
+
+Groups: grain diameter 5.5 / 7 mm x CR 0.01 / 0.02 m (the paper's online and calibration spirals;
+AV 0.01 m, probe 1 cm, 3 cm deep in a 4 cm bed; MV 0.05 on CR 0.01 and 0.1 on CR 0.02).
+Per group, object-free rakes (half calibrate, half are held out for false alarms) and object rakes
+with a 2.5 cm vertical cylinder (top 5 mm under the surface) at lateral offsets from the spiral's
+centre line. The MVs are those of the CSV's probe time (deck.py: the DEM itself runs at 0.35 m/s):
+898 / 875 samples per revolution, so the detector's default blind stretch (start skip 500 + window
+2000 samples, `grains calibrate --csv` without window options) is 2.8 / 2.9 revolutions; an
+object rake is placed so that the probe first touches the object ~1.5-2.7 revolutions after it
+(place_object): every object rake is scorable. Object-free rakes run 5 revolutions.
+The CPU budget (2 shared cores, LIGGGHTS niced) chose these sizes: ~15-60 s CPU per rake.
+Grain stiffness scales with d^2 / dt^2 (2.2 MPa at 7 mm, 1.4 MPa at 5.5 mm for dt 1.5e-4 s) so the
+step is the same fraction (~26 %) of the Rayleigh time at both sizes (overlaps stay < 10 % of a radius
+at the probe's contact forces).
+
+    python -m services.tools.dem.dataset --out tests/fixtures/dem [--only NAME ...] [--list]
+
+writes NAME.csv.gz per rake and manifest.json (updated after every rake, so an interrupted run
+keeps what it finished; rakes already in the manifest are skipped).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from services.tools.dem.deck import DECK_VERSION, DemObject, DemScene, deck_hash
+
+GRAIN_D_M = (0.0055, 0.007)
+CRS = (0.01, 0.02)
+# MV per CR: the same ~880 samples per revolution (eq. S2) on both spirals, so the default window
+# (2000 samples) spans ~2.2 revolutions on both and the blind stretch costs the DEM the least path.
+MV_BY_CR = {0.01: 0.05, 0.02: 0.1}
+AV, DEPTH_M, BED_HEIGHT_M = 0.01, 0.03, 0.04
+FREE_PER_GROUP = 4
+OBJECT_OFFSETS_M = (0.0, 0.01, 0.02, -0.01)
+FREE_REVOLUTIONS = {0.01: 5.0, 0.02: 5.0}
+SCORED_BEFORE_CONTACT_REV = (2.4, 2.8)   # the step; contact comes up to a turn before it
+BLIND_SAMPLES = 2500            # calibrate()'s default start skip 500 + train window 2000
+DEM_SPEED_M_S = 0.35
+DT_S = 1.5e-4
+
+
+def group_name(d: float, cr: float) -> str:
+    return f"d{d * 1000:g}_cr{round(cr * 100)}"
+
+
+def base_scene(d: float, cr: float, seed: int) -> DemScene:
+    return DemScene(grain_d_m=d, cr=cr, av=AV, mv=MV_BY_CR[cr], depth_m=DEPTH_M, bed_height_m=BED_HEIGHT_M,
+                    revolutions=FREE_REVOLUTIONS[cr], settle_s=0.25,
+                    seed=seed, dem_speed_m_s=DEM_SPEED_M_S, dt_s=DT_S,
+                    youngs_pa=5e6 * (d / 0.007) ** 2 * (1e-4 / DT_S) ** 2)
+
+
+def blind_revolutions(cr: float) -> float:
+    from shared.trajectory import period_prior_samples
+
+    return BLIND_SAMPLES / period_prior_samples(cr, AV, MV_BY_CR[cr])
+
+
+def place_object(scene: DemScene, offset_m: float, contact_rev: float, back: float = 0.5) -> DemScene:
+    """The scene with an object at `offset_m` first touched within a revolution before `contact_rev`.
+    Contact comes once per revolution, where the circle's front meets the object, so the contact
+    angle is a staircase in the object's distance along the axis: bisection finds the step at
+    contact_rev (a grazing pass one turn before contact), and the object is moved back by `back` AV
+    from it (a clear miss, then a hit)."""
+    lo, hi = 0.0, scene.advance_m + 3 * scene.cr + 0.05
+    target = 2 * math.pi * contact_rev
+    long = replace(scene, revolutions=contact_rev + 0.5)
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        th = replace(long, obj=DemObject(along_m=mid, offset_m=offset_m)).contact_theta(n=20_000)
+        if th is None or th > target:
+            hi = mid
+        else:
+            lo = mid
+    return replace(long, obj=DemObject(along_m=round(0.5 * (lo + hi) - back * scene.av, 5), offset_m=offset_m))
+
+
+def plan() -> list[tuple[str, str, DemScene]]:
+    """(name, group, scene) in run order: round robin over groups, so a cut-short run is balanced."""
+    rng = np.random.default_rng(16)
+    per_group = []
+    for gi, d in enumerate(GRAIN_D_M):
+        for ci, cr in enumerate(CRS):
+            g = group_name(d, cr)
+            jobs = []
+            seed0 = 100 * (2 * gi + ci) + 1
+            free = [(f"{g}_free{i}", g, base_scene(d, cr, seed0 + i)) for i in range(FREE_PER_GROUP)]
+            objs = []
+            for j, off in enumerate(OBJECT_OFFSETS_M):
+                rev = blind_revolutions(cr) + rng.uniform(*SCORED_BEFORE_CONTACT_REV)
+                sc = place_object(base_scene(d, cr, seed0 + 50 + j), off, rev, back=rng.uniform(0.2, 0.8))
+                objs.append((f"{g}_obj{j}_off{round(off * 1000):+d}mm", g, sc))
+            # free0, free1 (calibration) first, then alternate held-out and object rakes
+            order = free[:2] + [x for pair in zip(objs, free[2:] + [None] * len(objs)) for x in pair if x]
+            jobs.extend(order)
+            per_group.append(jobs)
+    out = []
+    for k in range(max(len(j) for j in per_group)):
+        out.extend(j[k] for j in per_group if k < len(j))
+    return out
+
+
+def load_manifest(path: Path) -> dict:
+    if path.exists():
+        return json.loads(path.read_text())
+    from services.tools.dem.run import liggghts_version
+
+    return {"description": "DEM (LIGGGHTS) probe rakes for issue 16: see services/tools/dem/dataset.py",
+            "liggghts": liggghts_version(), "deck_version": DECK_VERSION, "fs_hz": 62.5,
+            "calibration_split": "free0, free1 of each group calibrate; free2, free3 are held out",
+            "blind_samples": BLIND_SAMPLES, "traces": {}}
+
+
+def main(argv=None) -> int:
+    from services.tools.dem.run import DemError, run_scene
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="tests/fixtures/dem")
+    ap.add_argument("--only", nargs="*", default=None)
+    ap.add_argument("--list", action="store_true")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    jobs = plan()
+    if args.list:
+        for name, g, sc in jobs:
+            print(name, g, sc.obj, f"{sc.theta_stop / 2 / math.pi:.2f} rev", sc.n_grains(), sc.spiral_steps)
+        return 0
+    out.mkdir(parents=True, exist_ok=True)
+    mpath = out / "manifest.json"
+    man = load_manifest(mpath)
+    for name, g, sc in jobs:
+        if args.only and name not in args.only:
+            continue
+        if name in man["traces"]:
+            continue
+        t0 = time.monotonic()
+        try:
+            tr = run_scene(sc)
+        except DemError as exc:
+            print(f"[dem] {name}: FAILED {exc}", file=sys.stderr, flush=True)
+            continue
+        fname = f"{name}.csv.gz"
+        tr.to_csv(out / fname)
+        hit = np.flatnonzero(tr.contact)
+        man["traces"][name] = {
+            "file": fname, "group": g, "role": ("object" if sc.obj else
+                                                ("calibration" if name.endswith(("free0", "free1")) else "heldout")),
+            "scene": sc.to_dict(), "deck_sha256_16": deck_hash(sc), "samples": len(tr),
+            "contact_index": int(hit[0]) if len(hit) else None, "surface_z_m": tr.surface_z_m,
+            "mean_f_xy_N": float(np.mean(tr.f_xy_N)), "wall_s": round(tr.wall_s, 1), "cpu_s": round(tr.cpu_s, 1)}
+        mpath.write_text(json.dumps(man, indent=1, sort_keys=True) + "\n")
+        print(f"[dem] {name}: {len(tr)} samples, mean |F_xy| {np.mean(tr.f_xy_N):.2f} N, "
+              f"wall {time.monotonic() - t0:.0f} s, cpu {tr.cpu_s:.0f} s", file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
