@@ -33,8 +33,8 @@ def register(sub) -> None:
     p.add_argument("--object-along", type=float, default=None,
                    help="a 2.5 cm vertical cylinder: its centre this far along the axis from the start, m")
     p.add_argument("--object-offset", type=float, default=0.0, help="its lateral offset from the centre line, m")
-    p.add_argument("--dem-speed", type=float, default=0.35, help="probe path speed inside the DEM, m/s")
-    p.add_argument("--dt", type=float, default=1.5e-4, help="DEM time step, s")
+    p.add_argument("--dem-speed", type=float, default=0.5, help="probe path speed inside the DEM, m/s")
+    p.add_argument("--dt", type=float, default=2e-4, help="DEM time step, s")
     p.add_argument("--youngs", type=float, default=None,
                    help="grain Young's modulus, Pa (default 5e6 (d/7mm)^2 (1e-4/dt)^2, as the DEM set)")
     p.add_argument("--seed", type=int, default=1)

@@ -4,15 +4,17 @@ Groups: grain diameter 5.5 / 7 mm x CR 0.01 / 0.02 m (the paper's online and cal
 AV 0.01 m, probe 1 cm, 3 cm deep in a 4 cm bed; MV 0.05 on CR 0.01 and 0.1 on CR 0.02).
 Per group, object-free rakes (half calibrate, half are held out for false alarms) and object rakes
 with a 2.5 cm vertical cylinder (top 5 mm under the surface) at lateral offsets from the spiral's
-centre line. The MVs are those of the CSV's probe time (deck.py: the DEM itself runs at 0.35 m/s):
+centre line. The MVs are those of the CSV's probe time (deck.py: the DEM itself runs at 0.5 m/s):
 898 / 875 samples per revolution, so the detector's default blind stretch (start skip 500 + window
 2000 samples, `grains calibrate --csv` without window options) is 2.8 / 2.9 revolutions; an
 object rake is placed so that the probe first touches the object ~1.5-2.7 revolutions after it
 (place_object): every object rake is scorable. Object-free rakes run 5 revolutions.
-The CPU budget (2 shared cores, LIGGGHTS niced) chose these sizes: ~15-60 s CPU per rake.
-Grain stiffness scales with d^2 / dt^2 (2.2 MPa at 7 mm, 1.4 MPa at 5.5 mm for dt 1.5e-4 s) so the
-step is the same fraction (~26 %) of the Rayleigh time at both sizes (overlaps stay < 10 % of a radius
-at the probe's contact forces).
+The CPU budget chose these sizes (2 cores shared by ~20 processes, LIGGGHTS at nice 10 got 5-10 %
+of a core): 5-25 s CPU per rake.
+Grain stiffness scales with d^2 / dt^2 (1.25 MPa at 7 mm, 0.77 MPa at 5.5 mm for dt 2e-4 s) so the
+step is the same fraction (~26 %) of the Rayleigh time at both sizes (Hertz overlaps ~10 % of a radius
+at 0.3 N contacts). The DEM writes the probe force every step (0.1 mm of path at 0.5 m/s): coarser
+than a CSV sample on CR 0.01 (0.072 mm of path at MV 0.05), whose samples are then interpolated.
 
     python -m services.tools.dem.dataset --out tests/fixtures/dem [--only NAME ...] [--list]
 
@@ -39,13 +41,15 @@ CRS = (0.01, 0.02)
 # (2000 samples) spans ~2.2 revolutions on both and the blind stretch costs the DEM the least path.
 MV_BY_CR = {0.01: 0.05, 0.02: 0.1}
 AV, DEPTH_M, BED_HEIGHT_M = 0.01, 0.03, 0.04
-FREE_PER_GROUP = 4
+FREE_PER_GROUP = 6             # the first half calibrate, the rest are held out
 OBJECT_OFFSETS_M = (0.0, 0.01, 0.02, -0.01)
+# A second batch (its own random draws, so the first batch's scenes stay as they were generated).
+EXTRA_OBJECT_OFFSETS_M = (0.005, 0.015)
 FREE_REVOLUTIONS = {0.01: 5.0, 0.02: 5.0}
 SCORED_BEFORE_CONTACT_REV = (2.4, 2.8)   # the step; contact comes up to a turn before it
 BLIND_SAMPLES = 2500            # calibrate()'s default start skip 500 + train window 2000
-DEM_SPEED_M_S = 0.35
-DT_S = 1.5e-4
+DEM_SPEED_M_S = 0.5
+DT_S = 2e-4
 
 
 def group_name(d: float, cr: float) -> str:
@@ -54,7 +58,7 @@ def group_name(d: float, cr: float) -> str:
 
 def base_scene(d: float, cr: float, seed: int) -> DemScene:
     return DemScene(grain_d_m=d, cr=cr, av=AV, mv=MV_BY_CR[cr], depth_m=DEPTH_M, bed_height_m=BED_HEIGHT_M,
-                    revolutions=FREE_REVOLUTIONS[cr], settle_s=0.25,
+                    revolutions=FREE_REVOLUTIONS[cr], settle_s=0.25, output_every=1,
                     seed=seed, dem_speed_m_s=DEM_SPEED_M_S, dt_s=DT_S,
                     youngs_pa=5e6 * (d / 0.007) ** 2 * (1e-4 / DT_S) ** 2)
 
@@ -95,18 +99,33 @@ def plan() -> list[tuple[str, str, DemScene]]:
             seed0 = 100 * (2 * gi + ci) + 1
             free = [(f"{g}_free{i}", g, base_scene(d, cr, seed0 + i)) for i in range(FREE_PER_GROUP)]
             objs = []
-            for j, off in enumerate(OBJECT_OFFSETS_M):
-                rev = blind_revolutions(cr) + rng.uniform(*SCORED_BEFORE_CONTACT_REV)
-                sc = place_object(base_scene(d, cr, seed0 + 50 + j), off, rev, back=rng.uniform(0.2, 0.8))
+            for j, off in enumerate(OBJECT_OFFSETS_M + EXTRA_OBJECT_OFFSETS_M):
+                r = rng if j < len(OBJECT_OFFSETS_M) else np.random.default_rng([16, gi, ci, j])
+                rev = blind_revolutions(cr) + r.uniform(*SCORED_BEFORE_CONTACT_REV)
+                sc = place_object(base_scene(d, cr, seed0 + 50 + j), off, rev, back=r.uniform(0.2, 0.8))
                 objs.append((f"{g}_obj{j}_off{round(off * 1000):+d}mm", g, sc))
-            # free0, free1 (calibration) first, then alternate held-out and object rakes
-            order = free[:2] + [x for pair in zip(objs, free[2:] + [None] * len(objs)) for x in pair if x]
+            # first batch: free0, free1, then held-out and object rakes alternating; then the second batch
+            n1 = len(OBJECT_OFFSETS_M)
+            order = free[:2] + [x for pair in zip(objs[:n1], free[2:4] + [None] * n1) for x in pair if x]
+            order += [x for pair in zip(free[4:], objs[n1:]) for x in pair]
             jobs.extend(order)
             per_group.append(jobs)
     out = []
     for k in range(max(len(j) for j in per_group)):
         out.extend(j[k] for j in per_group if k < len(j))
     return out
+
+
+CALIBRATION_SPLIT = (f"free0..free{FREE_PER_GROUP // 2 - 1} of each group calibrate; "
+                     f"free{FREE_PER_GROUP // 2}..free{FREE_PER_GROUP - 1} are held out")
+
+
+def role_of(name: str) -> str:
+    """calibration / heldout / object, from the rake's name (the first half of the free rakes calibrate)."""
+    tail = name.rsplit("_", 1)[-1]
+    if not tail.startswith("free"):
+        return "object"
+    return "calibration" if int(tail[4:]) < FREE_PER_GROUP // 2 else "heldout"
 
 
 def load_manifest(path: Path) -> dict:
@@ -116,7 +135,7 @@ def load_manifest(path: Path) -> dict:
 
     return {"description": "DEM (LIGGGHTS) probe rakes for issue 16: see services/tools/dem/dataset.py",
             "liggghts": liggghts_version(), "deck_version": DECK_VERSION, "fs_hz": 62.5,
-            "calibration_split": "free0, free1 of each group calibrate; free2, free3 are held out",
+            "calibration_split": CALIBRATION_SPLIT,
             "blind_samples": BLIND_SAMPLES, "traces": {}}
 
 
@@ -127,6 +146,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="tests/fixtures/dem")
     ap.add_argument("--only", nargs="*", default=None)
     ap.add_argument("--list", action="store_true")
+    ap.add_argument("--reformat", action="store_true",
+                    help="rewrite the set's CSVs in the current column format (no LIGGGHTS run)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     jobs = plan()
@@ -137,6 +158,12 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     mpath = out / "manifest.json"
     man = load_manifest(mpath)
+    if args.reformat:
+        from services.tools.dem.run import read_dem_csv
+
+        for info in man["traces"].values():
+            read_dem_csv(out / info["file"]).to_csv(out / info["file"])
+        jobs = []
     for name, g, sc in jobs:
         if args.only and name not in args.only:
             continue
@@ -152,14 +179,20 @@ def main(argv=None) -> int:
         tr.to_csv(out / fname)
         hit = np.flatnonzero(tr.contact)
         man["traces"][name] = {
-            "file": fname, "group": g, "role": ("object" if sc.obj else
-                                                ("calibration" if name.endswith(("free0", "free1")) else "heldout")),
+            "file": fname, "group": g, "role": role_of(name),
             "scene": sc.to_dict(), "deck_sha256_16": deck_hash(sc), "samples": len(tr),
             "contact_index": int(hit[0]) if len(hit) else None, "surface_z_m": tr.surface_z_m,
             "mean_f_xy_N": float(np.mean(tr.f_xy_N)), "wall_s": round(tr.wall_s, 1), "cpu_s": round(tr.cpu_s, 1)}
+        for n, info in man["traces"].items():
+            info["role"] = role_of(n)
+        man["calibration_split"] = CALIBRATION_SPLIT
         mpath.write_text(json.dumps(man, indent=1, sort_keys=True) + "\n")
         print(f"[dem] {name}: {len(tr)} samples, mean |F_xy| {np.mean(tr.f_xy_N):.2f} N, "
               f"wall {time.monotonic() - t0:.0f} s, cpu {tr.cpu_s:.0f} s", file=sys.stderr, flush=True)
+    for n, info in man["traces"].items():
+        info["role"] = role_of(n)
+    man["calibration_split"] = CALIBRATION_SPLIT
+    mpath.write_text(json.dumps(man, indent=1, sort_keys=True) + "\n")
     return 0
 
 

@@ -7,10 +7,12 @@ along +x (u) and circles to the left (+y, n), as shared.trajectory does for star
 The spiral's centre line is y = start_y + CR; an object's lateral offset is measured from it (+y).
 
 Time scaling (the point is physics that is not our simulator's, not fidelity): in the DEM the
-probe turns at a constant angular rate whose mean path speed is `dem_speed_m_s` (0.35 m/s by default,
-~39x the real V0*MV at MV 0.1), and run.py maps each DEM output back to probe time by arc length,
+probe turns at a constant angular rate whose mean path speed is `dem_speed_m_s` (the DEM set: 0.5 m/s,
+56x the real V0*MV at MV 0.1, 110x at MV 0.05), and run.py maps each DEM output back to probe time by arc length,
 t = s / (V0 * MV), so a CSV sample at 62.5 Hz of probe time averages the DEM steps of that stretch
-of path. Grains are soft (Young's modulus 5 MPa, as LIGGGHTS' own tutorials) for a 1e-4 s step.
+of path. Grains are soft (the DEM set: 0.8-1.25 MPa, `soft_particles yes`) for a 2e-4 s step;
+the flow around the probe is then inertial (inertial number ~0.8 at 0.5 m/s, 3 cm deep), where the
+real rake is quasi-static (~0.03): DEM drag levels include a rate-dependent part.
 
 The deck is one file: pour (insert/pack in a region twice the bed height), settle, estimate the
 surface as twice the grains' mean centre height (2 * xcm(all,z); robust to a grain on top, unlike

@@ -1,7 +1,8 @@
 """Run a DEM rake deck with LIGGGHTS on one core and turn the probe's force into a project CSV.
 
-The CSV has the columns of the simulator's (`grains sim-trace`), with the gap named for what it is:
-    t_s, x_m, y_m, fx_N, fy_N, fz_N, f_xy_N, dist_to_object_m, contact
+The CSV has the columns of the simulator's (`grains sim-trace`) but f_xy_N (= hypot(fx_N, fy_N), left
+out to keep the set small), with the gap named for what it is:
+    t_s, x_m, y_m, fx_N, fy_N, fz_N, dist_to_object_m, contact
 (`grains calibrate --csv` / `grains detect --csv` read t_s, fx_N, fy_N; services/jamming_detector/
 csvio.py). t_s is probe time: the DEM's output times mapped by arc length to a path followed at
 V0 * MV (deck.py module docstring), sampled at fs; each sample is the mean of the DEM outputs of
@@ -13,6 +14,7 @@ contact: 1 from the first sample at which that gap is <= 0 (the rake ends there)
 from __future__ import annotations
 
 import gzip
+import io
 import math
 import os
 import shutil
@@ -27,7 +29,7 @@ import numpy as np
 from services.tools.dem.deck import FORCE_FILE, SURFACE_FILE, DemScene, write
 from shared.trajectory import FS_FT_HZ, V0_M_S
 
-CSV_COLUMNS = ("t_s", "x_m", "y_m", "fx_N", "fy_N", "fz_N", "f_xy_N", "dist_to_object_m", "contact")
+CSV_COLUMNS = ("t_s", "x_m", "y_m", "fx_N", "fy_N", "fz_N", "dist_to_object_m", "contact")
 
 
 class DemError(RuntimeError):
@@ -73,13 +75,19 @@ class DemTrace:
         return len(self.t_s)
 
     def to_csv(self, path) -> None:
-        cols = [self.t_s, self.x_m, self.y_m, self.fx_N, self.fy_N, self.fz_N, self.f_xy_N, self.dist_m,
-                self.contact.astype(int)]
-        fmt = ["%.4f", "%.6f", "%.6f", "%.4f", "%.4f", "%.4f", "%.4f", "%.6f", "%d"]
+        # 1/62.5 s = 16 ms: 3 decimals are exact; 10 um and 1 mN are far below the DEM's own scatter
+        cols = [self.t_s, self.x_m, self.y_m, self.fx_N, self.fy_N, self.fz_N, self.dist_m, self.contact.astype(int)]
+        fmt = ["%.3f", "%.5f", "%.5f", "%.3f", "%.3f", "%.3f", "%.5f", "%d"]
+        buf = io.StringIO()
+        np.savetxt(buf, np.column_stack(cols), delimiter=",", header=",".join(CSV_COLUMNS), comments="", fmt=fmt)
+        data = buf.getvalue().encode("utf-8")
         path = str(path)
-        opener = gzip.open if path.endswith(".gz") else open
-        with opener(path, "wt", encoding="utf-8", newline="") as fh:
-            np.savetxt(fh, np.column_stack(cols), delimiter=",", header=",".join(CSV_COLUMNS), comments="", fmt=fmt)
+        if path.endswith(".gz"):
+            # mtime 0, no name: the same trace gives the same bytes (the committed set stays stable)
+            with open(path, "wb") as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as gz:
+                gz.write(data)
+        else:
+            Path(path).write_bytes(data)
 
 
 def read_dem_csv(path) -> DemTrace:
