@@ -122,7 +122,6 @@ def _summary(rows: list[dict], key: str) -> dict:
     gaps = [r[f"{key}_gap_m"] for r in scorable if r.get(f"{key}_gap_m") is not None]
     held = [r for r in rows if r["role"] == "heldout" and "unscorable" not in r]
     fa = [r for r in held if r.get(f"{key}_alarm_index") is not None]
-    cal_fa = [r for r in rows if r["role"] == "calibration" and r.get(f"{key}_alarm_index") is not None]
     early = [g for g in gaps if g <= EARLY_LIMIT_M]
     return {"object_rakes": len(obj), "scorable": len(scorable), "warned": len(gaps),
             "warned_0_3cm": len(early), "warned_over_3cm": len(gaps) - len(early),
@@ -130,8 +129,7 @@ def _summary(rows: list[dict], key: str) -> dict:
             "median_gap_cm": round(float(np.median(gaps)) * 100, 2) if gaps else None,
             "median_gap_0_3cm_cm": round(float(np.median(early)) * 100, 2) if early else None,
             "heldout_object_free": len(held), "false_alarms": len(fa),
-            "false_alarm_rakes": [r["name"] for r in fa],
-            "calibration_rakes_alarmed": len(cal_fa)}
+            "false_alarm_rakes": [r["name"] for r in fa]}
 
 
 def bench_dem(directory, progress=None) -> dict:
@@ -155,6 +153,8 @@ def bench_dem(directory, progress=None) -> dict:
             continue
         g_rows = []
         for n in sorted(names):
+            if man["traces"][n]["role"] == "calibration":
+                continue
             r = _judge(traces[n], man["traces"][n], cal, ratio_thr)
             r["group"] = g
             g_rows.append(r)
@@ -163,7 +163,9 @@ def bench_dem(directory, progress=None) -> dict:
                          f"adaptive {r.get('adaptive_alarm_index')} gap {r.get('adaptive_gap_m')} "
                          f"{r.get('unscorable', '')}")
         rows += g_rows
-        per_group[g] = {"threshold": cal.threshold, "mv_star": cal.mv_star, "rmse": cal.rows[0].rmse,
+        row0 = cal.rows[0]
+        per_group[g] = {"threshold": cal.threshold, "mv_star": cal.mv_star, "rmse": row0.rmse,
+                        "calibration_block_exceed": row0.block_exceed, "calibration_blocks": row0.n_blocks,
                         "ratio_threshold": ratio_thr, "calibration_rakes": cal_names,
                         "grains": _summary(g_rows, "grains"), "adaptive": _summary(g_rows, "adaptive")}
     return {"dem_dir": str(d), "liggghts": man.get("liggghts"), "traces": len(man["traces"]),
