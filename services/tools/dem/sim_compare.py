@@ -9,11 +9,13 @@ Figures per group, from the rakes' |F_xy| = hypot(fx, fy) (the sim's measured wr
 included; the DEM's force on the probe, box-filtered to 62.5 Hz of probe time):
   drag_N        mean |F_xy| of the object-free rakes after their first revolution (mean over rakes)
   cv            std / mean of |F_xy| over the same samples (pooled per rake, mean over rakes)
-  onset_cm      precursor onset: object rakes, samples after the first revolution while the gap to
-                the object closes; |F_xy| over the rake's own level (median where the gap > 5 cm)
-                is averaged in 0.5 cm gap bins; onset = the far edge of the farthest bin from which
-                every nearer bin's mean exceeds 1.2 (20 % above the level)
-  ratio_near    that mean ratio in the nearest bin (gap 0-0.5 cm)
+  onset_cm      precursor onset: object rakes after their first revolution, up to contact; per 0.5 cm
+                bin of the gap to the object, the sum of |F_xy| over the sum of the object-free
+                rakes' mean |F_xy| at the same phase of the revolution (60 phase bins: the drag of a
+                spiral depends on where on its circle the probe is, into fresh grains or its wake);
+                onset = the far edge of the farthest bin from which every nearer bin's ratio
+                exceeds 1.2 (20 % above the object-free level)
+  ratio_near    that ratio in the nearest bin (gap 0-0.5 cm)
   psd_*         Welch PSD (scipy.signal.welch, 1024-sample Hann segments, linear detrend) of |F_xy|
                 of the object-free rakes after the first revolution, averaged over rakes:
                 rev_frac = share of the variance within +-1 bin of the first 3 revolution harmonics
@@ -64,11 +66,6 @@ def simulate_like(info: dict, material: str, seed: int):
     return tr.t_s, tr.f_xy_N, tr.gap_m
 
 
-def _after_first_rev(info: dict) -> int:
-    sc = info["scene"]
-    return int(round(period_prior_samples(sc["cr"], sc["av"], sc["mv"], FS)))
-
-
 def drag_and_noise(traces: list[tuple[np.ndarray, int, float]]) -> dict:
     """traces: (f_xy, first sample, period in samples)."""
     from scipy.signal import welch
@@ -99,32 +96,52 @@ def drag_and_noise(traces: list[tuple[np.ndarray, int, float]]) -> dict:
             "psd_hf_frac": float(np.mean(hf_f)), "psd_slope": float(np.mean(slopes))}
 
 
-def onset(traces: list[tuple[np.ndarray, np.ndarray, int]], bin_m: float = 0.005, far_m: float = 0.05,
-          rise: float = 1.2) -> dict:
-    """traces: (f_xy, gap_m, first sample); see the module docstring."""
+def phase_reference(free: list[np.ndarray], first: int, period: float, n_bins: int = 60) -> np.ndarray:
+    """Mean |F_xy| of the object-free rakes per phase of the revolution (n_bins bins), after `first`."""
+    sums, counts = np.zeros(n_bins), np.zeros(n_bins)
+    for f in free:
+        i = np.arange(first, len(f))
+        b = (np.mod(i, period) / period * n_bins).astype(int) % n_bins
+        ok = np.isfinite(f[first:])
+        np.add.at(sums, b[ok], f[first:][ok])
+        np.add.at(counts, b[ok], 1)
+    return sums / np.maximum(counts, 1)
+
+
+def onset(traces: list[tuple[np.ndarray, np.ndarray]], ref: np.ndarray, first: int, period: float,
+          bin_m: float = 0.005, far_m: float = 0.05, rise: float = 1.2) -> dict:
+    """traces: (f_xy, gap_m) of object rakes; ref: phase_reference of the same geometry's object-free
+    rakes. Per 0.5 cm gap bin: sum of |F_xy| over the sum of the reference at the same phases
+    (samples after `first`, before contact). onset = far edge of the farthest bin from which every
+    nearer bin's ratio exceeds `rise`."""
+    n_bins = len(ref)
     edges = np.arange(0.0, far_m + 1e-9, bin_m)
-    sums, counts = np.zeros(len(edges) - 1), np.zeros(len(edges) - 1)
-    for f, gap, first in traces:
+    num, den, counts = np.zeros(len(edges) - 1), np.zeros(len(edges) - 1), np.zeros(len(edges) - 1)
+    for f, gap in traces:
         f, gap = np.asarray(f, float), np.asarray(gap, float)
         hit = np.flatnonzero(gap <= 0)
         end = hit[0] if len(hit) else len(gap)
-        f, gap = f[first:end], gap[first:end]
-        if len(f) < 10:
+        i = np.arange(first, end)
+        if len(i) < 10:
             continue
-        level = np.median(f[gap > far_m]) if np.sum(gap > far_m) > 50 else np.median(f)
-        closing = np.concatenate([[False], np.diff(gap) < 0])
-        sel = closing & (gap < far_m)
-        idx = np.digitize(gap[sel], edges) - 1
-        ok = (idx >= 0) & (idx < len(sums))
-        np.add.at(sums, idx[ok], f[sel][ok] / level)
+        r = ref[(np.mod(i, period) / period * n_bins).astype(int) % n_bins]
+        idx = np.digitize(gap[i], edges) - 1
+        ok = (idx >= 0) & (idx < len(num)) & np.isfinite(f[i])
+        np.add.at(num, idx[ok], f[i][ok])
+        np.add.at(den, idx[ok], r[ok])
         np.add.at(counts, idx[ok], 1)
-    mean = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+    ratio = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
     k = 0
-    while k < len(mean) and np.isfinite(mean[k]) and mean[k] > rise:
+    while k < len(ratio) and np.isfinite(ratio[k]) and ratio[k] > rise:
         k += 1
-    return {"onset_cm": round(float(edges[k]) * 100, 2), "ratio_near": float(mean[0]) if np.isfinite(mean[0]) else None,
-            "ratio_by_bin": [None if not np.isfinite(m) else round(float(m), 3) for m in mean],
+    return {"onset_cm": round(float(edges[k]) * 100, 2), "ratio_near": float(ratio[0]) if np.isfinite(ratio[0]) else None,
+            "ratio_by_bin": [None if not np.isfinite(m) else round(float(m), 3) for m in ratio],
             "bin_cm": bin_m * 100, "samples": int(counts.sum())}
+
+
+def _figures(free: list[np.ndarray], objs: list[tuple[np.ndarray, np.ndarray]], first: int, period: float) -> dict:
+    ref = phase_reference(free, first, period)
+    return {**drag_and_noise([(f, first, period) for f in free]), **onset(objs, ref, first, period)}
 
 
 def compare(directory, materials=MATERIALS, progress=None) -> dict:
@@ -141,22 +158,15 @@ def compare(directory, materials=MATERIALS, progress=None) -> dict:
         free = [n for n in names if man["traces"][n]["role"] != "object"]
         objs = [n for n in names if man["traces"][n]["role"] == "object"]
         dem = {n: read_dem_csv(d / man["traces"][n]["file"]) for n in names}
-        row = {"dem": {**drag_and_noise([(dem[n].f_xy_N, _after_first_rev(man["traces"][n]),
-                                          period_prior_samples(man["traces"][n]["scene"]["cr"], 0.01,
-                                                               man["traces"][n]["scene"]["mv"], FS)) for n in free]),
-                       **onset([(dem[n].f_xy_N, dem[n].dist_m, _after_first_rev(man["traces"][n])) for n in objs])}}
+        sc = man["traces"][names[0]]["scene"]
+        period = period_prior_samples(sc["cr"], sc["av"], sc["mv"], FS)
+        first = int(round(period))
+        row = {"dem": _figures([dem[n].f_xy_N for n in free], [(dem[n].f_xy_N, dem[n].dist_m) for n in objs],
+                               first, period)}
         for mat in materials:
-            free_sim, obj_sim = [], []
-            for k, n in enumerate(free):
-                info = man["traces"][n]
-                t, f, gap = simulate_like(info, mat, seed=500 + k)
-                free_sim.append((f, _after_first_rev(info),
-                                 period_prior_samples(info["scene"]["cr"], info["scene"]["av"], info["scene"]["mv"], FS)))
-            for k, n in enumerate(objs):
-                info = man["traces"][n]
-                t, f, gap = simulate_like(info, mat, seed=700 + k)
-                obj_sim.append((f, gap, _after_first_rev(info)))
-            row[mat] = {**drag_and_noise(free_sim), **onset(obj_sim)}
+            free_sim = [simulate_like(man["traces"][n], mat, seed=500 + k)[1] for k, n in enumerate(free)]
+            obj_sim = [simulate_like(man["traces"][n], mat, seed=700 + k)[1:] for k, n in enumerate(objs)]
+            row[mat] = _figures(free_sim, obj_sim, first, period)
             if progress:
                 progress(f"{g} {mat}: drag {row[mat].get('drag_N')} onset {row[mat].get('onset_cm')}")
         out[g] = row
