@@ -5,7 +5,7 @@ AV 0.01 m, probe 1 cm, 3 cm deep in a 4 cm bed; MV 0.05 on CR 0.01 and 0.1 on CR
 Per group, object-free rakes (half calibrate, half are held out for false alarms) and object rakes
 with a 2.5 cm vertical cylinder (top 5 mm under the surface) at lateral offsets from the spiral's
 centre line. The MVs are those of the CSV's probe time (deck.py: the DEM itself runs at 0.5 m/s):
-898 / 875 samples per revolution, so the detector's default blind stretch (start skip 500 + window
+881 / 877 samples per revolution, so the detector's default blind stretch (start skip 500 + window
 2000 samples, `grains calibrate --csv` without window options) is 2.8 / 2.9 revolutions; an
 object rake is placed so that the probe first touches the object ~1.5-2.7 revolutions after it
 (place_object): every object rake is scorable. Object-free rakes run 5 revolutions.
@@ -107,7 +107,7 @@ def plan() -> list[tuple[str, str, DemScene]]:
             # first batch: free0, free1, then held-out and object rakes alternating; then the second batch
             n1 = len(OBJECT_OFFSETS_M)
             order = free[:2] + [x for pair in zip(objs[:n1], free[2:4] + [None] * n1) for x in pair if x]
-            order += [x for pair in zip(free[4:], objs[n1:]) for x in pair]
+            order += free[4:] + objs[n1:]      # held-out rakes first: a cut-short run keeps them
             jobs.extend(order)
             per_group.append(jobs)
     out = []
