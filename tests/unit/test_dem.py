@@ -133,3 +133,17 @@ def test_liggghts_end_to_end(tmp_path):
     assert tr.surface_z_m == pytest.approx(sc.bed_height_m, abs=0.01)
     tr.to_csv(tmp_path / "t.csv")
     assert len(read_force_csv(str(tmp_path / "t.csv")).t_s) == len(tr)
+
+
+def test_cli_module_writes_a_deck(tmp_path, capsys):
+    import argparse
+
+    from services.tools.dem.cmd_dem_trace import register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["dem-trace", "--grain-d", "0.007", "--cr", "0.01", "--mv", "0.05",
+                              "--object-along", "0.07", "--deck-only", str(tmp_path / "deck")])
+    assert args.func(args) == 0
+    assert (tmp_path / "deck" / "in.rake").exists() and (tmp_path / "deck" / "object.stl").exists()
+    assert "in.rake" in capsys.readouterr().out

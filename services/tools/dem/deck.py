@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from shared.trajectory import V0_M_S, revolution_length_m
+from shared.trajectory import revolution_length_m
 
 DECK_VERSION = 1
 PROBE_D_M = 0.01
@@ -201,11 +201,6 @@ class DemScene:
             r = self.obj.diameter_m / 2
             if not (r <= c[0] <= lx - r and r <= c[1] <= ly - r) or c[1] - r < 0:
                 raise ValueError(f"object at {c} does not fit the bed {lx:.3f} x {ly:.3f} m")
-
-
-def probe_time_scale(scene: DemScene) -> float:
-    """Probe seconds per DEM second (mean): real path speed V0*MV over the DEM's."""
-    return V0_M_S * scene.mv / scene.dem_speed_m_s
 
 
 # ---- STL ------------------------------------------------------------------------------------------
