@@ -57,6 +57,9 @@ def bench_proximity_arguments(parser) -> None:
     parser.add_argument("--trials", type=int, default=20, help="object rakes and object-free rakes per method")
     parser.add_argument("--materials", nargs="+", default=None, choices=MATERIALS)
     parser.add_argument("--quick", action="store_true", help="CI size: sand only, 3 trials (unless given)")
+    parser.add_argument("--dem", default=None, metavar="DIR",
+                        help="instead: the detector and the ratio baseline on a DEM validation set "
+                             "(tests/fixtures/dem, services/tools/dem)")
     parser.add_argument("--plots", default=None, metavar="DIR", help="write one PNG per material here")
     parser.add_argument("--calibration-dir", default="deploy/calibration")
     parser.add_argument("--seed", type=int, default=1000, help="base seed (calibration used 0)")
@@ -292,6 +295,10 @@ def _run_all(tasks: list[Task], workers: int) -> list[dict]:
 
 def bench_proximity(args) -> dict:
     from pathlib import Path
+
+    if args.dem:
+        from services.tools.dem.judge import bench_dem
+        return bench_dem(args.dem, progress=_log)
 
     from services.jamming_detector.calibration import Calibration
 

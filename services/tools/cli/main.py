@@ -31,6 +31,7 @@ COMMAND_MODULES = [
     "services.tools.cli.cmd_rake",
     "services.tools.cli.cmd_explore",
     "services.tools.cli.cmd_foxglove",
+    "services.tools.dem.cmd_dem_trace",
 ]
 
 
