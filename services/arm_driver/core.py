@@ -181,7 +181,7 @@ class ArmDriverCore:
         self._halt(outcome, f"stop from {stop.header.source or '?'}: {stop.reason}")
 
     def on_wrench(self, w: WrenchSample) -> None:
-        self.last_wrench_ns = self.clock.now_ns()
+        self.last_wrench_ns = _fresher(self.clock.now_ns(), w.sample_ns)
         self.last_wrench_wall_ns = self.wall_ns()
         if self.phase in (RakeState.PENETRATING, RakeState.RAKING) and w.f_xy > self.config.force_limit_n:
             self._halt(RakeOutcome.FORCE_LIMIT,
@@ -189,7 +189,7 @@ class ArmDriverCore:
 
     def on_detector_heartbeat(self, hb: Heartbeat) -> None:
         if hb.service == DETECTOR_SERVICE:
-            self.detector_seen_ns = self.clock.now_ns()
+            self.detector_seen_ns = _fresher(self.clock.now_ns(), hb.header.stamp_ns)
             self.detector_seen_wall_ns = self.wall_ns()
             self.detector_ready = hb.ready
 
@@ -246,13 +246,20 @@ class ArmDriverCore:
                 self._abort_event.set()
                 log.warning("rake %s halted: %s", self.rake_id, reason)
 
+    def _ages(self, seen_ns: int | None, seen_wall_ns: int | None) -> str:
+        if seen_ns is None or seen_wall_ns is None:
+            return "never seen"
+        return (f"last {(self.clock.now_ns() - seen_ns) / 1e9:.2f} s ago on the service clock, "
+                f"{(self.wall_ns() - seen_wall_ns) / 1e9:.2f} s in wall time")
+
     def _watchdogs(self) -> None:
+        c = self.config
         if self._force_stale():
-            self._halt(RakeOutcome.STALE_FORCE,
-                       f"no force sample for > {self.config.force_deadline_s:g} s")
-        elif self.config.require_detector and not self.calibration_rake and self._detector_missing():
-            self._halt(RakeOutcome.DETECTOR_DEADMAN,
-                       f"jamming_detector heartbeat missing for > {self.config.detector_deadline_s:g} s")
+            self._halt(RakeOutcome.STALE_FORCE, f"no force sample for > {c.force_deadline_s:g} s "
+                       f"({self._ages(self.last_wrench_ns, self.last_wrench_wall_ns)})")
+        elif c.require_detector and not self.calibration_rake and self._detector_missing():
+            self._halt(RakeOutcome.DETECTOR_DEADMAN, f"jamming_detector heartbeat missing for > "
+                       f"{c.detector_deadline_s:g} s ({self._ages(self.detector_seen_ns, self.detector_seen_wall_ns)})")
 
     # --- probe state ------------------------------------------------------------------------------------
     def _on_arm_status(self, st: ArmStatus) -> None:
@@ -376,6 +383,16 @@ class ArmDriverCore:
     def _result(self, cmd: RakeCommand, outcome: RakeOutcome, reason: str = "", **extra) -> None:
         self._publish_result(RakeResult(rake_id=cmd.rake_id, outcome=outcome, reason=reason,
                                         start=tuple(cmd.start), **extra))
+
+
+def _fresher(received_ns: int, stamped_ns: int) -> int:
+    """How new an input is, on the service clock: its own stamp when that is later than our clock at
+    receipt (a sim clock follows ClockTicks, which can arrive in a burst after the data they precede:
+    judging by the receipt time then calls a sample 1.6 s stale that is 20 ms old). A stamp far
+    ahead of our clock is not trusted."""
+    if received_ns < stamped_ns <= received_ns + 2_000_000_000:
+        return stamped_ns
+    return received_ns
 
 
 class _AnyEvent:
