@@ -316,7 +316,7 @@ def test_force_freshness_follows_the_samples_own_time_when_clock_ticks_come_late
     # 1.6 s stale (a calibration rake under load was halted so).
     clock = ManualClock(10_000_000_000)
     core = ArmDriverCore(_QuietBackend(), clock, lambda _s: None, lambda _r: None,
-                         config=DriverConfig(force_deadline_s=1.0), wall_ns=clock.now_ns)
+                         config=DriverConfig(force_deadline_s=1.0), wall_ns=lambda: 0)   # no wall time passes
     sample = dict(fx=0.5, fy=0, fz=0, tx=0, ty=0, tz=0, f_xy=0.5, sensor_seq=1, tared=True)
     core.on_wrench(WrenchSample(sample_ns=clock.now_ns() + 1_580_000_000, **sample))   # our clock lags
     clock.tick(1.6)                                   # the late ticks arrive at once
