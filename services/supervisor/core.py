@@ -28,7 +28,7 @@ from shared.zenoh_config import endpoint
 log = logging.getLogger("grains.supervisor")
 
 STOP_SERVICES_S = 3.0   # SIGINT -> SIGKILL for services
-STOP_ROUTERS_S = 1.0    # then the same for routers
+STOP_ROUTERS_S = 2.0    # then the same for routers (services + routers stay within 5 s)
 
 
 @dataclass

@@ -73,4 +73,10 @@ def run_service_cmd(args) -> int:
 
 def run_router(args) -> int:
     from services.router.main import run_router as run
-    return run(args.port, name=args.name, dictionary_file=args.dictionary_file, config_file=args.config)
+    rc = run(args.port, name=args.name, dictionary_file=args.dictionary_file, config_file=args.config)
+    # the session is closed: leave now, as a service does (interpreter teardown with native zenoh
+    # threads around can hang, zenoh-python #434, and the supervisor would SIGKILL us)
+    import logging
+    import os
+    logging.shutdown()
+    os._exit(rc)
