@@ -81,16 +81,14 @@ def _scene(name: str):
     return random_scene(int(name[len("random"):])) if name.startswith("random") else load_scene(name)
 
 
-def run_job(job: dict) -> dict:
-    """One exploration (planner "bpes" or "raster") of one scene; IoU at each checkpoint."""
-    from services.explorer import Explorer, ExplorerConfig, MapConfig, RasterPlanner, iou, rasterize
-    from services.explorer.plotting import plot_map
+def build_job(job: dict):
+    """(scene, SimWorld, ExplorerConfig, planner) of one bench job (run_job; planning_bench)."""
+    from services.explorer import Explorer, ExplorerConfig, MapConfig, RasterPlanner
     from services.explorer.safety import SafetyPolicy, blind_advance_m
     from services.explorer.sim_world import SimWorld
-    from services.explorer.workflow import PRESENCE_OFFSET_M, run_exploration
+    from services.explorer.workflow import PRESENCE_OFFSET_M
     from services.jamming_detector.calibration import Calibration
 
-    t0 = time.perf_counter()
     scene = _scene(job["scene"])
     cal = Calibration.load(os.path.join(job["calibration_dir"], f"{scene.material.name}.json"))
     sa = scene.search_area
@@ -107,6 +105,17 @@ def run_job(job: dict) -> dict:
                             map=MapConfig(max_zero_obs=300),
                             container=((scene.bed.x_min, scene.bed.x_max), (scene.bed.y_min, scene.bed.y_max)))
     planner = (Explorer if job["planner"] == "bpes" else RasterPlanner)(config, safety)
+    return scene, world, config, planner
+
+
+def run_job(job: dict) -> dict:
+    """One exploration (planner "bpes" or "raster") of one scene; IoU at each checkpoint."""
+    from services.explorer import iou, rasterize
+    from services.explorer.plotting import plot_map
+    from services.explorer.workflow import run_exploration
+
+    t0 = time.perf_counter()
+    scene, world, config, planner = build_job(job)
     truth = rasterize(truth_shapes(scene), planner.map.grid)
     ious, first_alarm, trace = {}, None, []
 

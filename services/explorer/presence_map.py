@@ -187,12 +187,15 @@ class PresenceMap:
             return
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")   # duplicate-point notices (allowed on purpose)
-            for (px, py), t in zip(pts, y):
-                bo.register(params={"x": px, "y": py}, target=float(t))
+            _register_all(bo, pts, y)
             s = bo.suggest()
         self.suggestion = (float(s["x"]), float(s["y"]))
-        grid_params = [{"x": px, "y": py} for px, py in self._grid_points]
-        mean, std = bo.predict(grid_params, return_std=True, fit_gp=False)
+        gp = getattr(bo, "_gp", None)
+        if gp is not None:   # what bo.predict(fit_gp=False) does, without a dict per grid cell
+            mean, std = gp.predict(self._grid_points, return_std=True)
+        else:
+            grid_params = [{"x": px, "y": py} for px, py in self._grid_points]
+            mean, std = bo.predict(grid_params, return_std=True, fit_gp=False)
         shape = (self.grid.ny, self.grid.nx)
         self.mean = np.asarray(mean).reshape(shape)
         self.var = (np.asarray(std) ** 2).reshape(shape)
@@ -243,6 +246,37 @@ class PresenceMap:
     def in_bounds(self, xy, margin: float = 0.0) -> bool:
         (xmin, xmax), (ymin, ymax) = self.bounds
         return bool(xmin - margin <= xy[0] <= xmax + margin and ymin - margin <= xy[1] <= ymax + margin)
+
+
+def _register_all(bo: BayesianOptimization, pts: np.ndarray, y: np.ndarray) -> None:
+    """bo.register of every (point, target), in order. bayes_opt 3.x registers one point at a
+    time, listing all points for its logger and formatting an out-of-bounds warning (the free
+    margin's zeros) each time: O(n^2), 60 % of an update with 300 zeros. Its TargetSpace is filled
+    the same way here (the points, targets and duplicate cache it would hold: test_explorer_map
+    checks the two agree); anything unexpected falls back to register()."""
+    space = getattr(bo, "_space", None)
+    try:
+        from bayes_opt.target_space import _hashable
+        fast = (space is not None and len(space) == 0 and list(space.keys) == ["x", "y"]
+                and getattr(space, "_constraint", True) is None
+                and all(hasattr(space, a) for a in ("_params", "_target", "_cache", "n_duplicate_points")))
+    except ImportError:
+        fast = False
+    if not fast:
+        for (px, py), t in zip(pts, y):
+            bo.register(params={"x": px, "y": py}, target=float(t))
+        return
+    x = np.asarray(pts, dtype=float).reshape(-1, 2)
+    cache = dict(space._cache)
+    dup = 0
+    for row, t in zip(x, y):
+        key = _hashable(row)
+        dup += key in cache
+        cache[key] = float(t)
+    space._params = np.concatenate([space._params, x])
+    space._target = np.concatenate([space._target, np.asarray(y, dtype=float)])
+    space._cache = cache
+    space.n_duplicate_points += dup
 
 
 def half_level_radius(config: MapConfig, fraction: float) -> float:

@@ -51,6 +51,12 @@ from .presence_map import PRESENCE, PresenceMap
 
 LIKELY_FRACTION = 0.3
 ROD_RIM_M = 0.0035        # the rod's radius (5 mm) less 1.5 mm: 1 cm path chords cut 0.6 mm into a CR 2 cm loop
+BLIND_CHUNK = 48          # rod positions per batch of blind-stretch KD queries (early exit between batches)
+_RING8 = np.linspace(0.0, 2 * np.pi, 8, endpoint=False)      # the swept circle's 8 probes (_probes)
+_ANG8 = np.linspace(0.0, 2 * np.pi, 8, endpoint=False)
+# the rod's centre and 8 rim points (blind_stretch_free)
+_ROD_DISC = np.vstack([[0.0, 0.0], ROD_RIM_M * np.column_stack([np.cos(_ANG8), np.sin(_ANG8)])])
+_LINSPACE: dict[int, np.ndarray] = {}
 
 
 @dataclass(frozen=True)
@@ -162,21 +168,51 @@ class SafetyPolicy:
         """Axis points start->goal and whether each one's swept area touches a likely cell or
         leaves the search area (before the band first lies wholly inside the area, the free
         margin does not count as leaving it: the approach from outside)."""
-        s, g, axis = self._axis(start, goal)
-        grid = self._map.grid
-        likely = np.zeros(len(axis), dtype=bool)
-        inside = np.ones(len(axis), dtype=bool)
-        in_margin = np.ones(len(axis), dtype=bool)
-        for p in _probes(axis, s, g, kind, cr):
-            j, i = grid.index_of(p)
-            area = self._in_area(p)
-            likely |= self._likely[j, i] & area
-            inside &= area
-            in_margin &= area | self.in_free_margin(p)
-        # a rake from inside the area has entered it at once; one from the margin once its band is in
-        entered = np.maximum.accumulate(inside) | bool(self._in_area(axis[:1])[0])
-        hit = likely | ~inside & (entered | ~in_margin)
+        axis, hit, _ = self._swept_many(np.asarray(start, dtype=float), np.asarray(goal, dtype=float)[None, :], kind, cr)
         return axis, hit
+
+    def _swept_many(self, s: np.ndarray, goals: np.ndarray, kind: str, cr: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """swept_likely of the rakes s->goal for every goal at once: (axis points, hit) of all the
+        rakes concatenated, and the offsets (len(goals) + 1) of each rake's points in them. Every
+        point is computed with the same float operations as the one-rake version (same decisions)."""
+        grid = self._map.grid
+        d = goals - s
+        lengths = np.hypot(d[:, 0], d[:, 1])
+        n_pts = [max(2, int(np.ceil(float(n) / self.axis_step_m)) + 1) for n in lengths]
+        offsets = np.concatenate([[0], np.cumsum(n_pts)])
+        rake = np.repeat(np.arange(len(goals)), n_pts)
+        t = np.concatenate([_linspace01(n) for n in n_pts])
+        axis = s + t[:, None] * d[rake]
+        # probes (_probes): the axis, and for a spiral 8 points of the circle it sweeps (radius CR,
+        # centred CR to the left of the axis); a zero-length rake has only its axis
+        probes = [axis]
+        swept = np.zeros(len(axis), dtype=bool)
+        if kind == "spiral":
+            swept = (lengths != 0)[rake]
+            if swept.any():
+                u = (d / np.where(lengths == 0, 1.0, lengths)[:, None])[rake]   # 0 for a zero-length rake
+                left = np.column_stack([-u[:, 1], u[:, 0]])
+                centre = axis + left * cr
+                probes += [centre + cr * (np.cos(a) * u + np.sin(a) * left) for a in _RING8]
+        pts = np.concatenate(probes)
+        j, i = grid.index_of(pts)
+        area = self._in_area(pts).reshape(len(probes), -1)
+        margin = area | self.in_free_margin(pts).reshape(len(probes), -1)
+        lik = (self._likely[j, i].reshape(len(probes), -1) & area)
+        if len(probes) > 1:   # the circle's probes of a zero-length rake do not count
+            lik[1:] &= swept
+            area[1:] |= ~swept
+            margin[1:] |= ~swept
+        likely = lik.any(axis=0)
+        inside = area.all(axis=0)
+        in_margin = margin.all(axis=0)
+        # a rake from inside the area has entered it at once; one from the margin once its band is in
+        c = np.cumsum(inside)
+        entered = (c - np.concatenate([[0], c[offsets[1:-1] - 1]])[rake]) > 0
+        entered |= bool(self._in_area(s[None, :])[0])
+        hit = likely | ~inside & (entered | ~in_margin)
+        return axis, hit, offsets
 
     def blind_stretch_free(self, start, goal, kind: str, cr: float) -> bool:
         """True if the band swept by the first blind_m of start->goal is explored (a raked path
@@ -186,41 +222,91 @@ class SafetyPolicy:
         search area counts: the first rake from x_init may sweep such a band, and the detector
         raises nothing (no wall alarm) while blind. So does the free margin (`free_frame`)."""
         s, g = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
-        length = float(np.hypot(*(g - s)))
-        if self.blind_m <= 0 or length == 0:
-            return True
-        p = _rod_path(s, g, min(length, self.blind_m), kind, cr, self.av)
-        margin = self.in_free_margin(p)
-        ang = np.linspace(0.0, 2 * np.pi, 8, endpoint=False)          # the rod's centre and rim
-        ring = np.vstack([[0.0, 0.0], ROD_RIM_M * np.column_stack([np.cos(ang), np.sin(ang)])])
-        disc = (p[None, :, :] + ring[:, None, :]).reshape(-1, 2)     # one KD query for all nine
-        raked = self.near_raked(disc, self.swept_radius_m).reshape(len(ring), len(p)).all(axis=0)
-        j, i = self._map.grid.index_of(p)
-        return bool((raked | margin).all() and not (self._likely[j, i] & ~margin).any())
+        return bool(self._blind_free_many(s, g[None, :], kind, cr)[0])
+
+    def _blind_free_many(self, s: np.ndarray, ends: np.ndarray, kind: str, cr: float) -> np.ndarray:
+        """blind_stretch_free of s->end for every end at once. The rod positions are checked in
+        path order, a chunk at a time, and a rake is dropped at its first failing chunk: most
+        candidate directions leave raked ground within a few cm (same verdicts as all at once)."""
+        d = ends - s
+        lengths = np.hypot(d[:, 0], d[:, 1])
+        free = np.ones(len(ends), dtype=bool)
+        if self.blind_m <= 0:
+            return free
+        todo = np.flatnonzero(lengths != 0)
+        grid = self._map.grid
+        for adv in np.unique(np.minimum(lengths[todo], self.blind_m)):
+            group = todo[np.minimum(lengths[todo], self.blind_m) == adv]
+            p = _rod_paths(s, ends[group], float(adv), kind, cr, self.av)       # (k, m, 2)
+            k, m = p.shape[:2]
+            flat = p.reshape(-1, 2)
+            margin = self.in_free_margin(flat).reshape(k, m)
+            j, i = grid.index_of(flat)
+            ok = ~(self._likely[j, i].reshape(k, m) & ~margin).any(axis=1)
+            alive = np.flatnonzero(ok)
+            for c0 in range(0, m, BLIND_CHUNK):
+                if len(alive) == 0:
+                    break
+                sub = p[alive, c0:c0 + BLIND_CHUNK]                              # (a, c, 2)
+                need = ~margin[alive, c0:c0 + BLIND_CHUNK]
+                if not need.any():
+                    continue
+                disc = (sub[:, :, None, :] + _ROD_DISC[None, None, :, :])[need]   # (n, 9, 2)
+                raked = self.near_raked(disc.reshape(-1, 2), self.swept_radius_m).reshape(-1, len(_ROD_DISC)).all(axis=1)
+                bad = np.zeros(need.shape, dtype=bool)
+                bad[need] = ~raked
+                alive = alive[~bad.any(axis=1)]
+            ok[:] = False
+            ok[alive] = True
+            free[group] = ok
+        return free
 
     def clip_rake(self, start, goal, kind: str = "spiral", cr: float = 0.02,
                   blind_rule: bool = True) -> tuple[float, float] | None:
         """The goal clipped to the safe part of start->goal, or None if the rake is denied.
         `blind_rule=False` skips the blind-stretch rule (the first rake from x_init only)."""
-        axis, hit = self.swept_likely(start, goal, kind, cr)
-        k = 0
-        if hit[0]:
-            free = np.flatnonzero(~hit)
-            if len(free) == 0 or free[0] * self.axis_step_m > self.sensing_radius:
-                return None
-            k = int(free[0])
-        entering = np.flatnonzero(hit[k:])
-        last = len(axis) - 1 if len(entering) == 0 else k + int(entering[0]) - 1
-        if last < 0:
-            return None
-        end = axis[last]
-        length = float(np.hypot(*(end - axis[0])))
-        if length < self.min_rake_m:
-            return None
-        if blind_rule and self.blind_m > 0 and (length < self.blind_m + self.min_rake_m
-                                                or not self.blind_stretch_free(axis[0], end, kind, cr)):
-            return None
-        return (float(end[0]), float(end[1]))
+        return self.clip_rakes(start, [goal], kind, cr, blind_rule)[0]
+
+    def clip_rakes(self, start, goals, kind: str = "spiral", cr: float = 0.02,
+                   blind_rule: bool = True) -> list[tuple[float, float] | None]:
+        """clip_rake of start->goal for every goal, in one pass (the planner scores ~160 candidate
+        goals per start: one vectorised sweep and one batch of KD queries instead of a loop)."""
+        s = np.asarray(start, dtype=float)
+        goals = np.asarray(goals, dtype=float).reshape(-1, 2)
+        out: list[tuple[float, float] | None] = [None] * len(goals)
+        if len(goals) == 0:
+            return out
+        axis, hit, offsets = self._swept_many(s, goals, kind, cr)
+        blind = blind_rule and self.blind_m > 0
+        ends, pending = [], []
+        for r in range(len(goals)):
+            o, n = int(offsets[r]), int(offsets[r + 1] - offsets[r])
+            h = hit[o:o + n]
+            k = 0
+            if h[0]:
+                free = np.flatnonzero(~h)
+                if len(free) == 0 or free[0] * self.axis_step_m > self.sensing_radius:
+                    continue
+                k = int(free[0])
+            entering = np.flatnonzero(h[k:])
+            last = n - 1 if len(entering) == 0 else k + int(entering[0]) - 1
+            if last < 0:
+                continue
+            end = axis[o + last]
+            length = float(np.hypot(*(end - axis[o])))
+            if length < self.min_rake_m:
+                continue
+            if blind:
+                if length < self.blind_m + self.min_rake_m:
+                    continue
+                ends.append(end)
+                pending.append(r)
+            out[r] = (float(end[0]), float(end[1]))
+        if pending:
+            for r, ok in zip(pending, self._blind_free_many(axis[0], np.asarray(ends), kind, cr)):
+                if not ok:
+                    out[r] = None
+        return out
 
 
 def blind_advance_m(unscored_samples: int, kind: str, cr: float, av: float, mv: float, fs: float) -> float:
@@ -243,6 +329,30 @@ def _probes(axis: np.ndarray, s: np.ndarray, g: np.ndarray, kind: str, cr: float
     centre = axis + left * cr
     return [axis] + [centre + cr * (np.cos(a) * u + np.sin(a) * left)
                      for a in np.linspace(0.0, 2 * np.pi, 8, endpoint=False)]
+
+
+def _linspace01(n: int) -> np.ndarray:
+    """np.linspace(0.0, 1.0, n), cached (read-only): the axis fractions of an n-point rake."""
+    t = _LINSPACE.get(n)
+    if t is None:
+        t = _LINSPACE[n] = np.linspace(0.0, 1.0, n)
+        t.flags.writeable = False
+    return t
+
+
+def _rod_paths(s: np.ndarray, ends: np.ndarray, advance_m: float, kind: str, cr: float,
+               av: float = 0.01, step_m: float = 0.002) -> np.ndarray:
+    """_rod_path of s->end for every end, shape (len(ends), m, 2): same float operations."""
+    d = ends - s
+    u = d / np.hypot(d[:, 0], d[:, 1])[:, None]
+    left = np.column_stack([-u[:, 1], u[:, 0]])
+    if kind != "spiral":
+        t = np.linspace(0.0, advance_m, max(2, int(advance_m / step_m) + 1))
+        return s + t[None, :, None] * u[:, None, :]
+    theta = np.arange(0.0, 2 * np.pi * advance_m / av + 1e-12, step_m / cr)
+    along = av / (2 * np.pi) * theta + cr * np.sin(theta)
+    across = cr * (1.0 - np.cos(theta))
+    return s + along[None, :, None] * u[:, None, :] + across[None, :, None] * left[:, None, :]
 
 
 def _rod_path(s: np.ndarray, g: np.ndarray, advance_m: float, kind: str, cr: float,

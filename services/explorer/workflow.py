@@ -33,6 +33,7 @@ A slide is one penetrated rake, start to stop/goal; `max_slides` bounds them, an
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
@@ -454,8 +455,7 @@ class Explorer(_Planner):
         if self.safety.blind_m > 0:
             goals += self._along_path_goals(start) + self._edge_goals(start)
         best, best_score = None, -np.inf
-        for g in goals:
-            clipped = self._clip(start, g, c.kind, c.cr, blind_rule)
+        for clipped in self._clip_many(start, goals, c.kind, c.cr, blind_rule):
             if clipped is None:
                 continue
             score = self._path_ei(ei, start, clipped)
@@ -644,11 +644,18 @@ class Explorer(_Planner):
 
     def _clip(self, start, goal, kind: str, cr: float, blind_rule: bool = True) -> XY | None:
         """The safety clip of start->goal, the goal first brought within max_rake_m of start."""
-        d = _dist(start, goal)
+        return self._clip_many(start, [goal], kind, cr, blind_rule)[0]
+
+    def _clip_many(self, start, goals, kind: str, cr: float, blind_rule: bool = True) -> list[XY | None]:
+        """_clip of start->goal for every goal, in one batch (SafetyPolicy.clip_rakes)."""
         m = self.config.max_rake_m
-        if m > 0 and d > m:
-            goal = _xy(np.asarray(start) + (np.asarray(goal) - np.asarray(start)) * (m / d))
-        return self.safety.clip_rake(start, goal, kind, cr, blind_rule)
+        near = []
+        for goal in goals:
+            d = _dist(start, goal)
+            if m > 0 and d > m:
+                goal = _xy(np.asarray(start) + (np.asarray(goal) - np.asarray(start)) * (m / d))
+            near.append(goal)
+        return self.safety.clip_rakes(start, near, kind, cr, blind_rule)
 
     def _repeats(self, start: XY, goal: XY, tol_m: float = 0.01) -> bool:
         """A rake like one already raked (start and end within tol_m): a slide that learns nothing
@@ -687,8 +694,7 @@ class Explorer(_Planner):
             for p in margin:
                 if self._failed_near(p) or not self.safety.check_penetration(p).ok:
                     continue
-                for g in self._through_goals(p, targets):
-                    clipped = self._clip(p, g, c.kind, c.cr)
+                for clipped in self._clip_many(p, self._through_goals(p, targets), c.kind, c.cr):
                     if clipped is None or self._repeats(p, clipped):
                         continue
                     score = self._path_ei(ei, p, clipped)
@@ -759,20 +765,32 @@ class RasterPlanner(_Planner):
 
 def run_exploration(planner: _Planner, world: RakeWorld, max_steps: int = 1000, on_rake=None) -> dict:
     """Drive a planner against an in-process world until Done; returns a small summary.
-    `on_rake(action, outcome, slides_before)` is called after every rake is reported (benchmarks)."""
+    `on_rake(action, outcome, slides_before)` is called after every rake is reported (benchmarks).
+    "plan_wall_s": the planner's wall time (next_action + report) before each world.rake call, and
+    after the last one (figures only: nothing reads them back)."""
     reason = "step cap"
+    plan_s, t_plan = [], 0.0
     for _ in range(max_steps):
+        t0 = time.perf_counter()
         action = planner.next_action()
+        t_plan += time.perf_counter() - t0
         if isinstance(action, Done):
             reason = action.reason
             break
         if action.penetrate_at is not None and not world.penetrate(action.penetrate_at):
+            t0 = time.perf_counter()
             planner.report(RakeOutcome(penetrated=False, alarm=False, stop_xy=action.penetrate_at))
+            t_plan += time.perf_counter() - t0
             continue
         before = planner.slides_done
+        plan_s.append(t_plan)
         outcome = world.rake(action.start, action.goal, action.kind)
+        t0 = time.perf_counter()
         planner.report(outcome)
+        t_plan = time.perf_counter() - t0
         if on_rake is not None:
             on_rake(action, outcome, before)
+    plan_s.append(t_plan)
     return {"slides": planner.slides_done, "actions": planner.actions_done, "done": reason,
-            "alarms": len(planner.map.presence_points), "failed_penetrations": len(planner.failed_penetrations)}
+            "alarms": len(planner.map.presence_points), "failed_penetrations": len(planner.failed_penetrations),
+            "plan_wall_s": plan_s}
