@@ -8,7 +8,9 @@ the IoU of its outline mask with the true footprints is taken after each of --sl
 The raster baseline runs once per slide count (its line spacing depends on the budget). Figures
 per run: IoU at each checkpoint, collisions (ground truth: must be 0), slides to the first alarm,
 alarms, the outline's area at the end (on the empty bed: invented), wall time. Jobs run in a spawn
-pool (one per core); `--quick` = sandbox only, 10 slides.
+pool (one per core); `--quick` = sandbox only, 10 slides. Planning wall per slide (the planner's
+time before each rake, BPES runs): planning_wall_s_per_slide_p50/p95/max; `--planning-only` replays
+the recorded explorations of tests/data/explorer_golden without the simulator (planning_bench.py).
 Rake settings: MV 0.2 (`--mv`), CR 2 cm, AV 1 cm, 4 cm deep (see services/explorer/main.py for why
 not MV*); each rake's threshold keeps the calibrated per-rake false-alarm rate over its planned length
 (Calibration.detector_config(scored_span=...), as the detector service sets it).
@@ -29,6 +31,9 @@ def bench_explore_arguments(parser) -> None:
     parser.add_argument("--slides", default="10,15,20", help="comma-separated checkpoints (slide budgets)")
     parser.add_argument("--random", type=int, default=2, help="random scenes")
     parser.add_argument("--quick", action="store_true", help="sandbox_square only, 10 slides")
+    parser.add_argument("--planning-only", action="store_true",
+                        help="no simulator: replay the recorded explorations (tests/data/explorer_golden), "
+                             "planning wall per slide and whether the decisions match the recording")
     parser.add_argument("--no-empty", action="store_true", help=f"skip {EMPTY} (the brick-free sandbox)")
     parser.add_argument("--plots", default=None, metavar="DIR")
     parser.add_argument("--seed", type=int, default=0)
@@ -128,7 +133,8 @@ def run_job(job: dict) -> dict:
                 first_alarm = planner.slides_done
             if planner.slides_done in job["checkpoints"]:
                 ious[planner.slides_done] = round(iou(planner.object_mask(), truth), 3)
-    done = run_exploration(planner, world, config.max_slides * config.max_actions_per_slide + 1, on_rake)["done"]
+    summary = run_exploration(planner, world, config.max_slides * config.max_actions_per_slide + 1, on_rake)
+    done = summary["done"]
     final_iou = round(iou(planner.object_mask(), truth), 3)
     for n in job["checkpoints"]:          # ended early (Done): the map stays as it was
         ious.setdefault(n, final_iou if n >= planner.slides_done else None)
@@ -146,6 +152,7 @@ def run_job(job: dict) -> dict:
             "outline_area_cm2": round(float(planner.object_mask().sum()) * (planner.map.grid.dx * 100) ** 2, 1),
             "median_gap_at_alarm_near_object_m": round(float(sorted(gaps)[len(gaps) // 2]), 4) if gaps else None,
             "sim_time_s": round(world.sim_time_s, 1), "wall_s": round(time.perf_counter() - t0, 1),
+            "plan_wall_s": [round(x, 4) for x in summary["plan_wall_s"]],
             **({"trace": trace} if job.get("trace") else {})}
 
 
@@ -168,6 +175,10 @@ def bench_explore(args) -> dict:
     """IoU / collisions / first detection of BPES and the raster over simulated scenes."""
     import multiprocessing as mp
 
+    if args.planning_only:
+        from services.explorer.planning_bench import bench_planning
+
+        return bench_planning(args.calibration_dir)
     checkpoints = sorted({int(s) for s in str(args.slides).split(",") if s.strip()})
     scenes = list(SCENES) + [f"random{args.seed + k + 1}" for k in range(args.random)]
     if args.quick:
@@ -196,7 +207,13 @@ def bench_explore(args) -> dict:
                            "alarms": r["alarms"], "outline_area_cm2": r["outline_area_cm2"]}
         else:
             row["raster"][str(r["budget"])] = {"iou": r["iou"][str(r["budget"])], "collisions": r["collisions"]}
+    from services.explorer.planning_bench import percentiles
+
+    # the planner's wall time before each rake (BPES runs; the first plan and the last report included)
+    plan = percentiles([x for r in runs if r["planner"] == "bpes" for x in r["plan_wall_s"]])
     return {"checkpoints": checkpoints, "mv": args.mv, "cr": CR, "av": AV, "table": table,
+            "planning_wall_s_per_slide_p50": plan["p50"], "planning_wall_s_per_slide_p95": plan["p95"],
+            "planning_wall_s_per_slide_max": plan["max"],
             "collisions_total": sum(r["collisions"] for r in runs),
             "bpes_collisions": sum(r["collisions"] for r in runs if r["planner"] == "bpes"),
             "runs": runs, "wall_s": round(time.perf_counter() - t0, 1)}

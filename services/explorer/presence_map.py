@@ -141,6 +141,11 @@ class PresenceMap:
         return np.vstack(self._raked) if self._raked else np.zeros((0, 2))
 
     @property
+    def raked_paths(self) -> tuple[np.ndarray, ...]:
+        """The densified raked paths, in the order raked (only ever appended to)."""
+        return tuple(self._raked)
+
+    @property
     def presence_points(self) -> list[tuple[float, float]]:
         return list(self._presence)
 

@@ -51,12 +51,14 @@ from .presence_map import PRESENCE, PresenceMap
 
 LIKELY_FRACTION = 0.3
 ROD_RIM_M = 0.0035        # the rod's radius (5 mm) less 1.5 mm: 1 cm path chords cut 0.6 mm into a CR 2 cm loop
-BLIND_CHUNK = 48          # rod positions per batch of blind-stretch KD queries (early exit between batches)
+RAKED_RASTER_M = 0.001    # cell of the raked-ground distance raster (near_raked's exact prefilter)
+BLIND_CHUNK = 16          # rod positions in the first batch of blind-stretch checks (then doubling; early exit between)
 _RING8 = np.linspace(0.0, 2 * np.pi, 8, endpoint=False)      # the swept circle's 8 probes (_probes)
 _ANG8 = np.linspace(0.0, 2 * np.pi, 8, endpoint=False)
 # the rod's centre and 8 rim points (blind_stretch_free)
 _ROD_DISC = np.vstack([[0.0, 0.0], ROD_RIM_M * np.column_stack([np.cos(_ANG8), np.sin(_ANG8)])])
 _LINSPACE: dict[int, np.ndarray] = {}
+_ROD_OFFSETS: dict[tuple, tuple[np.ndarray, np.ndarray | None]] = {}
 
 
 @dataclass(frozen=True)
@@ -104,14 +106,68 @@ class SafetyPolicy:
         self._likely = likely
         raked = pmap.raked_points
         self._raked_tree = cKDTree(raked) if len(raked) else None
+        self._update_raked_raster(pmap)
 
     def near_raked(self, pts, radius: float) -> np.ndarray:
         """Per point: an already raked path (as of the last refresh) passes within radius."""
         p = np.atleast_2d(np.asarray(pts, dtype=float))
         if self._raked_tree is None:
             return np.zeros(len(p), dtype=bool)
+        if radius == self.swept_radius_m and getattr(self, "_rr", None) is not None:
+            return self._near_swept(p)
         d, _ = self._raked_tree.query(p, distance_upper_bound=radius)
         return np.isfinite(d)
+
+    # -- raked-ground raster: an exact prefilter of near_raked(swept_radius_m) -----------------------
+    # Cell centres c every RAKED_RASTER_M hold D(c), the distance to the nearest raked point (inf
+    # beyond swept_radius_m + 2 cells). A point q of cell c is within |q - c| <= half a diagonal of
+    # it, so D(c) + that < r says "near" and D(c) - that > r "not near" for certain; only the thin
+    # band between asks the KD-tree. The raster grows with the raked paths (one KD query of the new
+    # path's cells per rake), so the blind-stretch checks mostly cost an array lookup.
+    def _update_raked_raster(self, pmap: PresenceMap) -> None:
+        paths = pmap.raked_paths
+        h = RAKED_RASTER_M
+        rr = getattr(self, "_rr", None)
+        if rr is None or rr["map"] is not pmap or rr["done"] > len(paths):
+            frame = self.free_frame if self.free_frame is not None else pmap.bounds
+            pad = 0.03
+            x0, y0 = frame[0][0] - pad, frame[1][0] - pad
+            nx = int(np.ceil((frame[0][1] + pad - x0) / h)) + 1
+            ny = int(np.ceil((frame[1][1] + pad - y0) / h)) + 1
+            rr = self._rr = {"map": pmap, "done": 0, "x0": x0, "y0": y0, "d": np.full((ny, nx), np.inf)}
+        d = rr["d"]
+        reach = self.swept_radius_m + 2 * h
+        for path in paths[rr["done"]:]:
+            if len(path) == 0:
+                continue
+            lo = np.floor((path.min(axis=0) - reach - (rr["x0"], rr["y0"])) / h).astype(int)
+            hi = np.ceil((path.max(axis=0) + reach - (rr["x0"], rr["y0"])) / h).astype(int)
+            i0, j0 = max(lo[0], 0), max(lo[1], 0)
+            i1, j1 = min(hi[0], d.shape[1] - 1), min(hi[1], d.shape[0] - 1)
+            if i1 < i0 or j1 < j0:
+                continue
+            gx, gy = np.meshgrid(rr["x0"] + h * np.arange(i0, i1 + 1), rr["y0"] + h * np.arange(j0, j1 + 1))
+            dist, _ = cKDTree(path).query(np.column_stack([gx.ravel(), gy.ravel()]), distance_upper_bound=reach)
+            sub = d[j0:j1 + 1, i0:i1 + 1]
+            np.minimum(sub, dist.reshape(sub.shape), out=sub)
+        rr["done"] = len(paths)
+
+    def _near_swept(self, p: np.ndarray) -> np.ndarray:
+        rr, h, r = self._rr, RAKED_RASTER_M, self.swept_radius_m
+        d = rr["d"]
+        i = np.rint((p[:, 0] - rr["x0"]) / h)
+        j = np.rint((p[:, 1] - rr["y0"]) / h)
+        inside = (i >= 0) & (i < d.shape[1]) & (j >= 0) & (j < d.shape[0])
+        dc = np.full(len(p), np.nan)
+        dc[inside] = d[j[inside].astype(int), i[inside].astype(int)]
+        # the point's offset from its cell centre, exactly (not a bound): tighter than half a diagonal
+        off = np.hypot(p[:, 0] - (rr["x0"] + h * i), p[:, 1] - (rr["y0"] + h * j)) + 1e-12
+        near = dc + off < r
+        unsure = ~(near | (dc - off > r))         # nan (outside the raster) is unsure too
+        if unsure.any():
+            dist, _ = self._raked_tree.query(p[unsure], distance_upper_bound=r)
+            near[unsure] = np.isfinite(dist)
+        return near
 
     @property
     def likely_mask(self) -> np.ndarray:
@@ -237,26 +293,29 @@ class SafetyPolicy:
         grid = self._map.grid
         for adv in np.unique(np.minimum(lengths[todo], self.blind_m)):
             group = todo[np.minimum(lengths[todo], self.blind_m) == adv]
-            p = _rod_paths(s, ends[group], float(adv), kind, cr, self.av)       # (k, m, 2)
-            k, m = p.shape[:2]
-            flat = p.reshape(-1, 2)
-            margin = self.in_free_margin(flat).reshape(k, m)
-            j, i = grid.index_of(flat)
-            ok = ~(self._likely[j, i].reshape(k, m) & ~margin).any(axis=1)
-            alive = np.flatnonzero(ok)
-            for c0 in range(0, m, BLIND_CHUNK):
-                if len(alive) == 0:
-                    break
-                sub = p[alive, c0:c0 + BLIND_CHUNK]                              # (a, c, 2)
-                need = ~margin[alive, c0:c0 + BLIND_CHUNK]
-                if not need.any():
-                    continue
-                disc = (sub[:, :, None, :] + _ROD_DISC[None, None, :, :])[need]   # (n, 9, 2)
-                raked = self.near_raked(disc.reshape(-1, 2), self.swept_radius_m).reshape(-1, len(_ROD_DISC)).all(axis=1)
-                bad = np.zeros(need.shape, dtype=bool)
-                bad[need] = ~raked
-                alive = alive[~bad.any(axis=1)]
-            ok[:] = False
+            along, across = _rod_offsets(float(adv), kind, cr, self.av)
+            u = d[group] / lengths[group][:, None]
+            left = np.column_stack([-u[:, 1], u[:, 0]])
+            alive = np.arange(len(group))
+            c0, size, m = 0, BLIND_CHUNK, len(along)
+            while c0 < m and len(alive):
+                c1, size = c0 + size, 2 * size      # most die in the first chunk: start small
+                # the rod positions c0:c1 of the live rakes, as _rod_path computes them
+                p = s + along[None, c0:c1, None] * u[alive, None, :]
+                if across is not None:
+                    p = p + across[None, c0:c1, None] * left[alive, None, :]
+                c0 = c1
+                a, c = p.shape[:2]
+                flat = p.reshape(-1, 2)
+                margin = self.in_free_margin(flat)
+                j, i = grid.index_of(flat)
+                bad = self._likely[j, i] & ~margin
+                need = ~margin & ~bad
+                if need.any():
+                    disc = (flat[need][:, None, :] + _ROD_DISC[None, :, :]).reshape(-1, 2)
+                    bad[need] = ~self.near_raked(disc, self.swept_radius_m).reshape(-1, len(_ROD_DISC)).all(axis=1)
+                alive = alive[~bad.reshape(a, c).any(axis=1)]
+            ok = np.zeros(len(group), dtype=bool)
             ok[alive] = True
             free[group] = ok
         return free
@@ -340,19 +399,23 @@ def _linspace01(n: int) -> np.ndarray:
     return t
 
 
-def _rod_paths(s: np.ndarray, ends: np.ndarray, advance_m: float, kind: str, cr: float,
-               av: float = 0.01, step_m: float = 0.002) -> np.ndarray:
-    """_rod_path of s->end for every end, shape (len(ends), m, 2): same float operations."""
-    d = ends - s
-    u = d / np.hypot(d[:, 0], d[:, 1])[:, None]
-    left = np.column_stack([-u[:, 1], u[:, 0]])
+def _rod_offsets(advance_m: float, kind: str, cr: float, av: float = 0.01,
+                 step_m: float = 0.002) -> tuple[np.ndarray, np.ndarray | None]:
+    """_rod_path's offsets along the axis and to its left (None: a straight rake), cached: the
+    rod position k of a rake s->g is s + along[k] u + across[k] left, computed as _rod_path does."""
+    key = (advance_m, kind, cr, av, step_m)
+    hit = _ROD_OFFSETS.get(key)
+    if hit is not None:
+        return hit
     if kind != "spiral":
-        t = np.linspace(0.0, advance_m, max(2, int(advance_m / step_m) + 1))
-        return s + t[None, :, None] * u[:, None, :]
-    theta = np.arange(0.0, 2 * np.pi * advance_m / av + 1e-12, step_m / cr)
-    along = av / (2 * np.pi) * theta + cr * np.sin(theta)
-    across = cr * (1.0 - np.cos(theta))
-    return s + along[None, :, None] * u[:, None, :] + across[None, :, None] * left[:, None, :]
+        out = (np.linspace(0.0, advance_m, max(2, int(advance_m / step_m) + 1)), None)
+    else:
+        theta = np.arange(0.0, 2 * np.pi * advance_m / av + 1e-12, step_m / cr)
+        out = (av / (2 * np.pi) * theta + cr * np.sin(theta), cr * (1.0 - np.cos(theta)))
+    if len(_ROD_OFFSETS) > 64:
+        _ROD_OFFSETS.clear()
+    _ROD_OFFSETS[key] = out
+    return out
 
 
 def _rod_path(s: np.ndarray, g: np.ndarray, advance_m: float, kind: str, cr: float,

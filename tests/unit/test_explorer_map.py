@@ -153,3 +153,32 @@ def test_the_bench_empty_sandbox_is_the_sandbox_without_its_brick():
     empty, sandbox = _scene(EMPTY), _scene("sandbox_square")
     assert empty.objects == [] and sandbox.objects and truth_shapes(empty) == []
     assert (empty.bed, empty.search_area, empty.material) == (sandbox.bed, sandbox.search_area, sandbox.material)
+
+
+def test_bulk_registration_fills_bayes_opt_as_one_register_per_point():
+    """PresenceMap.update registers its observations in one go (presence_map._register_all): the
+    optimiser must end up as bayes_opt's own register() leaves it (points outside the bounds and
+    a duplicate included), with the same suggestion and predictions."""
+    from services.explorer.presence_map import _register_all
+
+    m = PresenceMap(BOUNDS, MapConfig())
+    rng = np.random.default_rng(1)
+    pts = np.vstack([rng.uniform(-0.02, 0.32, (40, 2)), [[0.1, 0.1], [0.1, 0.1]]])
+    y = np.where(rng.random(len(pts)) < 0.2, 7.0, 0.0)
+    one, bulk = m._optimizer(), m._optimizer()
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for (px, py), t in zip(pts, y):
+            one.register(params={"x": px, "y": py}, target=float(t))
+        _register_all(bulk, pts, y)
+        s1, s2 = one.suggest(), bulk.suggest()
+    assert np.array_equal(one._space.params, bulk._space.params)
+    assert np.array_equal(one._space.target, bulk._space.target)
+    assert one._space._cache == bulk._space._cache
+    assert one._space.n_duplicate_points == bulk._space.n_duplicate_points == 1
+    assert s1 == s2
+    grid = m.grid.points()
+    a = one.predict([{"x": px, "y": py} for px, py in grid], return_std=True, fit_gp=False)
+    b = bulk._gp.predict(grid, return_std=True)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
