@@ -121,6 +121,7 @@ def run_job(job: dict) -> dict:
 
     t0 = time.perf_counter()
     scene, world, config, planner = build_job(job)
+    budget = config.max_slides
     truth = rasterize(truth_shapes(scene), planner.map.grid)
     ious, first_alarm, trace = {}, None, []
 
