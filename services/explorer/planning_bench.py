@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 TOL = 1e-9
-GOLDEN_DIR = os.path.join(os.path.dirname(__file__), "..", "..", "tests", "data", "explorer_golden")
+GOLDEN_DIR = os.path.normpath(os.path.join(os.path.dirname(__file__), "..", "..", "tests", "data", "explorer_golden"))
 
 
 class DecisionMismatch(AssertionError):
