@@ -470,8 +470,16 @@ class SimWorldCommand(Message):
     packing: float | None = None
 
 
+class SimFaultCommand(Message):
+    """Fault-injection harness -> sim: make the simulated hardware misbehave (sim-only key).
+    freeze_sensor: the F/T sensor repeats its last reading for `duration_s` of wall time."""
+    SCHEMA: ClassVar[str] = "grains.SimFaultCommand"
+    kind: Literal["freeze_sensor"]
+    duration_s: float = 3.0
+
+
 ALL_MESSAGES: tuple[type[Message], ...] = (
-    SimWorldCommand,
+    SimWorldCommand, SimFaultCommand,
     ClockTick, FlowAck, WrenchSample, ProbeState, RakeCommand, RakeResult, StopCommand,
     JammingAlarm, CalibrationInfo, DetectorStatus, DetectorRake, DetectorRefit, CalibrationUpload, ExplorationObservation, MapSummary, ExploreCommand,
     ExploreStatus, Heartbeat,

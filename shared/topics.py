@@ -164,6 +164,8 @@ _TOPICS: list[Topic] = [
           "buried objects of the running scene (ground truth)"),
     Topic("sim_world", "sim/control/world", m.SimWorldCommand, COMMAND, None, True, False,
           "harness -> sim: load another scene/material (the arm must be idle)"),
+    Topic("sim_fault", "sim/control/fault", m.SimFaultCommand, COMMAND, None, True, False,
+          "fault-injection harness -> sim: misbehaving simulated hardware (a frozen sensor)"),
 ]
 
 TOPICS: dict[str, Topic] = {t.name: t for t in _TOPICS}

@@ -11,7 +11,7 @@ controller follows shared.trajectory waypoints at 500 Hz) -> RETRACTING -> IDLE,
 RakeResult. Any abort halts the backend at once, in the thread that detected it:
   stop key          -> STOPPED_BY_DETECTOR (sent by jamming_detector) / STOPPED_BY_OPERATOR
   |F_xy| > cap      -> FORCE_LIMIT (checked on every force sample)
-  no force sample for `force_deadline_s` on the service clock or in wall time -> STALE_FORCE
+  no valid force sample for `force_deadline_s` on the service clock or in wall time -> STALE_FORCE
   no detector heartbeat for `detector_deadline_s`, likewise                   -> DETECTOR_DEADMAN
   ft_reader's or jamming_detector's liveliness token gone (a dead process)    -> at once, same outcomes
 Both clocks, because in the sim profile sim time can be held (flow control waits for a consumer):
@@ -130,7 +130,7 @@ class ArmDriverCore:
         self.calibration_rake = False   # the running rake is a calibration rake (no detector needed)
         self._last_state_t_ns: int | None = None
         self._state_lock = threading.Lock()
-        self.counters = {"rakes": 0, "refused": 0, "stops": 0, "aborts": 0, "halts": 0}
+        self.counters = {"rakes": 0, "refused": 0, "stops": 0, "aborts": 0, "halts": 0, "invalid_force": 0}
         backend.on_status(self._on_arm_status)
 
     # --- inputs (bus threads) ---------------------------------------------------------------------
@@ -180,8 +180,13 @@ class ArmDriverCore:
         self._halt(outcome, f"stop from {stop.header.source or '?'}: {stop.reason}")
 
     def on_wrench(self, w: WrenchSample) -> None:
-        self.last_wrench_ns = self.clock.now_ns()
-        self.last_wrench_wall_ns = self.wall_ns()
+        # A sample its reader marks invalid (frozen sensor, overload) is no evidence of a working
+        # sensor: it does not refresh the stale-force deadline; the cap still applies to it.
+        if w.header.valid:
+            self.last_wrench_ns = self.clock.now_ns()
+            self.last_wrench_wall_ns = self.wall_ns()
+        else:
+            self.counters["invalid_force"] += 1
         if self.phase in (RakeState.PENETRATING, RakeState.RAKING) and w.f_xy > self.config.force_limit_n:
             self._halt(RakeOutcome.FORCE_LIMIT,
                        f"|F_xy| {w.f_xy:.2f} N > cap {self.config.force_limit_n:g} N (sample {w.sensor_seq})")

@@ -11,6 +11,8 @@ service clock. Pieces:
                  i.e. the least delayed sample; re-taken when a sample is off by more than
                  `resync_s` (sensor reset, sim restart).
   StaleMonitor   no sample for longer than `stale_after_s` on the service clock -> stale.
+  FrozenMonitor  `frozen_after` consecutive samples with all six channels identical -> frozen (a
+                 stuck sensor or a stuck bus driver: a live FT300 always shows noise in some channel).
   Tare           the bias is the mean of the last N samples taken before the rake's motion began
                  (the arm driver holds the probe still at depth before raking for that purpose).
 """
@@ -59,6 +61,27 @@ class StaleMonitor:
             self.stale_events += 1
         self._was_stale = stale
         return stale
+
+
+@dataclass
+class FrozenMonitor:
+    """A sensor that repeats one value: from the `frozen_after`-th identical sample on, `feed` says frozen."""
+    frozen_after: int = 16
+    repeats: int = 0              # identical samples in a row so far (after the first)
+    frozen_samples: int = 0
+    frozen_events: int = 0
+    _last: tuple | None = None
+
+    def feed(self, wrench) -> bool:
+        values = tuple(float(v) for v in wrench)
+        self.repeats = self.repeats + 1 if values == self._last else 0
+        self._last = values
+        frozen = self.frozen_after > 0 and self.repeats + 1 >= self.frozen_after
+        if frozen:
+            self.frozen_samples += 1
+            if self.repeats + 1 == self.frozen_after:
+                self.frozen_events += 1
+        return frozen
 
 
 @dataclass

@@ -8,8 +8,9 @@ Publishes:  rover/ft/wrench (WrenchSample) per sensor sample, in the sensor's ra
             rover/flow/ft_reader (FlowAck, with `--flow-ack`) every `--ack-every` samples and at
             least every 0.1 s, so a faster-than-real-time simulator waits for it;
             heartbeat counters: samples, lost (counter gaps), gaps, bad_frames, incomplete,
-            stale_events, tares, time_resyncs; ready=False while no sample came for
-            `--stale-after-s` on the service clock.
+            stale_events, tares, time_resyncs, frozen_samples, frozen_events; ready=False while no
+            sample came for `--stale-after-s` on the service clock or while the sensor is frozen
+            (`--frozen-after` identical samples in a row: those samples go out with valid=False).
 The receive loop is a plain `recv(timeout)` loop in the service thread (no Notifier: nothing to
 stop before the bus shuts down, and exactly one reader of the bus).
 """
@@ -21,7 +22,7 @@ import sys
 
 import can
 
-from services.ft_reader.core import FrameDecoder, SensorTimeMap, StaleMonitor, Tare
+from services.ft_reader.core import FrameDecoder, FrozenMonitor, SensorTimeMap, StaleMonitor, Tare
 from shared.lifecycle import Service, run_service
 from shared.flow import FlowAcker
 from shared.messages import RakeState, WrenchSample
@@ -39,6 +40,8 @@ class FtReader(Service):
         p.add_argument("--can-channel", default="can0")
         p.add_argument("--stale-after-s", type=float, default=0.1, help="no sample for this long -> not ready")
         p.add_argument("--tare-samples", type=int, default=16)
+        p.add_argument("--frozen-after", type=int, default=16,
+                       help="this many identical samples in a row mark the sensor frozen (0: never)")
         p.add_argument("--flow-ack", action="store_true", help="publish FlowAck (sim profile back-pressure)")
         p.add_argument("--ack-every", type=int, default=4, help="must stay below the sim's --flow-lag")
 
@@ -48,6 +51,8 @@ class FtReader(Service):
         self.timemap = SensorTimeMap()
         self.stale = StaleMonitor(a.stale_after_s)
         self.tare = Tare(a.tare_samples)
+        self.frozen = FrozenMonitor(a.frozen_after)
+        self._is_frozen = False
         self.rake_id: int | None = None
         self._raking = False
         self.last_seq = 0
@@ -71,24 +76,29 @@ class FtReader(Service):
         now = self.clock.now_ns()
         sample_ns = self.timemap.to_bus_ns(raw.sensor_ns, now)
         self.stale.sample(now)
-        self.tare.record(sample_ns, raw.wrench)
+        self._is_frozen = self.frozen.feed(raw.wrench)
+        if not self._is_frozen:     # a stuck value must not become the bias either
+            self.tare.record(sample_ns, raw.wrench)
         fx, fy, fz, tx, ty, tz = (float(v) for v in self.tare.apply(raw.wrench))
         self.pub_wrench.put(WrenchSample(fx=fx, fy=fy, fz=fz, tx=tx, ty=ty, tz=tz, f_xy=math.hypot(fx, fy),
                                          sample_ns=sample_ns, sensor_seq=raw.seq, tared=self.tare.tared,
-                                         rake_id=self.rake_id), valid=not raw.overload)
+                                         rake_id=self.rake_id), valid=not (raw.overload or self._is_frozen))
         self.last_seq = raw.seq
         if self.acker is not None:
             self.acker.processed(raw.seq)
 
     def _update_health(self) -> None:
         stale = self.stale.is_stale(self.clock.now_ns())
-        self.ready = not stale
-        self.detail = "no sample for > %.2f s" % self.args.stale_after_s if stale else "streaming"
+        self.ready = not stale and not self._is_frozen
+        self.detail = ("no sample for > %.2f s" % self.args.stale_after_s if stale
+                       else "frozen: the same value %d times in a row" % (self.frozen.repeats + 1) if self._is_frozen
+                       else "streaming")
         s = self.decoder.stats
         self.counters.update(samples=s.samples, lost=s.lost, gaps=s.gaps, bad_frames=s.bad_frames,
                              incomplete=s.incomplete, out_of_order=s.out_of_order,
                              stale_events=self.stale.stale_events, tares=self.tare.tares,
-                             short_tares=self.tare.short_tares, time_resyncs=self.timemap.resyncs)
+                             short_tares=self.tare.short_tares, time_resyncs=self.timemap.resyncs,
+                             frozen_samples=self.frozen.frozen_samples, frozen_events=self.frozen.frozen_events)
 
     def run(self) -> None:
         while not self.stop.is_set():

@@ -12,6 +12,8 @@ It stands in for hardware and speaks as the hardware does:
                   (50 ms at rest), at most every 2 ms of wall time
   ground truth    sim/truth/probe (TruthSample) per sensor sample while the probe is in the bed,
                   sim/truth/scene (SceneTruth) at start and every 5 s of wall time
+  fault hook      sim/control/fault (SimFaultCommand, from the fault-injection bench): freeze_sensor
+                  repeats the sensor's last reading for a while (a stuck sensor, counted frozen_sensor)
 Flow control: subscribes rover/flow/* (FlowAck). With `--flow-consumers a,b` the sim never emits
 sensor sample n while some listed consumer has acknowledged less than n - `--flow-lag` (a consumer
 that joins or restarts counts as caught up at that moment; consumers ack at least every 0.1 s); so
@@ -113,13 +115,17 @@ class Sim(Service):
         self._wake = threading.Event()      # a command arrived: the paced loop stops waiting
         self.bus.subscribe("arm_hw_cmd", self._on_cmd)
         self.bus.subscribe("sim_world", lambda cmd, _k: self._world_requests.append(cmd))
+        self._frozen_until = 0.0                 # wall monotonic: the sensor repeats itself until then
+        self._last_measured = None
+        self.bus.subscribe("sim_fault", self._on_fault)
         self.bus.subscribe("flow_ack", lambda ack, _k: self.gate.on_ack(ack.consumer, ack.last_seq))
         for c in consumers:     # a dead consumer releases the gate at once
             self.bus.liveliness_subscribe(f"{LIVELINESS_PREFIX}/{c}",
                                           lambda _key, alive, c=c: self.gate.on_liveliness(c, alive))
         self.sensor_seq = 0
         self._phys_xy: tuple[float, float] | None = None
-        self.counters.update(sensor_samples=0, can_errors=0, flow_waits=0, flow_releases=0, halts=0, slips=0)
+        self.counters.update(sensor_samples=0, can_errors=0, flow_waits=0, flow_releases=0, halts=0, slips=0,
+                             frozen_sensor=0)
 
     @staticmethod
     def _build_bed(scene_name, material, seed, planet, packing):
@@ -150,6 +156,11 @@ class Sim(Service):
         self._phys_xy = None
         log.info("world is now %s (%s, %s)", self.scene.name, self.scene.material.name, self.planet)
         self._publish_scene()
+
+    def _on_fault(self, cmd, _key) -> None:
+        if cmd.kind == "freeze_sensor":
+            log.warning("fault injected: the F/T sensor freezes for %.1f s", cmd.duration_s)
+            self._frozen_until = time.monotonic() + cmd.duration_s
 
     # --- arm link -------------------------------------------------------------------------------
     def _on_cmd(self, cmd, _key) -> None:
@@ -186,6 +197,10 @@ class Sim(Service):
             wrench = np.zeros(6)
         self.sensor_seq += 1
         measured = self.sensor.measure(wrench, t_ns / 1e9)
+        if self._last_measured is not None and time.monotonic() < self._frozen_until:
+            measured = self._last_measured
+            self.counters["frozen_sensor"] += 1
+        self._last_measured = measured
         for frame in self.encoder.frames(self.sensor_seq, t_ns // 1000, measured):
             try:
                 self.canbus.send(frame)

@@ -38,6 +38,7 @@ def example(topic: T.Topic, i: int = 0) -> m.Message:
                                                    x_init=(0.11, 0.11)),
         m.ExploreStatus: lambda: m.ExploreStatus(explore_id=i, state="running", slides_done=i, slides_budget=5),
         m.SimWorldCommand: lambda: m.SimWorldCommand(scene="sandbox_square", material="sand", seed=i),
+        m.SimFaultCommand: lambda: m.SimFaultCommand(kind="freeze_sensor", duration_s=float(i)),
         m.ExplorationObservation: lambda: m.ExplorationObservation(x=x, y=0.2, value=7.0, slide=i),
         m.MapSummary: lambda: m.MapSummary(x0=0.0, y0=0.0, dx=0.1, nx=2, ny=2, mean=[0.0, 1.0, 2.0, 3.0],
                                            var=[1.0] * 4, slides_done=i, slides_budget=10, observations=4,

@@ -60,6 +60,7 @@ class World:
         self.wall_offset_ns = 0         # the driver's wall clock runs with sim time, plus this
         self.stop = threading.Event()
         self.seq = 0
+        self.force_valid = True         # False: samples flagged untrustworthy (a frozen sensor)
         self.thread = threading.Thread(target=self._loop, daemon=True)
 
     def _loop(self):
@@ -76,7 +77,8 @@ class World:
             if tick % 8 == 0 and self.feed_force:
                 self.seq += 1
                 self.pub_wrench.put(WrenchSample(fx=self.force_n, fy=0, fz=0, tx=0, ty=0, tz=0, f_xy=self.force_n,
-                                                 sample_ns=self.clock.now_ns(), sensor_seq=self.seq, tared=True))
+                                                 sample_ns=self.clock.now_ns(), sensor_seq=self.seq, tared=True),
+                                    valid=self.force_valid)
             if tick % 100 == 0 and self.detector_alive:
                 self.pub_hb.put(Heartbeat(service="jamming_detector", pid=1, uptime_s=1.0, ready=self.detector_ready))
             lag = wall0 + tick * 0.002 / self.speedup - time.monotonic()
@@ -186,6 +188,15 @@ def test_stale_force_halts(rig):
     _wait_raking(rig, 4)
     rig.world.feed_force = False
     res = _result(rig, 4)
+    assert res.outcome == RakeOutcome.STALE_FORCE
+    assert rig.world.arm.halt_cmd_id is not None
+
+
+def test_samples_flagged_invalid_halt_like_no_samples(rig):
+    _rake(rig, 14)
+    _wait_raking(rig, 14)
+    rig.world.force_valid = False     # ft_reader flags a frozen sensor's samples invalid
+    res = _result(rig, 14)
     assert res.outcome == RakeOutcome.STALE_FORCE
     assert rig.world.arm.halt_cmd_id is not None
 

@@ -7,7 +7,7 @@ import can
 import numpy as np
 import pytest
 
-from services.ft_reader.core import FrameDecoder, SensorTimeMap, StaleMonitor, Tare, unwrap
+from services.ft_reader.core import FrameDecoder, FrozenMonitor, SensorTimeMap, StaleMonitor, Tare, unwrap
 from services.ft_reader.main import FtReader
 from services.sim.hardware import FtCanEncoder
 from shared.bus import FakeNetwork
@@ -46,6 +46,18 @@ def test_a_sample_missing_a_frame_is_dropped_not_misread():
     assert dec.feed(0x7FF, b"\0" * 8) is None and dec.stats.bad_frames == 1
 
 
+def test_frozen_monitor_flags_a_repeated_value_and_recovers():
+    mon = FrozenMonitor(frozen_after=4)
+    rng = np.random.default_rng(0)
+    assert not any(mon.feed(rng.normal(size=6)) for _ in range(50))     # noise never repeats
+    stuck = rng.normal(size=6)
+    flags = [mon.feed(stuck) for _ in range(6)]
+    assert flags == [False, False, False, True, True, True]             # the 4th identical sample on
+    assert (mon.frozen_samples, mon.frozen_events) == (3, 1)
+    assert not mon.feed(stuck + 1e-3)                                    # a new value: trusted again
+    assert FrozenMonitor(frozen_after=0).feed(stuck) is False
+
+
 def test_stale_monitor():
     st = StaleMonitor(stale_after_s=0.1)
     assert st.is_stale(0)
@@ -78,7 +90,7 @@ def reader():
     clock = ManualClock(1_000_000_000)
     bus = net.bus("ft_reader", clock)
     stop = threading.Event()
-    args = argparse.Namespace(can_interface="virtual", can_channel=f"ft{id(net)}", stale_after_s=0.1,
+    args = argparse.Namespace(can_interface="virtual", can_channel=f"ft{id(net)}", stale_after_s=0.1, frozen_after=16,
                               tare_samples=4, flow_ack=True, ack_every=2)
     svc = FtReader(bus, stop, args)
     svc.setup()
