@@ -279,7 +279,22 @@ class ArmDriverCore:
         self._emit_state()      # every transition goes out at once
 
     # --- execution (worker thread) ----------------------------------------------------------------
+    def recover_at_start(self) -> bool:
+        """A driver (re)started with the probe still in the bed or moving (its predecessor died
+        mid-rake): halt and retract before taking any command. True if it had to."""
+        st = self.backend.status()
+        if st is None or (st.z >= 0 and st.mode not in MOVING_MODES):
+            return False
+        log.warning("arm found %s at z=%.3f m at start: halting and retracting", st.mode, st.z)
+        self.backend.halt()
+        self.counters["start_recoveries"] = self.counters.get("start_recoveries", 0) + 1
+        if not self.backend.retract(timeout_s=10.0):
+            log.error("retract at start did not finish")
+        self._emit_state()
+        return True
+
     def run(self, stop: threading.Event) -> None:
+        self.recover_at_start()
         while not stop.is_set():
             try:
                 cmd, wp = self._queue.get(timeout=0.05)

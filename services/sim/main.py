@@ -4,7 +4,8 @@ It stands in for hardware and speaks as the hardware does:
   arm controller  subscribes rover/hw/arm/cmd (ArmHwCommand), publishes rover/hw/arm/state
                   (ArmHwState) every 2 ms control tick while the arm moves (capped at 1 kHz wall
                   when faster than real time), every 20 ms at rest; always at once after a halt
-                  or a mode change
+                  or a mode change; halts by itself when the arm driver's liveliness token goes
+                  (rover/alive/arm_driver: a dead driver, or the router between them gone)
   F/T sensor      three CAN frames per sample (shared/ft300.dbc) on a python-can bus, by default
                   the grains_loopback TCP hub; the sensor model and the physics run at the sensor
                   rate (at most one sample per control tick, so <= 500 Hz)
@@ -36,7 +37,7 @@ import numpy as np
 from shared.clock import ManualClock, SimClock
 from shared.flow import FlowGate
 from shared.lifecycle import Service, run_service
-from shared.messages import ArmHwState, ClockTick, SceneTruth, SimWorldCommand, TruthSample
+from shared.messages import ArmHwCommand, ArmHwState, ClockTick, SceneTruth, SimWorldCommand, TruthSample
 from shared.topics import LIVELINESS_PREFIX
 
 log = logging.getLogger("grains.sim")
@@ -119,13 +120,16 @@ class Sim(Service):
         self._last_measured = None
         self.bus.subscribe("sim_fault", self._on_fault)
         self.bus.subscribe("flow_ack", lambda ack, _k: self.gate.on_ack(ack.consumer, ack.last_seq))
+        # The controller's own watchdog (a UR stops when its RTDE control client goes away): the arm
+        # driver's liveliness token gone (a dead driver, or our router gone) halts any motion.
+        self.bus.liveliness_subscribe(f"{LIVELINESS_PREFIX}/arm_driver", self._on_driver_liveliness)
         for c in consumers:     # a dead consumer releases the gate at once
             self.bus.liveliness_subscribe(f"{LIVELINESS_PREFIX}/{c}",
                                           lambda _key, alive, c=c: self.gate.on_liveliness(c, alive))
         self.sensor_seq = 0
         self._phys_xy: tuple[float, float] | None = None
         self.counters.update(sensor_samples=0, can_errors=0, flow_waits=0, flow_releases=0, halts=0, slips=0,
-                             frozen_sensor=0)
+                             frozen_sensor=0, driver_lost_halts=0)
 
     @staticmethod
     def _build_bed(scene_name, material, seed, planet, packing):
@@ -170,6 +174,13 @@ class Sim(Service):
             # The halt took effect now: report it at once, not at the next tick.
             self.counters["halts"] += 1
             self._publish_state()
+
+    def _on_driver_liveliness(self, _key, alive: bool) -> None:
+        if alive or self.arm.mode not in MOVING_MODES:
+            return
+        log.warning("arm_driver is gone (liveliness lost) while the arm is %s: halting", self.arm.mode)
+        self.counters["driver_lost_halts"] += 1
+        self._on_cmd(ArmHwCommand(cmd_id=self.arm.last_cmd_id, op="halt"), "")
 
     def _publish_state(self) -> None:
         with self._state_lock:

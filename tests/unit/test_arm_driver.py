@@ -315,3 +315,17 @@ def test_calibration_rake_needs_no_armed_detector_inside_the_container(rig):
     assert _result(rig, 22).outcome == RakeOutcome.REACHED_GOAL
     _rake(rig, 23, goal=(0.12, 0.1), mv=1.0)          # a survey rake still needs the detector
     assert _result(rig, 23).outcome == RakeOutcome.DETECTOR_NOT_ARMED
+
+
+def test_a_restarted_driver_retracts_a_probe_left_in_the_bed(rig):
+    """Its predecessor died mid-rake: the new driver halts and retracts before taking commands."""
+    _rake(rig, 15)
+    _wait_raking(rig, 15)
+    backend = SimArmBackend(rig.net.bus("arm_driver", rig.world.clock))
+    backend.connect(timeout_s=5.0)
+    fresh = ArmDriverCore(backend, rig.world.clock, lambda _m: None, lambda _m: None)
+    assert fresh.recover_at_start()
+    assert rig.world.arm.halt_cmd_id is not None
+    _wait(lambda: not rig.world.arm.buried and rig.world.arm.mode == "idle" and rig.world.arm.z >= 0,
+          "the probe out of the bed")
+    assert not fresh.recover_at_start()     # nothing left to recover

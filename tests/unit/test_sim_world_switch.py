@@ -1,4 +1,4 @@
-"""The sim replaces its world on a SimWorldCommand, only while the arm is idle."""
+"""The sim replaces its world on a SimWorldCommand, only while the arm is idle; its controller halts without a driver."""
 import argparse
 import threading
 
@@ -44,5 +44,20 @@ def test_world_switch_waits_while_the_probe_is_buried():
         sim._world_requests.append(SimWorldCommand(scene="sandbox_square"))
         sim._switch_world()
         assert sim._world_requests and sim.scene.name == "sample_container"
+    finally:
+        sim.close()
+
+
+def test_the_controller_halts_when_the_arm_driver_is_gone():
+    """Like a UR whose RTDE control client vanished: no motion goes on without its driver."""
+    net = FakeNetwork()
+    sim = _sim(net)
+    try:
+        driver = net.bus("arm_driver")
+        driver.liveliness_token("rover/alive/arm_driver")
+        sim.arm.mode = "moving"
+        driver.close()
+        assert sim.arm.mode == "halted" and sim.counters["driver_lost_halts"] == 1
+        assert net.messages("arm_hw_state")[-1].mode == "halted"     # reported at once
     finally:
         sim.close()

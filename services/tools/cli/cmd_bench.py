@@ -20,6 +20,7 @@ BENCHES: dict[str, str] = {
     "explore": "services.tools.bench.explore:bench_explore",
     "proximity": "services.tools.bench.proximity:bench_proximity",
     "graph": "services.tools.bench.graph:bench_graph",
+    "faults": "services.tools.bench.faults:bench_faults",
 }
 
 
