@@ -162,6 +162,26 @@ class McapRecorder:
         if self._writer is not None:
             self._close()
 
+    def abandon(self) -> None:
+        """Give up the open file without finishing it (a write failed: disk full). What reached the
+        disk stays readable up to its last complete chunk (`grains bag recover`); the next write
+        opens a new file."""
+        if self._file is not None:
+            try:
+                self._file.close()
+            except OSError:
+                pass
+        self._writer, self._file = None, None
+        self._unflushed = 0
+
+    def note_progress(self, key: str, payload: bytes) -> None:
+        """Advance the progress fields for a record that is dropped, not written (so flow acks go on)."""
+        topic = self._topic(key)
+        progress = self._progress.get(topic.name) if topic is not None else None
+        m = progress.search(payload) if progress is not None else None
+        if m is not None:
+            self.stats.progress[topic.name] = int(m.group(1))
+
     # --- introspection ----------------------------------------------------------------------------
     @property
     def current_path(self) -> Path | None:

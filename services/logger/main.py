@@ -10,7 +10,11 @@ Publishes: `flow_ack` (consumer "logger", stream "wrench", last_seq = the `senso
   wrench sample written, the counter the simulator's flow gate and ft_reader's own ack use) so a
   faster-than-real-time simulator can wait for the logger (list "logger" in its --flow-consumers), and its
   heartbeat with counters written / dropped / queue_depth / queue_high_water / rejected / files /
-  bytes.
+  bytes, write_errors, dropped_disk_full.
+Disk full (any OSError writing a file): the file is given up where it stands (readable up to its
+  last complete chunk; `grains bag recover`), heartbeat ready=False with the error in its detail,
+  records are dropped and counted (dropped_disk_full) while the flow acks go on, so nothing else
+  stops; every `--retry-s` a new file is tried.
 Files: `--out DIR/grains_<start>_<NNN>.mcap` (see services/logger/core.py for the layout); on
   SIGINT/SIGTERM the queue is drained and every file is finished (summary + indexes). A file whose
   writer died is salvaged with `grains bag recover`.
@@ -45,6 +49,7 @@ class Logger(Service):
         parser.add_argument("--flush-s", type=float, default=DEFAULT_FLUSH_S,
                             help="close the open chunk after this long: the most a crash can lose")
         parser.add_argument("--queue", type=int, default=100_000, help="receive queue capacity (records)")
+        parser.add_argument("--retry-s", type=float, default=5.0, help="after a write error (disk full), try a new file this often")
 
     def setup(self) -> None:
         a = self.args
@@ -57,14 +62,33 @@ class Logger(Service):
         self._ack = self.bus.publisher("flow_ack", consumer=self.name)
         self._acked_seq = 0
         self._last_ack = 0.0
+        self.write_errors = 0
+        self.dropped_disk_full = 0
+        self._disk_error: str | None = None
+        self._retry_at = 0.0
         self.detail = f"recording to {a.out}"
         log.info("logger: recording %d topics to %s", len(self._subs), a.out)
 
     def run(self) -> None:
         while not self.stop.is_set():
-            self.ingest.drain_into(self.recorder, timeout_s=0.05)
+            if self._disk_error is not None and time.monotonic() >= self._retry_at:
+                self._disk_error = None          # try again: the next record opens a new file
+            try:
+                self.ingest.drain_into(self.recorder if self._disk_error is None else _Discard(self),
+                                       timeout_s=0.05)
+            except OSError as exc:
+                self._on_write_error(exc)
             self._maybe_ack()
             self._update_counters()
+
+    def _on_write_error(self, exc: OSError) -> None:
+        self.write_errors += 1
+        self.dropped_disk_full += 1              # the record whose write failed
+        self._disk_error = f"{exc.strerror or exc}"
+        self._retry_at = time.monotonic() + self.args.retry_s
+        log.error("logger: writing %s failed (%s): file given up, dropping records, retry in %.0f s",
+                  self.recorder.current_path, exc, self.args.retry_s)
+        self.recorder.abandon()
 
     def _maybe_ack(self, force: bool = False) -> None:
         seq = self.recorder.stats.progress.get(ACK_STREAM, 0)
@@ -81,8 +105,13 @@ class Logger(Service):
             written=st.written, dropped=q.dropped, queue_depth=q.depth(), queue_high_water=q.high_water,
             queue_capacity=q.maxsize, rejected=st.rejected + st.unknown_key, files=st.files,
             bytes=self.recorder.bytes_written())
+        self.counters.update(write_errors=self.write_errors, dropped_disk_full=self.dropped_disk_full)
         path = self.recorder.current_path
-        self.detail = f"recording to {path}" if path else f"waiting for messages ({self.args.out})"
+        self.ready = self._disk_error is None
+        if self._disk_error is not None:
+            self.detail = f"write failed ({self._disk_error}): dropping records"
+        else:
+            self.detail = f"recording to {path}" if path else f"waiting for messages ({self.args.out})"
 
     def close(self) -> None:
         for sub in self._subs:           # stop intake, then write what is already queued
@@ -90,14 +119,32 @@ class Logger(Service):
                 sub.undeclare()
             except Exception:
                 pass
-        while self.ingest.drain_into(self.recorder, timeout_s=0.0):
-            pass
+        try:
+            while self.ingest.drain_into(self.recorder if self._disk_error is None else _Discard(self), timeout_s=0.0):
+                pass
+            self.recorder.finish()
+        except OSError as exc:
+            self._on_write_error(exc)
         self._maybe_ack(force=True)
-        self.recorder.finish()
         self._update_counters()
         log.info("logger: %d messages in %d file(s), %d dropped, %d rejected: %s",
                  self.recorder.stats.written, self.recorder.stats.files, self.ingest.dropped,
                  self.recorder.stats.rejected, ", ".join(str(p) for p in self.recorder.paths))
+
+
+class _Discard:
+    """The recorder's stand-in while the disk is full: counts the record, keeps the flow ack's progress."""
+
+    def __init__(self, logger: Logger):
+        self.logger = logger
+
+    def write(self, key: str, payload: bytes, _log_time_ns: int) -> bool:
+        self.logger.dropped_disk_full += 1
+        self.logger.recorder.note_progress(key, payload)
+        return False
+
+    def tick(self, _now_ns: int) -> bool:
+        return False
 
 
 def main(argv: list[str] | None = None) -> int:

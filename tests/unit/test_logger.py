@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import argparse
+import errno
 import json
 import re
 import shutil
@@ -137,7 +138,7 @@ def test_ingest_queue_counts_drops_and_high_water():
 
 
 def _logger_args(out, **kw):
-    base = dict(out=str(out), rotate_mb=0.0, rotate_s=0.0, chunk_kib=32.0, flush_s=0.25, queue=1000)
+    base = dict(out=str(out), rotate_mb=0.0, rotate_s=0.0, chunk_kib=32.0, flush_s=0.25, queue=1000, retry_s=5.0)
     return argparse.Namespace(**{**base, **kw})
 
 
@@ -203,3 +204,46 @@ def test_writer_loop_flushes_on_time_without_new_messages(tmp_path):
         stop.set()
         runner.join(5.0)
         svc.close()
+
+
+class _SmallDisk:
+    """A file that refuses to grow past `limit` bytes, as on a full disk (or under RLIMIT_FSIZE)."""
+
+    def __init__(self, path, limit):
+        self._f, self._limit = open(path, "wb"), limit
+
+    def write(self, data):
+        if self._f.tell() + len(data) > self._limit:
+            raise OSError(errno.EFBIG, "File too large")
+        return self._f.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self._f, name)
+
+
+def test_a_full_disk_is_reported_the_file_stays_readable_and_acks_go_on(tmp_path, monkeypatch):
+    import shared.mcap_writer as mw
+    monkeypatch.setattr(mw, "open", lambda path, mode: _SmallDisk(path, 6000), raising=False)
+    net = FakeNetwork()
+    stop = threading.Event()
+    svc = Logger(net.bus("logger"), stop, _logger_args(tmp_path, chunk_kib=1.0, flush_s=0.01, retry_s=1e6))
+    svc.setup()
+    runner = threading.Thread(target=svc.run)
+    runner.start()
+    pub = net.bus("ft_reader").publisher("wrench")
+    try:
+        for i in range(1, 401):
+            pub.put(WrenchSample(fx=i, fy=0, fz=0, tx=0, ty=0, tz=0, f_xy=i, sample_ns=i, sensor_seq=i))
+        wait_until(lambda: svc.counters.get("write_errors", 0) >= 1, 5.0, what="the write error")
+        wait_until(lambda: any(a.last_seq == 400 for a in net.messages("flow_ack")), 5.0,
+                   what="acks up to the last sample despite the full disk")
+    finally:
+        stop.set()
+        runner.join(5.0)
+        svc.close()
+    hb = svc.heartbeat()
+    assert not hb.ready and "File too large" in hb.detail
+    assert hb.counters["dropped_disk_full"] > 0
+    assert svc.counters["written"] + hb.counters["dropped_disk_full"] >= 400
+    [path] = svc.recorder.paths
+    assert bag.recover(path, tmp_path / "rec.mcap").messages > 0      # what reached the disk is readable
