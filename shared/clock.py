@@ -44,6 +44,11 @@ class WallClock:
         return self.sleep_until(self.now_ns() + int(dt_s * 1e9), stop)
 
 
+# Consecutive ticks are 10-50 ms of sim time apart (a few hundred ms when the sim races at --speed 0):
+# a tick further ahead than this did not come from the running sim.
+MAX_TICK_JUMP_NS = 10_000_000_000
+
+
 class SimClock:
     """Time as published by the simulator. Until the first tick, now_ns() is 0.
 
@@ -58,9 +63,20 @@ class SimClock:
         self._cond = threading.Condition()
         self._max_wait_s = max_wait_s
         self.speed = 1.0
+        self.counters: dict[str, int] = {}     # rejected ticks (heartbeat counters)
 
     def on_tick(self, tick) -> None:
-        self.advance_to(tick.sim_time_ns, getattr(tick, "speed", 1.0))
+        """A ClockTick from the bus. Time never goes back (a tick behind is counted and ignored), and
+        after the first tick a jump ahead of more than MAX_TICK_JUMP_NS is a rogue or corrupt tick:
+        counted and ignored (one bad tick would otherwise stop every service's clock until the sim
+        caught up with it)."""
+        t = tick.sim_time_ns
+        if self._t_ns and t > self._t_ns + MAX_TICK_JUMP_NS:
+            self.counters["clock_jumps_rejected"] = self.counters.get("clock_jumps_rejected", 0) + 1
+            return
+        if t < self._t_ns:
+            self.counters["clock_backward_ticks"] = self.counters.get("clock_backward_ticks", 0) + 1
+        self.advance_to(t, getattr(tick, "speed", 1.0))
 
     def advance_to(self, t_ns: int, speed: float = 1.0) -> None:
         with self._cond:

@@ -20,6 +20,7 @@ TORQUE_FULL_SCALE_NM = 32.767
 SEQ_MODULO = 1 << 16
 SENSOR_TIME_MODULO_US = 1 << 32
 TIME_MODULO_US = SENSOR_TIME_MODULO_US
+REORDER_WINDOW = 64             # a sample at most this far behind the newest is late (dropped), not a reset
 
 
 class FtCanEncoder:
@@ -74,6 +75,7 @@ class DecoderStats:
     out_of_order: int = 0
     bad_frames: int = 0         # undecodable or unknown frames
     incomplete: int = 0         # samples dropped because a frame of them went missing
+    resets: int = 0             # the counter jumped far back: a sensor restart, decoding starts over
 
 
 class FrameDecoder:
@@ -116,9 +118,16 @@ class FrameDecoder:
             return None
         seq = unwrap(self._last_seq, raw_seq, SEQ_MODULO)
         if self._last_seq is not None:
-            if seq <= self._last_seq:
+            if self._last_seq - seq > REORDER_WINDOW:
+                # far behind: the sensor (or the sim standing in for it) restarted its counter.
+                # Start over from here; dropping everything until the old count came back would
+                # blind the reader for as long as the sensor had run.
+                self.stats.resets += 1
+                self._last_seq, self._last_time_us, seq = None, None, raw_seq
+            elif seq <= self._last_seq:
                 self.stats.out_of_order += 1
                 return None
+        if self._last_seq is not None:
             if seq > self._last_seq + 1:
                 self.stats.gaps += 1
                 self.stats.lost += seq - self._last_seq - 1

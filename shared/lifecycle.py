@@ -65,7 +65,8 @@ class Service:
     def heartbeat(self) -> Heartbeat:
         return Heartbeat(service=self.name, pid=os.getpid(), uptime_s=time.monotonic() - self.started_mono,
                          ready=self.ready, detail=self.detail, rejected=self.bus.stats.rejected_total,
-                         published=dict(self.bus.stats.published), counters=dict(self.counters))
+                         published=dict(self.bus.stats.published),
+                         counters={**getattr(self.clock, "counters", {}), **self.counters})
 
 
 def common_parser(service_cls: type[Service]) -> argparse.ArgumentParser:

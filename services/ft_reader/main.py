@@ -95,7 +95,7 @@ class FtReader(Service):
                        else "streaming")
         s = self.decoder.stats
         self.counters.update(samples=s.samples, lost=s.lost, gaps=s.gaps, bad_frames=s.bad_frames,
-                             incomplete=s.incomplete, out_of_order=s.out_of_order,
+                             incomplete=s.incomplete, out_of_order=s.out_of_order, resets=s.resets,
                              stale_events=self.stale.stale_events, tares=self.tare.tares,
                              short_tares=self.tare.short_tares, time_resyncs=self.timemap.resyncs,
                              frozen_samples=self.frozen.frozen_samples, frozen_events=self.frozen.frozen_events)

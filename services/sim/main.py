@@ -58,6 +58,8 @@ MAX_SUBSTEP_M = 0.001               # physics substeps of <= 1 mm between sensor
 # that thinks for 2 s sees 2 s pass (not minutes), and an idle graph costs what it costs at 1x.
 REST_SPEED = 1.0
 MOVING_MODES = ("penetrating", "moving", "retracting")
+RESUME_WAIT_S = 1.5                 # services heartbeat at least once a wall second
+RESUME_MARGIN_NS = 100_000_000      # start a little after the newest time any service saw
 
 
 class Sim(Service):
@@ -228,7 +230,33 @@ class Sim(Service):
                                       planet=str(self.planet), objects=[o.to_dict() for o in self.scene.objects]))
 
     # --- the world loop ---------------------------------------------------------------------------
+    def _resume_graph_time(self, wait_s: float = RESUME_WAIT_S) -> None:
+        """A restarted sim must not take the graph back to t=0: every service keeps the newest sim time
+        it saw (SimClock never goes back) and would ignore our clock until it caught up. If other
+        services are alive, start from the newest stamp on their heartbeats (one a wall second at least)."""
+        own = f"{LIVELINESS_PREFIX}/{self.name}"
+        if not [k for k in self.bus.liveliness_get(f"{LIVELINESS_PREFIX}/*") if k != own]:
+            return
+        newest = [0]
+        heard = threading.Event()
+
+        def on_heartbeat(hb, _key):
+            if hb.service != self.name and hb.header.stamp_ns > 0:
+                newest[0] = max(newest[0], hb.header.stamp_ns)
+                heard.set()
+        sub = self.bus.subscribe("heartbeat", on_heartbeat)
+        heard.wait(wait_s)
+        try:
+            sub.undeclare()
+        except Exception:       # a fake bus hands back a plain entry
+            pass
+        if newest[0] > self.clock.now_ns():
+            log.warning("resuming the graph's sim time at %.3f s", newest[0] / 1e9)
+            self.clock.advance_to(newest[0] + RESUME_MARGIN_NS)
+            self.counters["resumed_at_s"] = round(newest[0] / 1e9, 3)
+
     def run(self) -> None:
+        self._resume_graph_time()
         speed = self.args.speed
         sensor_period_ns = int(round(1e9 / self.args.sensor_rate))
         t = self.clock.now_ns()

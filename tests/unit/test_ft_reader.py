@@ -38,6 +38,17 @@ def test_sequence_gaps_are_counted_across_the_wrap():
     assert dec.stats.samples == 5 and dec.stats.gaps == 1 and dec.stats.lost == 3
 
 
+def test_late_samples_are_dropped_but_a_counter_restart_is_followed():
+    dec, enc = FrameDecoder(), FtCanEncoder()
+    for seq in range(1, 301):
+        _feed(dec, enc, seq, t_us=seq * 16000)
+    assert _feed(dec, enc, 290, t_us=290 * 16000) is None          # a replayed old frame: late
+    assert dec.stats.out_of_order == 1 and dec.stats.resets == 0
+    raw = _feed(dec, enc, 1, t_us=301 * 16000)                        # the sensor (sim) restarted
+    assert raw is not None and raw.seq == 1 and dec.stats.resets == 1
+    assert _feed(dec, enc, 2, t_us=302 * 16000).seq == 2 and dec.stats.gaps == 0
+
+
 def test_a_sample_missing_a_frame_is_dropped_not_misread():
     dec, enc = FrameDecoder(), FtCanEncoder()
     assert _feed(dec, enc, 1, drop=(1,)) is None       # torque frame lost

@@ -80,3 +80,16 @@ def test_sim_clock_sleep_gives_up_after_wall_timeout():
     clock = SimClock(max_wait_s=0.01)
     assert clock.sleep_until(10**18, None, wall_timeout_s=0.05) is True
     assert clock.now_ns() == 0
+
+
+def test_sim_clock_ignores_and_counts_rogue_ticks():
+    from shared.clock import MAX_TICK_JUMP_NS, SimClock
+    from shared.messages import ClockTick
+    clock = SimClock()
+    clock.on_tick(ClockTick(sim_time_ns=500 * 10**9))             # the first tick sets the time
+    clock.on_tick(ClockTick(sim_time_ns=500 * 10**9 + MAX_TICK_JUMP_NS + 1))
+    clock.on_tick(ClockTick(sim_time_ns=400 * 10**9))
+    assert clock.now_ns() == 500 * 10**9
+    assert clock.counters == {"clock_jumps_rejected": 1, "clock_backward_ticks": 1}
+    clock.on_tick(ClockTick(sim_time_ns=500 * 10**9 + 10**7))     # the sim's next tick is taken
+    assert clock.now_ns() == 500 * 10**9 + 10**7

@@ -230,7 +230,8 @@ def run_round(rig: FaultRig, fault: str) -> dict:
     if kind == "kill":
         old = rig.pid(name)
         os.kill(old, signal.SIGKILL)
-        arm_affected = name in ("sim", "ft_reader", "arm_driver", "jamming_detector", "router_rover")
+        # the sim is the arm controller: its motion ends with the process (no halt to measure)
+        arm_affected = name in ("ft_reader", "arm_driver", "jamming_detector", "router_rover")
     elif kind == "sigstop":
         pid = rig.pid("jamming_detector")
         os.kill(pid, signal.SIGSTOP)
@@ -463,13 +464,13 @@ def link_case(outage_s: float, quick: bool) -> dict:
         rig.start_ground()
         wait(lambda: time.monotonic() - t0 > 4.0 + outage_s + 2, outage_s + 30)
         target = max(published) if published else 0
-        out["produced"] = target
+        out["produced_by_outage_end"] = target
         ok = wait(lambda: (lambda s: bool(s) and s[-1] >= target)([x.header.seq for x in rig.ledger()]),
                   120 if not quick else 60)
         seqs = [x.header.seq for x in rig.ledger()]
         out["delivered"] = len(seqs)
         out["in_order_once"] = seqs == list(range(1, len(seqs) + 1))
-        out["lost"] = len(set(range(1, target + 1)) - set(seqs))
+        out["lost"] = len(set(range(1, target + 1)) - set(seqs))     # of those produced by the outage's end
         out["duplicates"] = len(seqs) - len(set(seqs))
         out["drained_s_after_outage"] = round(time.monotonic() - t0 - 4.0 - outage_s, 1) if ok else None
     return out
