@@ -50,8 +50,10 @@ class FlowGate:
     """Back-pressure: sample n waits until every declared consumer acknowledged >= n - lag.
 
     No consumer can hold the sim forever: one whose liveliness token is gone (it died) is released
-    at once, one that has not acked for `release_s` of wall time (hung, or restarted and not acking)
-    is released then; a released consumer rejoins, caught up, with its next ack.
+    at once, one whose acks have not moved on for `release_s` of wall time while the sim waits for
+    it (hung, restarted and not acking, or acking on but waiting for samples that were lost on the
+    way, e.g. while the CAN hub was down) is released then; a released consumer rejoins, caught up,
+    with its next ack.
     """
 
     def __init__(self, consumers: list[str], lag: int, release_s: float = 3.0, monotonic=time.monotonic):
@@ -63,7 +65,7 @@ class FlowGate:
         self._joined: set[str] = set()
         self._released: set[str] = set()
         self._last_raw = {c: 0 for c in consumers}
-        self._last_ack_wall = {c: monotonic() for c in consumers}
+        self._last_ack_wall = {c: monotonic() for c in consumers}   # when its ack last moved on
         self.sent = 0                   # the last sample the sim has emitted
         self._cond = threading.Condition()
         self.waits = 0
@@ -85,12 +87,13 @@ class FlowGate:
         if consumer not in self.acks:
             return
         with self._cond:
-            self._last_ack_wall[consumer] = self._now()
+            before = self.acks[consumer]
             if consumer in self._released:
                 self._released.discard(consumer)
                 self._joined.discard(consumer)      # rejoins below, caught up at this moment
                 log.info("flow control waits for %s again", consumer)
-            if consumer not in self._joined or last_seq < self._last_raw[consumer]:
+            rejoined = consumer not in self._joined or last_seq < self._last_raw[consumer]
+            if rejoined:
                 # A consumer that (re)appears cannot have seen what was sent before: count it as
                 # caught up at this moment, or it would wait for samples the sim never sends.
                 self._joined.add(consumer)
@@ -98,6 +101,8 @@ class FlowGate:
             else:
                 self.acks[consumer] = max(self.acks[consumer], last_seq)
             self._last_raw[consumer] = last_seq
+            if rejoined or self.acks[consumer] > before:
+                self._last_ack_wall[consumer] = self._now()
             self._cond.notify_all()
 
     def wait_for(self, seq: int, stop: threading.Event) -> bool:
@@ -117,5 +122,6 @@ class FlowGate:
                     waited_since, self.waits = now, self.waits + 1
                 for c in slow:
                     if now - max(waited_since, self._last_ack_wall[c]) > self.release_s:
-                        self._release(c, f"no ack for {self.release_s:g} s of wall time (hung?)")
+                        self._release(c, f"its ack has not moved on for {self.release_s:g} s of wall time "
+                                         f"(hung, or waiting for lost samples?)")
                 self._cond.wait(0.1)

@@ -72,3 +72,22 @@ def test_a_hung_consumer_is_released_after_its_wall_deadline_and_rejoins_caught_
     gate.on_ack("detector", 58)
     assert done.wait(5.0)
     th.join(5.0)
+
+
+def test_a_consumer_that_acks_on_without_moving_on_is_released_and_rejoins_caught_up():
+    """The samples it waits for were lost on the way (the CAN hub went down with its host): its
+    idle acks keep repeating the same number. It must not hold the sim forever."""
+    gate, wall = _gate(release_s=3.0)
+    gate.on_ack("detector", 0)
+    gate.on_ack("logger", 0)
+    gate.on_ack("logger", 100)
+    gate.on_ack("detector", 20)
+    done, stop, th = _waits_in_thread(gate, 50)
+    for _ in range(5):
+        wall.t += 1.0
+        gate.on_ack("detector", 20)                     # alive, acking, stuck
+        gate.on_ack("logger", 100)
+    assert done.wait(5.0) and gate.releases == 1
+    th.join(5.0)
+    gate.on_ack("detector", 20)                         # its next ack: back in, caught up
+    assert gate.acks["detector"] >= 49

@@ -11,6 +11,7 @@ a fresh rake on an object-free lane (3 s for the detector case of issue 14):
   frozen           the sim's sensor repeats one reading for 3 s (sim/control/fault)
   clock            rogue ClockTicks on rover/clock: sim time +100 s, then -100 s
   disk_full        the logger's file-size limit (RLIMIT_FSIZE via prlimit) set just above its file
+  none             no fault (the tests' check that a rake works after one)
 Figures per round (wall time from the injection): the arm halted (the sim's controller reports
 `halted`: rover/hw/arm/state header wall stamp), the rake's outcome, any probe contact afterwards
 (sim/truth/probe), the service back and ready (a heartbeat from the new pid with ready=True), the
@@ -252,12 +253,14 @@ def run_round(rig: FaultRig, fault: str) -> dict:
     elif kind == "disk_full":
         out.update(_fill_disk(rig))
         arm_affected = False
+    elif kind == "none":        # a plain rake (after a fault: does the graph still rake?)
+        arm_affected = False
     # --- the arm ---
     halt_deadline = t0 + HALT_WAIT_S
     halt_ns = None
     while time.monotonic() < halt_deadline:
         halt_ns = rig.first_halt_after(t_wall_ns)
-        if halt_ns is not None or (not arm_affected and time.monotonic() - t0 > 4.0):
+        if halt_ns is not None or (not arm_affected and time.monotonic() - t0 > (0.0 if kind == "none" else 4.0)):
             break
         time.sleep(0.005)   # polling the observed controller states against a deadline
     out["arm_affected"] = arm_affected
