@@ -200,15 +200,27 @@ class LoopbackBus(can.BusABC):
 
     # --- BusABC ------------------------------------------------------------------------------
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send one frame. If the hub went away, reconnect (or host it) and send again: a bus that
+        only ever sends (the sim's sensor) would otherwise never notice and stay cut off."""
         record = encode_frame(msg)
-        with self._send_lock:
-            sock = self._sock
-            if sock is None or self._closed:
-                raise can.CanOperationError("grains_loopback bus is closed")
+        for attempt in (1, 2):
+            with self._send_lock:
+                sock = self._sock
+                if sock is None or self._closed:
+                    raise can.CanOperationError("grains_loopback bus is closed")
+                try:
+                    sock.sendall(record)
+                    return
+                except OSError as exc:
+                    failure = exc
+            if attempt == 2 or self._closed:
+                break
+            log.warning("CAN hub on %s went away (send failed: %s): reconnecting", self._channel, failure)
             try:
-                sock.sendall(record)
-            except OSError as exc:
-                raise can.CanOperationError(f"grains_loopback send failed: {exc}") from exc
+                self._reconnect()
+            except can.CanInitializationError as exc:
+                raise can.CanOperationError(str(exc)) from exc
+        raise can.CanOperationError(f"grains_loopback send failed: {failure}") from failure
 
     def _recv_internal(self, timeout: float | None):
         if len(self._rx) >= RECORD.size:

@@ -54,6 +54,32 @@ def test_two_buses_in_one_process_first_opener_hosts():
         assert a.recv(timeout=0.05) is None     # no echo to the sender
 
 
+def test_a_bus_that_only_sends_reconnects_when_its_hub_goes_away():
+    """The sim's sensor never reads: when the hub's host (ft_reader) dies, its sends must find the
+    new hub (or host it) instead of failing for ever."""
+    ch = f"tcp/127.0.0.1:{free_port()}"
+    host = can.Bus(interface="grains_loopback", channel=ch)
+    sender = can.Bus(interface="grains_loopback", channel=ch)
+    assert host.hosts_hub
+    host.shutdown()                  # the hub goes with its host
+    frame = can.Message(arbitration_id=0x1A1, data=b"\x07", is_extended_id=False)
+    failures, deadline = 0, time.monotonic() + 10.0
+    while not sender.hosts_hub and time.monotonic() < deadline:
+        try:
+            sender.send(frame)       # the first send after the hub died may still be accepted by the kernel
+        except can.CanOperationError:
+            failures += 1
+        time.sleep(0.01)             # pacing sends against a deadline
+    try:
+        assert sender.hosts_hub and failures == 0
+        with can.Bus(interface="grains_loopback", channel=ch, hub=False) as reader:
+            sender.send(frame)
+            got = reader.recv(timeout=5.0)
+            assert got is not None and got.arbitration_id == 0x1A1
+    finally:
+        sender.shutdown()
+
+
 SENDER = """
 import sys, can
 with can.Bus(interface="grains_loopback", channel=sys.argv[1], hub=False) as bus:
