@@ -204,7 +204,12 @@ class Supervisor:
                         m.last_exit = rc
                         self._schedule_restart(m, now, f"exited with {rc}")
                         continue
-                    if m.is_router or not m.spec.watchdog_s:
+                    if m.is_router:
+                        # a restarted router has no heartbeat: it is running again once it accepts connections
+                        if m.state == "starting" and port_open(m.port, timeout_s=0.05):
+                            m.state = "running"
+                        continue
+                    if not m.spec.watchdog_s:
                         continue
                     last = m.last_heartbeat
                     if last is None and now - m.started_at > m.spec.startup_grace_s:
