@@ -37,7 +37,8 @@ from pathlib import Path
 SERVICES = ("sim", "ft_reader", "arm_driver", "jamming_detector", "explorer", "logger", "summariser",
             "space_link", "ground_station")
 GROUND = ("ground_station",)
-LANE_Y = (0.06, 0.10, 0.14, 0.40, 0.44)          # object-free rows of sandbox_square (brick at y 0.22-0.28)
+LANE_Y = (0.08, 0.13, 0.18, 0.30, 0.35)          # object-free rows of sandbox_square, clear of the walls
+                                                  # and of the brick (y 0.21-0.29) with the spiral's 2 CR swing
 LANE_X = (0.06, 0.16)
 FAULT_AFTER_S = 1.5                               # wall seconds into RAKING
 DETECTOR_KILL_AFTER_S = 3.0                       # issue 14's case
