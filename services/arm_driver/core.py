@@ -12,6 +12,7 @@ RakeResult. Any abort halts the backend at once, in the thread that detected it:
   stop key          -> STOPPED_BY_DETECTOR (sent by jamming_detector) / STOPPED_BY_OPERATOR
   |F_xy| > cap      -> FORCE_LIMIT (checked on every force sample)
   no valid force sample for `force_deadline_s` on the service clock or in wall time -> STALE_FORCE
+  a force sample flagged invalid (frozen sensor, overload) while in the bed        -> at once, same
   no detector heartbeat for `detector_deadline_s`, likewise                   -> DETECTOR_DEADMAN
   ft_reader's or jamming_detector's liveliness token gone (a dead process)    -> at once, same outcomes
 Both clocks, because in the sim profile sim time can be held (flow control waits for a consumer):
@@ -187,6 +188,10 @@ class ArmDriverCore:
             self.last_wrench_wall_ns = self.wall_ns()
         else:
             self.counters["invalid_force"] += 1
+            if self.phase in (RakeState.PENETRATING, RakeState.RAKING):
+                # the reader says the force cannot be trusted now: no reason to wait for the deadline
+                self._halt(RakeOutcome.STALE_FORCE, f"force sample {w.sensor_seq} flagged invalid by ft_reader "
+                                                    f"(frozen sensor or overload)")
         if self.phase in (RakeState.PENETRATING, RakeState.RAKING) and w.f_xy > self.config.force_limit_n:
             self._halt(RakeOutcome.FORCE_LIMIT,
                        f"|F_xy| {w.f_xy:.2f} N > cap {self.config.force_limit_n:g} N (sample {w.sensor_seq})")
