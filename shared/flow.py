@@ -53,11 +53,15 @@ class FlowGate:
     at once, one whose acks have not moved on for `release_s` of wall time while the sim waits for
     it (hung, restarted and not acking, or acking on but waiting for samples that were lost on the
     way, e.g. while the CAN hub was down) is released then; a released consumer rejoins, caught up,
-    with its next ack.
+    with its first ack that differs from where it stood (it moved on, or restarted from 0).
     """
 
-    def __init__(self, consumers: list[str], lag: int, release_s: float = 3.0, monotonic=time.monotonic):
+    def __init__(self, consumers: list[str], lag: int, release_s: float = 3.0, monotonic=time.monotonic,
+                 upstream: str | None = None):
+        """`upstream`: the consumer the others see the stream through (ft_reader: the rest read its
+        wrench samples). When it is released they are too: without it their acks cannot move on."""
         self._now = monotonic
+        self.upstream = upstream
         self.consumers = consumers
         self.lag = lag
         self.release_s = release_s
@@ -82,6 +86,10 @@ class FlowGate:
             self._released.add(consumer)
             self.releases += 1
             log.warning("flow control no longer waits for %s: %s", consumer, why)
+            if consumer == self.upstream:
+                for other in self.acks:
+                    if other != consumer:
+                        self._release(other, f"{consumer}, whose stream it reads, is released")
 
     def on_ack(self, consumer: str, last_seq: int) -> None:
         if consumer not in self.acks:
@@ -89,6 +97,8 @@ class FlowGate:
         with self._cond:
             before = self.acks[consumer]
             if consumer in self._released:
+                if last_seq == self._last_raw[consumer] and last_seq != 0:
+                    return      # still where it was released: it rejoins once it moves on (or restarts at 0)
                 self._released.discard(consumer)
                 self._joined.discard(consumer)      # rejoins below, caught up at this moment
                 log.info("flow control waits for %s again", consumer)

@@ -109,7 +109,9 @@ class Sim(Service):
         self.encoder = FtCanEncoder()
         self.canbus = can.Bus(interface=a.can_interface, channel=a.can_channel)
         consumers = [c for c in a.flow_consumers.split(",") if c]
-        self.gate = FlowGate(consumers, a.flow_lag, a.flow_release_s)
+        # the other consumers read ft_reader's wrench samples: without it their acks cannot move on
+        self.gate = FlowGate(consumers, a.flow_lag, a.flow_release_s,
+                             upstream="ft_reader" if "ft_reader" in consumers else None)
         self.pub_state = self.bus.publisher("arm_hw_state")
         self.pub_clock = self.bus.publisher("clock")
         self.pub_truth = self.bus.publisher("truth")

@@ -89,5 +89,19 @@ def test_a_consumer_that_acks_on_without_moving_on_is_released_and_rejoins_caugh
         gate.on_ack("logger", 100)
     assert done.wait(5.0) and gate.releases == 1
     th.join(5.0)
-    gate.on_ack("detector", 20)                         # its next ack: back in, caught up
-    assert gate.acks["detector"] >= 49
+    gate.on_ack("detector", 20)                         # still stuck: stays out
+    assert "detector" in gate._released
+    gate.on_ack("detector", 21)                         # it moves on: back in, caught up
+    assert gate.acks["detector"] >= 49 and "detector" not in gate._released
+
+
+def test_releasing_the_upstream_consumer_releases_those_that_read_its_stream():
+    wall = FakeWall()
+    gate = FlowGate(["ft_reader", "detector"], lag=2, release_s=3.0, monotonic=wall, upstream="ft_reader")
+    gate.on_ack("ft_reader", 0)
+    gate.on_ack("detector", 0)
+    done, stop, th = _waits_in_thread(gate, 50)
+    assert not done.wait(0.3)
+    gate.on_liveliness("ft_reader", False)              # no more wrench samples for the detector either
+    assert done.wait(5.0) and gate.releases == 2
+    th.join(5.0)

@@ -84,6 +84,7 @@ class FaultRig:
         self.ground_hb: dict[str, object] = {}
         self.hb_seen: dict[str, int] = {}                    # service -> receipt monotonic ns of its last heartbeat
         self.lane = 0
+        self.last_back_phases: dict = {}
 
     # --- start / stop ---------------------------------------------------------------------------------
     def start(self, wall_s: float = 240.0) -> float:
@@ -181,10 +182,15 @@ class FaultRig:
 def _back_ready(rig: FaultRig, name: str, old_pid: int | None, t0: float, wall_s: float = BACK_WAIT_S):
     """Seconds from t0 until a heartbeat with ready=True from a new pid of `name` (None: not within wall_s)."""
     deadline = t0 + wall_s
+    phases = rig.last_back_phases = {}
     while time.monotonic() < deadline:
         hb, pid = rig.heartbeat(name), rig.pid(name)
-        if pid is not None and pid != old_pid and hb is not None and hb.pid == pid and hb.ready:
-            return time.monotonic() - t0
+        if pid is not None and pid != old_pid:
+            phases.setdefault("spawned_s", round(time.monotonic() - t0, 3))
+            if hb is not None and hb.pid == pid:
+                phases.setdefault("first_heartbeat_s", round(time.monotonic() - t0, 3))
+                if hb.ready:
+                    return time.monotonic() - t0
         time.sleep(0.01)    # polling the heartbeat table against a deadline
     return None
 
@@ -272,6 +278,7 @@ def run_round(rig: FaultRig, fault: str) -> dict:
         out["clients_back_s"] = _round(_clients_back(rig, seg, t_mono_ns, t0))
     elif kind == "kill":
         out["back_s"] = _round(_back_ready(rig, name, old, t0))
+        out["back_phases"] = dict(rig.last_back_phases)
     if kind == "disk_full":
         out.update(_disk_full_after(rig, out))
     rig.operator_stop(rec)
@@ -383,12 +390,18 @@ def bag_gaps(bag_dir: Path, rounds: list[dict]) -> None:
 
     from shared import bag
     stamps: list[int] = []
-    for path in sorted(bag_dir.glob("*.mcap")):
+    for path in sorted(p for p in bag_dir.glob("*.mcap") if not p.name.endswith(".recovered.mcap")):
         try:
-            for _key, _t, msg in bag.iter_messages(path, topics=["wrench"]):
-                stamps.append(msg.sample_ns)
-        except Exception:       # an unfinished file (killed logger): read what the reader gives
-            continue
+            found = [msg.sample_ns for _key, _t, msg in bag.iter_messages(path, topics=["wrench"])]
+        except Exception:       # an unfinished file (killed logger, full disk): salvage it first
+            rec = path.with_name(path.stem + ".recovered.mcap")
+            try:
+                if not rec.exists():
+                    bag.recover(path, rec)
+                found = [msg.sample_ns for _key, _t, msg in bag.iter_messages(rec, topics=["wrench"])]
+            except Exception:
+                found = []
+        stamps += found
     if not stamps:
         return
     t = np.unique(np.asarray(stamps, dtype=np.int64))
