@@ -284,13 +284,13 @@ class ArmDriverCore:
         self._emit_state()      # every transition goes out at once
 
     # --- execution (worker thread) ----------------------------------------------------------------
-    def recover_at_start(self) -> bool:
-        """A driver (re)started with the probe still in the bed or moving (its predecessor died
-        mid-rake): halt and retract before taking any command. True if it had to."""
+    def clear_the_bed(self) -> bool:
+        """The probe is still in the bed or moving (the predecessor of a restarted driver died
+        mid-rake, or a stop halted a retract): halt and retract first. True if it had to."""
         st = self.backend.status()
         if st is None or (st.z >= 0 and st.mode not in MOVING_MODES):
             return False
-        log.warning("arm found %s at z=%.3f m at start: halting and retracting", st.mode, st.z)
+        log.warning("arm found %s at z=%.3f m: halting and retracting first", st.mode, st.z)
         self.backend.halt()
         self.counters["start_recoveries"] = self.counters.get("start_recoveries", 0) + 1
         if not self.backend.retract(timeout_s=10.0):
@@ -299,7 +299,7 @@ class ArmDriverCore:
         return True
 
     def run(self, stop: threading.Event) -> None:
-        self.recover_at_start()
+        self.clear_the_bed()
         while not stop.is_set():
             try:
                 cmd, wp = self._queue.get(timeout=0.05)
@@ -323,6 +323,7 @@ class ArmDriverCore:
             self._abort_event.clear()
             self.rake_id = cmd.rake_id
         abort_or_stop = _AnyEvent(self._abort_event, stop)
+        self.clear_the_bed()
         self._set_phase(RakeState.PENETRATING)
         speed = self.config.penetrate_speed_m_s or 0.02
         ok, why = self.backend.penetrate(cmd.start[0], cmd.start[1], cmd.depth, rake_id=cmd.rake_id,

@@ -324,8 +324,8 @@ def test_a_restarted_driver_retracts_a_probe_left_in_the_bed(rig):
     backend = SimArmBackend(rig.net.bus("arm_driver", rig.world.clock))
     backend.connect(timeout_s=5.0)
     fresh = ArmDriverCore(backend, rig.world.clock, lambda _m: None, lambda _m: None)
-    assert fresh.recover_at_start()
+    assert fresh.clear_the_bed()
     assert rig.world.arm.halt_cmd_id is not None
     _wait(lambda: not rig.world.arm.buried and rig.world.arm.mode == "idle" and rig.world.arm.z >= 0,
           "the probe out of the bed")
-    assert not fresh.recover_at_start()     # nothing left to recover
+    assert not fresh.clear_the_bed()     # nothing left to recover

@@ -174,8 +174,10 @@ class FaultRig:
         s.wait(ok, None, "an idle, ready graph", wall_s=wall_s)
 
     def operator_stop(self, rec) -> None:
+        """End a rake the fault left running (only while it rakes: a stop would halt its retract too)."""
         from shared.messages import StopCommand
-        if not rec.done.is_set():
+        st = self.session.last_probe
+        if not rec.done.is_set() and st is not None and st.rake_id == rec.cmd.rake_id and st.state.value == "raking":
             self.pub_stop.put(StopCommand(reason="bench_faults: round over"))
 
 
