@@ -187,7 +187,10 @@ class Supervisor:
             m.reason = f"{why}; gave up after {spec.max_restarts} restarts in {spec.restart_window_s:.0f} s"
             log.error("%s: %s", m.name, m.reason)
             return
-        delay = min(spec.backoff_max_s, spec.backoff_initial_s * (2 ** len(m.restart_times)))
+        # The first crash in a window restarts at once (a crash costs what the start costs: the
+        # fault bench measured 0.5 s of a 1.3 s ft_reader outage in the backoff); repeats back off.
+        recent = len(m.restart_times)
+        delay = 0.0 if recent == 0 else min(spec.backoff_max_s, spec.backoff_initial_s * (2 ** (recent - 1)))
         m.restart_times.append(now)
         m.state = "backoff"
         m.next_start = now + delay

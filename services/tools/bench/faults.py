@@ -264,6 +264,15 @@ def run_round(rig: FaultRig, fault: str) -> dict:
         arm_affected = False
     elif kind == "none":        # a plain rake (after a fault: does the graph still rake?)
         arm_affected = False
+    # --- recovery, watched from the kill on (in parallel with the arm) ---
+    back: dict = {}
+    watcher = None
+    if kind == "kill":
+        seg = name.split("_", 1)[1] if name.startswith("router_") else None
+        watcher = threading.Thread(target=lambda: back.update(
+            clients_back_s=_round(_clients_back(rig, seg, t_mono_ns, t0))) if seg else back.update(
+            back_s=_round(_back_ready(rig, name, old, t0)), back_phases=dict(rig.last_back_phases)), daemon=True)
+        watcher.start()
     # --- the arm ---
     halt_deadline = t0 + HALT_WAIT_S
     halt_ns = None
@@ -274,13 +283,9 @@ def run_round(rig: FaultRig, fault: str) -> dict:
         time.sleep(0.005)   # polling the observed controller states against a deadline
     out["arm_affected"] = arm_affected
     out["halt_ms"] = round((halt_ns - t_wall_ns) / 1e6, 1) if halt_ns is not None else None
-    # --- recovery ---
-    if kind == "kill" and name.startswith("router_"):
-        seg = name.split("_", 1)[1]
-        out["clients_back_s"] = _round(_clients_back(rig, seg, t_mono_ns, t0))
-    elif kind == "kill":
-        out["back_s"] = _round(_back_ready(rig, name, old, t0))
-        out["back_phases"] = dict(rig.last_back_phases)
+    if watcher is not None:
+        watcher.join(BACK_WAIT_S + 5.0)
+        out.update(back)
     if kind == "disk_full":
         out.update(_disk_full_after(rig, out))
     rig.operator_stop(rec)
