@@ -188,7 +188,7 @@ class ArmDriverCore:
             self.last_wrench_wall_ns = self.wall_ns()
         else:
             self.counters["invalid_force"] += 1
-            if self.phase in (RakeState.PENETRATING, RakeState.RAKING):
+            if self.phase in (RakeState.PENETRATING, RakeState.RAKING) and self._abort is None:
                 # the reader says the force cannot be trusted now: no reason to wait for the deadline
                 self._halt(RakeOutcome.STALE_FORCE, f"force sample {w.sensor_seq} flagged invalid by ft_reader "
                                                     f"(frozen sensor or overload)")

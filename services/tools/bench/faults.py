@@ -259,6 +259,7 @@ def run_round(rig: FaultRig, fault: str) -> dict:
         rig.pub_clock.put(ClockTick(sim_time_ns=now + 100_000_000_000))
         time.sleep(0.2)     # the second half of the fault: a jump back
         rig.pub_clock.put(ClockTick(sim_time_ns=max(0, now - 100_000_000_000)))
+        arm_affected = False    # the ticks are rejected (counted): force and time stay trustworthy
     elif kind == "disk_full":
         out.update(_fill_disk(rig))
         arm_affected = False
@@ -302,7 +303,9 @@ def run_round(rig: FaultRig, fault: str) -> dict:
     if kind in ("can", "frozen", "clock"):
         out["ft_reader"] = _delta(ft1, ft0, ("bad_frames", "out_of_order", "incomplete", "lost", "gaps",
                                              "frozen_events", "frozen_samples", "time_resyncs", "stale_events"))
-        out["arm_driver"] = _delta(arm1, arm0, ("invalid_force", "aborts"))
+        out["arm_driver"] = _delta(arm1, arm0, ("invalid_force", "aborts", "clock_jumps_rejected",
+                                                "clock_backward_ticks"))
+        out["jamming_detector"] = _delta(det1, det0, ("clock_jumps_rejected", "clock_backward_ticks"))
         out["sim"] = _delta(sim1, sim0, ("frozen_sensor", "halts"))
     out["t_end_sim_s"] = s.clock.now_ns() / 1e9
     return out
