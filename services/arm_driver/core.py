@@ -11,7 +11,8 @@ controller follows shared.trajectory waypoints at 500 Hz) -> RETRACTING -> IDLE,
 RakeResult. Any abort halts the backend at once, in the thread that detected it:
   stop key          -> STOPPED_BY_DETECTOR (sent by jamming_detector) / STOPPED_BY_OPERATOR
   |F_xy| > cap      -> FORCE_LIMIT (checked on every force sample)
-  no force sample for `force_deadline_s` on the service clock or in wall time -> STALE_FORCE
+  no valid force sample for `force_deadline_s` on the service clock or in wall time -> STALE_FORCE
+  a force sample flagged invalid (frozen sensor, overload) while in the bed        -> at once, same
   no detector heartbeat for `detector_deadline_s`, likewise                   -> DETECTOR_DEADMAN
   ft_reader's or jamming_detector's liveliness token gone (a dead process)    -> at once, same outcomes
 Both clocks, because in the sim profile sim time can be held (flow control waits for a consumer):
@@ -131,7 +132,7 @@ class ArmDriverCore:
         self._last_state_t_ns: int | None = None
         self._state_lock = threading.Lock()
         self._stop = threading.Event()        # the worker's stop (set at shutdown)
-        self.counters = {"rakes": 0, "refused": 0, "stops": 0, "aborts": 0, "halts": 0}
+        self.counters = {"rakes": 0, "refused": 0, "stops": 0, "aborts": 0, "halts": 0, "invalid_force": 0}
         backend.on_status(self._on_arm_status)
 
     # --- inputs (bus threads) ---------------------------------------------------------------------
@@ -181,8 +182,17 @@ class ArmDriverCore:
         self._halt(outcome, f"stop from {stop.header.source or '?'}: {stop.reason}")
 
     def on_wrench(self, w: WrenchSample) -> None:
-        self.last_wrench_ns = _fresher(self.clock.now_ns(), w.sample_ns)
-        self.last_wrench_wall_ns = self.wall_ns()
+        # A sample its reader marks invalid (frozen sensor, overload) is no evidence of a working
+        # sensor: it does not refresh the stale-force deadline; the cap still applies to it.
+        if w.header.valid:
+            self.last_wrench_ns = _fresher(self.clock.now_ns(), w.sample_ns)
+            self.last_wrench_wall_ns = self.wall_ns()
+        else:
+            self.counters["invalid_force"] += 1
+            if self.phase in (RakeState.PENETRATING, RakeState.RAKING) and self._abort is None:
+                # the reader says the force cannot be trusted now: no reason to wait for the deadline
+                self._halt(RakeOutcome.STALE_FORCE, f"force sample {w.sensor_seq} flagged invalid by ft_reader "
+                                                    f"(frozen sensor or overload)")
         if self.phase in (RakeState.PENETRATING, RakeState.RAKING) and w.f_xy > self.config.force_limit_n:
             self._halt(RakeOutcome.FORCE_LIMIT,
                        f"|F_xy| {w.f_xy:.2f} N > cap {self.config.force_limit_n:g} N (sample {w.sensor_seq})")
@@ -282,8 +292,23 @@ class ArmDriverCore:
         self._emit_state()      # every transition goes out at once
 
     # --- execution (worker thread) ----------------------------------------------------------------
+    def clear_the_bed(self) -> bool:
+        """The probe is still in the bed or moving (the predecessor of a restarted driver died
+        mid-rake, or a stop halted a retract): halt and retract first. True if it had to."""
+        st = self.backend.status()
+        if st is None or (st.z >= 0 and st.mode not in MOVING_MODES):
+            return False
+        log.warning("arm found %s at z=%.3f m: halting and retracting first", st.mode, st.z)
+        self.backend.halt()
+        self.counters["start_recoveries"] = self.counters.get("start_recoveries", 0) + 1
+        if not self.backend.retract(timeout_s=10.0):
+            log.error("retract at start did not finish")
+        self._emit_state()
+        return True
+
     def run(self, stop: threading.Event) -> None:
         self._stop = stop
+        self.clear_the_bed()
         while not stop.is_set():
             try:
                 cmd, wp = self._queue.get(timeout=0.05)
@@ -307,6 +332,7 @@ class ArmDriverCore:
             self._abort_event.clear()
             self.rake_id = cmd.rake_id
         abort_or_stop = _AnyEvent(self._abort_event, stop)
+        self.clear_the_bed()
         self._set_phase(RakeState.PENETRATING)
         speed = self.config.penetrate_speed_m_s or 0.02
         ok, why = self.backend.penetrate(cmd.start[0], cmd.start[1], cmd.depth, rake_id=cmd.rake_id,

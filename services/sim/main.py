@@ -4,7 +4,8 @@ It stands in for hardware and speaks as the hardware does:
   arm controller  subscribes rover/hw/arm/cmd (ArmHwCommand), publishes rover/hw/arm/state
                   (ArmHwState) every 2 ms control tick while the arm moves (capped at 1 kHz wall
                   when faster than real time), every 20 ms at rest; always at once after a halt
-                  or a mode change
+                  or a mode change; halts by itself when the arm driver's liveliness token goes
+                  (rover/alive/arm_driver: a dead driver, or the router between them gone)
   F/T sensor      three CAN frames per sample (shared/ft300.dbc) on a python-can bus, by default
                   the grains_loopback TCP hub; the sensor model and the physics run at the sensor
                   rate (at most one sample per control tick, so <= 500 Hz)
@@ -12,6 +13,8 @@ It stands in for hardware and speaks as the hardware does:
                   (50 ms at rest), at most every 2 ms of wall time
   ground truth    sim/truth/probe (TruthSample) per sensor sample while the probe is in the bed,
                   sim/truth/scene (SceneTruth) at start and every 5 s of wall time
+  fault hook      sim/control/fault (SimFaultCommand, from the fault-injection bench): freeze_sensor
+                  repeats the sensor's last reading for a while (a stuck sensor, counted frozen_sensor)
 Flow control: subscribes rover/flow/* (FlowAck). With `--flow-consumers a,b` the sim never emits
 sensor sample n while some listed consumer has acknowledged less than n - `--flow-lag` (a consumer
 that joins or restarts counts as caught up at that moment; consumers ack at least every 0.1 s); so
@@ -34,7 +37,7 @@ import numpy as np
 from shared.clock import ManualClock, SimClock
 from shared.flow import FlowGate
 from shared.lifecycle import Service, run_service
-from shared.messages import ArmHwState, ClockTick, SceneTruth, SimWorldCommand, TruthSample
+from shared.messages import ArmHwCommand, ArmHwState, ClockTick, SceneTruth, SimWorldCommand, TruthSample
 from shared.topics import LIVELINESS_PREFIX
 
 log = logging.getLogger("grains.sim")
@@ -55,6 +58,8 @@ MAX_SUBSTEP_M = 0.001               # physics substeps of <= 1 mm between sensor
 # that thinks for 2 s sees 2 s pass (not minutes), and an idle graph costs what it costs at 1x.
 REST_SPEED = 1.0
 MOVING_MODES = ("penetrating", "moving", "retracting")
+RESUME_WAIT_S = 1.5                 # services heartbeat at least once a wall second
+RESUME_MARGIN_NS = 100_000_000      # start a little after the newest time any service saw
 
 
 class Sim(Service):
@@ -104,7 +109,9 @@ class Sim(Service):
         self.encoder = FtCanEncoder()
         self.canbus = can.Bus(interface=a.can_interface, channel=a.can_channel)
         consumers = [c for c in a.flow_consumers.split(",") if c]
-        self.gate = FlowGate(consumers, a.flow_lag, a.flow_release_s)
+        # the other consumers read ft_reader's wrench samples: without it their acks cannot move on
+        self.gate = FlowGate(consumers, a.flow_lag, a.flow_release_s,
+                             upstream="ft_reader" if "ft_reader" in consumers else None)
         self.pub_state = self.bus.publisher("arm_hw_state")
         self.pub_clock = self.bus.publisher("clock")
         self.pub_truth = self.bus.publisher("truth")
@@ -113,13 +120,20 @@ class Sim(Service):
         self._wake = threading.Event()      # a command arrived: the paced loop stops waiting
         self.bus.subscribe("arm_hw_cmd", self._on_cmd)
         self.bus.subscribe("sim_world", lambda cmd, _k: self._world_requests.append(cmd))
+        self._frozen_until = 0.0                 # wall monotonic: the sensor repeats itself until then
+        self._last_measured = None
+        self.bus.subscribe("sim_fault", self._on_fault)
         self.bus.subscribe("flow_ack", lambda ack, _k: self.gate.on_ack(ack.consumer, ack.last_seq))
+        # The controller's own watchdog (a UR stops when its RTDE control client goes away): the arm
+        # driver's liveliness token gone (a dead driver, or our router gone) halts any motion.
+        self.bus.liveliness_subscribe(f"{LIVELINESS_PREFIX}/arm_driver", self._on_driver_liveliness)
         for c in consumers:     # a dead consumer releases the gate at once
             self.bus.liveliness_subscribe(f"{LIVELINESS_PREFIX}/{c}",
                                           lambda _key, alive, c=c: self.gate.on_liveliness(c, alive))
         self.sensor_seq = 0
         self._phys_xy: tuple[float, float] | None = None
-        self.counters.update(sensor_samples=0, can_errors=0, flow_waits=0, flow_releases=0, halts=0, slips=0)
+        self.counters.update(sensor_samples=0, can_errors=0, flow_waits=0, flow_releases=0, halts=0, slips=0,
+                             frozen_sensor=0, driver_lost_halts=0)
 
     @staticmethod
     def _build_bed(scene_name, material, seed, planet, packing):
@@ -151,6 +165,11 @@ class Sim(Service):
         log.info("world is now %s (%s, %s)", self.scene.name, self.scene.material.name, self.planet)
         self._publish_scene()
 
+    def _on_fault(self, cmd, _key) -> None:
+        if cmd.kind == "freeze_sensor":
+            log.warning("fault injected: the F/T sensor freezes for %.1f s", cmd.duration_s)
+            self._frozen_until = time.monotonic() + cmd.duration_s
+
     # --- arm link -------------------------------------------------------------------------------
     def _on_cmd(self, cmd, _key) -> None:
         self.arm.command(cmd)
@@ -159,6 +178,13 @@ class Sim(Service):
             # The halt took effect now: report it at once, not at the next tick.
             self.counters["halts"] += 1
             self._publish_state()
+
+    def _on_driver_liveliness(self, _key, alive: bool) -> None:
+        if alive or self.arm.mode not in MOVING_MODES:
+            return
+        log.warning("arm_driver is gone (liveliness lost) while the arm is %s: halting", self.arm.mode)
+        self.counters["driver_lost_halts"] += 1
+        self._on_cmd(ArmHwCommand(cmd_id=self.arm.last_cmd_id, op="halt"), "")
 
     def _publish_state(self) -> None:
         with self._state_lock:
@@ -186,6 +212,10 @@ class Sim(Service):
             wrench = np.zeros(6)
         self.sensor_seq += 1
         measured = self.sensor.measure(wrench, t_ns / 1e9)
+        if self._last_measured is not None and time.monotonic() < self._frozen_until:
+            measured = self._last_measured
+            self.counters["frozen_sensor"] += 1
+        self._last_measured = measured
         for frame in self.encoder.frames(self.sensor_seq, t_ns // 1000, measured):
             try:
                 self.canbus.send(frame)
@@ -202,7 +232,33 @@ class Sim(Service):
                                       planet=str(self.planet), objects=[o.to_dict() for o in self.scene.objects]))
 
     # --- the world loop ---------------------------------------------------------------------------
+    def _resume_graph_time(self, wait_s: float = RESUME_WAIT_S) -> None:
+        """A restarted sim must not take the graph back to t=0: every service keeps the newest sim time
+        it saw (SimClock never goes back) and would ignore our clock until it caught up. If other
+        services are alive, start from the newest stamp on their heartbeats (one a wall second at least)."""
+        own = f"{LIVELINESS_PREFIX}/{self.name}"
+        if not [k for k in self.bus.liveliness_get(f"{LIVELINESS_PREFIX}/*") if k != own]:
+            return
+        newest = [0]
+        heard = threading.Event()
+
+        def on_heartbeat(hb, _key):
+            if hb.service != self.name and hb.header.stamp_ns > 0:
+                newest[0] = max(newest[0], hb.header.stamp_ns)
+                heard.set()
+        sub = self.bus.subscribe("heartbeat", on_heartbeat)
+        heard.wait(wait_s)
+        try:
+            sub.undeclare()
+        except Exception:       # a fake bus hands back a plain entry
+            pass
+        if newest[0] > self.clock.now_ns():
+            log.warning("resuming the graph's sim time at %.3f s", newest[0] / 1e9)
+            self.clock.advance_to(newest[0] + RESUME_MARGIN_NS)
+            self.counters["resumed_at_s"] = round(newest[0] / 1e9, 3)
+
     def run(self) -> None:
+        self._resume_graph_time()
         speed = self.args.speed
         sensor_period_ns = int(round(1e9 / self.args.sensor_rate))
         t = self.clock.now_ns()

@@ -190,7 +190,10 @@ class Supervisor:
             m.reason = f"{why}; gave up after {spec.max_restarts} restarts in {spec.restart_window_s:.0f} s"
             log.error("%s: %s", m.name, m.reason)
             return
-        delay = min(spec.backoff_max_s, spec.backoff_initial_s * (2 ** len(m.restart_times)))
+        # The first crash in a window restarts at once (a crash costs what the start costs: the
+        # fault bench measured 0.5 s of a 1.3 s ft_reader outage in the backoff); repeats back off.
+        recent = len(m.restart_times)
+        delay = 0.0 if recent == 0 else min(spec.backoff_max_s, spec.backoff_initial_s * (2 ** (recent - 1)))
         m.restart_times.append(now)
         m.state = "backoff"
         m.next_start = now + delay
@@ -207,7 +210,12 @@ class Supervisor:
                         m.last_exit = rc
                         self._schedule_restart(m, now, f"exited with {rc}")
                         continue
-                    if m.is_router or not m.spec.watchdog_s:
+                    if m.is_router:
+                        # a restarted router has no heartbeat: it is running again once it accepts connections
+                        if m.state == "starting" and port_open(m.port, timeout_s=0.05):
+                            m.state = "running"
+                        continue
+                    if not m.spec.watchdog_s:
                         continue
                     last = m.last_heartbeat
                     if last is None and now - m.started_at > m.spec.startup_grace_s:
