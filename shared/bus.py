@@ -193,9 +193,11 @@ def open_session(cfg: dict, retry_s: float = 10.0):
             delay = min(delay * 2, 0.5)
 
 
-def open_cli_bus(name: str, connect: str, credentials_file: str | None = None, retry_s: float = 1.0) -> "ZenohBus":
-    """A bus for a command-line tool: presents the configured credentials (shared/credentials.py),
-    and if the router refuses them (a router without auth refuses credentials too), tries without."""
+def open_cli_bus(name: str, connect: str, credentials_file: str | None = None, retry_s: float = 1.0,
+                 segment: T.Segment = "rover") -> "ZenohBus":
+    """A bus for a command-line tool: presents the operator's credentials (shared/credentials.py),
+    and if the router refuses them (a router without auth refuses credentials too), tries without.
+    It declares the operator's session token, so `grains status` lists the operator as connected."""
     from shared import credentials
     from shared.zenoh_config import client_config
 
@@ -204,9 +206,12 @@ def open_cli_bus(name: str, connect: str, credentials_file: str | None = None, r
     error: Exception | None = None
     for attempt in attempts:
         try:
-            return ZenohBus(name, client_config(connect, credentials=attempt), retry_s=retry_s)
+            bus = ZenohBus(name, client_config(connect, credentials=attempt), retry_s=retry_s)
         except ConnectionError as exc:
             error = exc
+            continue
+        bus.liveliness_token(T.session_liveliness_key(credentials.CLIENT_ROLE, segment))
+        return bus
     raise ConnectionError(f"no router at {connect} would take this session: {error}")
 
 

@@ -50,6 +50,10 @@ class Topic:
     logged: bool                    # the MCAP logger records it
     summarised: bool                # the summariser digests it for the downlink
     description: str
+    # The roles (ROLES below) allowed to put on this key; the routers' access control is generated
+    # from it (shared/acl.py). A templated key lets each listed role put only its own instance (the
+    # placeholder filled with its role name); EVERY_ROLE means every role of the key's segment.
+    publishers: tuple[str, ...] = ()
 
     @property
     def segment(self) -> Segment:
@@ -90,80 +94,132 @@ def key_matches(pattern: str, key: str) -> bool:
     return rec(0, 0)
 
 
+# Who may speak: one identity (Zenoh username, credential file) per role, and the routers it connects
+# to. Services are roles under their registry name; `operator` is every human-facing tool (CLI, demo
+# harness, tests driving a graph); `supervisor` is `grains up`. The routers' access control is
+# generated from these and from each topic's `publishers` (shared/acl.py).
+ROLES: dict[str, tuple[Segment, ...]] = {
+    "sim": ("rover",),
+    "ft_reader": ("rover",),
+    "arm_driver": ("rover",),
+    "jamming_detector": ("rover",),
+    "explorer": ("rover",),
+    "logger": ("rover",),
+    "summariser": ("rover",),
+    "space_link": ("rover", "ground"),      # the only role on both segments that puts on both
+    "ground_station": ("ground",),
+    "operator": ("rover", "ground"),
+    "supervisor": ("rover", "ground"),
+}
+EVERY_ROLE = ("*",)
+
+
 _TOPICS: list[Topic] = [
     # time and flow control (sim profile)
     Topic("clock", "rover/clock", m.ClockTick, STREAM, 100.0, True, False,
-          "simulator clock; every service follows it in the sim profile"),
+          "simulator clock; every service follows it in the sim profile",
+          publishers=("sim",)),
     Topic("flow_ack", "rover/flow/{consumer}", m.FlowAck, STREAM, 20.0, False, False,
-          "consumer progress on a stream, for back-pressure when faster than real time"),
+          "consumer progress on a stream, for back-pressure when faster than real time",
+          publishers=("ft_reader", "arm_driver", "jamming_detector", "logger")),
     # sensing and the arm
     Topic("wrench", "rover/ft/wrench", m.WrenchSample, STREAM, 62.5, True, True,
-          "tared 6-axis F/T samples from ft_reader"),
+          "tared 6-axis F/T samples from ft_reader",
+          publishers=("ft_reader",)),
     Topic("probe_state", "rover/arm/state", m.ProbeState, STREAM, 100.0, True, False,
-          "tool pose and raking state: the 500 Hz controller state decimated 5:1, plus every transition"),
+          "tool pose and raking state: the 500 Hz controller state decimated 5:1, plus every transition",
+          publishers=("arm_driver",)),
     Topic("rake_cmd", "rover/arm/cmd/rake", m.RakeCommand, COMMAND, None, True, True,
-          "rake commands to the arm driver"),
+          "rake commands to the arm driver",
+          publishers=("explorer", "operator")),
     Topic("stop", "rover/arm/cmd/stop", m.StopCommand, CRITICAL, None, True, True,
-          "stop key: the arm halts within one control tick"),
+          "stop key: the arm halts within one control tick",
+          publishers=("jamming_detector", "explorer", "operator", "supervisor")),
     Topic("rake_result", "rover/arm/result", m.RakeResult, COMMAND, None, True, True,
-          "outcome of every rake command"),
+          "outcome of every rake command",
+          publishers=("arm_driver",)),
     # arm controller link (RTDE-like; the sim stands in for the controller): arm_driver <-> controller
     Topic("arm_hw_cmd", "rover/hw/arm/cmd", m.ArmHwCommand, CRITICAL, None, False, False,
-          "motion commands and halts to the arm controller (only arm_driver sends them)"),
+          "motion commands and halts to the arm controller (only arm_driver sends them)",
+          publishers=("arm_driver",)),
     Topic("arm_hw_state", "rover/hw/arm/state", m.ArmHwState, QoS("data_high", "block", False), 500.0,
-          False, False, "tool pose and controller mode at the controller rate (only arm_driver reads it)"),
+          False, False, "tool pose and controller mode at the controller rate (only arm_driver reads it)",
+          publishers=("sim",)),
     # detection
     Topic("alarm", "rover/detector/alarm", m.JammingAlarm, COMMAND, None, True, True,
-          "granular jamming alarm (after the stop key)"),
+          "granular jamming alarm (after the stop key)",
+          publishers=("jamming_detector",)),
     Topic("detector_status", "rover/detector/status", m.DetectorStatus, LATEST, 2.0, True, False,
-          "detector armed/trained state per refit"),
+          "detector armed/trained state per refit",
+          publishers=("jamming_detector",)),
     Topic("calibration", "rover/detector/calibration", m.CalibrationInfo, COMMAND, None, True, True,
-          "the calibration the detector loaded"),
+          "the calibration the detector loaded",
+          publishers=("jamming_detector",)),
     Topic("calibration_cmd", "rover/detector/cmd/calibration", m.CalibrationUpload, COMMAND, None, True, False,
-          "calibration uploads to the detector (validated, saved, installed; outcome in detector_status)"),
+          "calibration uploads to the detector (validated, saved, installed; outcome in detector_status)",
+          publishers=("operator",)),
     Topic("detector_rake", "rover/detector/rake", m.DetectorRake, STREAM, None, True, False,
-          "per rake: the detector's config, first/last sample fed, its stop (exact offline replay)"),
+          "per rake: the detector's config, first/last sample fed, its stop (exact offline replay)",
+          publishers=("jamming_detector",)),
     Topic("detector_refit", "rover/detector/refit", m.DetectorRefit, STREAM, None, True, False,
-          "per refit: window end and install samples, fitted hyperparameters (exact offline replay)"),
+          "per refit: window end and install samples, fitted hyperparameters (exact offline replay)",
+          publishers=("jamming_detector",)),
     # exploration
     Topic("observation", "rover/explorer/observation", m.ExplorationObservation, STREAM, None, True, False,
-          "presence observations (0 / 7) fed to the map"),
+          "presence observations (0 / 7) fed to the map",
+          publishers=("explorer",)),
     Topic("map", "rover/explorer/map", m.MapSummary, COMMAND, None, True, True,
-          "presence map mean/variance and outlines after each slide"),
+          "presence map mean/variance and outlines after each slide",
+          publishers=("explorer",)),
     Topic("explore_cmd", "rover/explorer/cmd", m.ExploreCommand, COMMAND, None, True, True,
-          "exploration requests to the explorer"),
+          "exploration requests to the explorer",
+          publishers=("operator",)),
     Topic("explore_status", "rover/explorer/status", m.ExploreStatus, COMMAND, None, True, True,
-          "exploration progress, end and fail-safe stops (with the reason)"),
+          "exploration progress, end and fail-safe stops (with the reason)",
+          publishers=("explorer",)),
     # health
     Topic("heartbeat", "rover/health/{service}", m.Heartbeat, HEALTH, 2.0, True, True,
-          "per-service heartbeat; watchdogs and `grains status` read it"),
+          "per-service heartbeat; watchdogs and `grains status` read it",
+          publishers=EVERY_ROLE),
     Topic("supervisor_status", "rover/supervisor/status", m.SupervisorStatus, LATEST, 1.0, True, True,
-          "process table of the supervisor (also answered as a query)"),
+          "process table of the supervisor (also answered as a query)",
+          publishers=("supervisor",)),
     # downlink and ground
     Topic("downlink", "rover/downlink/summary", m.DownlinkSummary, STREAM, None, True, False,
-          "summaries queued for the space link"),
+          "summaries queued for the space link",
+          publishers=("summariser",)),
     Topic("downlink_intake_ack", "rover/downlink/intake_ack", m.LinkAck, STREAM, None, False, False,
-          "space link -> summariser: this summary_seq is in the persistent queue (stop re-offering it)"),
+          "space link -> summariser: this summary_seq is in the persistent queue (stop re-offering it)",
+          publishers=("space_link",)),
     Topic("link_ack_rover", "rover/downlink/ack", m.LinkAck, STREAM, None, False, False,
-          "ground acknowledgements delivered back to the rover side of the link"),
+          "ground acknowledgements delivered back to the rover side of the link",
+          publishers=("space_link",)),
     Topic("ground_summary", "ground/downlink/summary", m.DownlinkSummary, STREAM, None, False, False,
-          "summaries as they arrive on the ground"),
+          "summaries as they arrive on the ground",
+          publishers=("space_link",)),
     Topic("ground_ack", "ground/downlink/ack", m.LinkAck, STREAM, None, False, False,
-          "ground station acknowledgements, carried back by the link"),
+          "ground station acknowledgements, carried back by the link",
+          publishers=("ground_station",)),
     Topic("ground_heartbeat", "ground/health/{service}", m.Heartbeat, HEALTH, 2.0, False, False,
-          "ground segment heartbeats"),
+          "ground segment heartbeats",
+          publishers=EVERY_ROLE),
     # benchmarks (never logged)
     Topic("bench_ping", "rover/bench/ping", m.WrenchSample, STREAM, None, False, False,
-          "bus benchmark: ping"),
+          "bus benchmark: ping",
+          publishers=("operator",)),
     Topic("bench_pong", "rover/bench/pong", m.WrenchSample, STREAM, None, False, False,
-          "bus benchmark: pong"),
+          "bus benchmark: pong",
+          publishers=("operator",)),
     # simulator ground truth
     Topic("truth", "sim/truth/probe", m.TruthSample, STREAM, 62.5, True, False,
-          "gap to the nearest object and contact flag (ground truth)"),
+          "gap to the nearest object and contact flag (ground truth)",
+          publishers=("sim",)),
     Topic("scene", "sim/truth/scene", m.SceneTruth, COMMAND, None, True, False,
-          "buried objects of the running scene (ground truth)"),
+          "buried objects of the running scene (ground truth)",
+          publishers=("sim",)),
     Topic("sim_world", "sim/control/world", m.SimWorldCommand, COMMAND, None, True, False,
-          "harness -> sim: load another scene/material (the arm must be idle)"),
+          "harness -> sim: load another scene/material (the arm must be idle)",
+          publishers=("operator",)),
 ]
 
 TOPICS: dict[str, Topic] = {t.name: t for t in _TOPICS}
@@ -183,6 +239,24 @@ LIVELINESS_PREFIX = "rover/alive"   # liveliness tokens: rover/alive/<service>
 GROUND_LIVELINESS_PREFIX = "ground/alive"
 
 
+def router_segment(topic_segment: Segment) -> Segment:
+    """The router a key travels on: sim/... keys are on the rover router (the sim is a rover client)."""
+    return "ground" if topic_segment == "ground" else "rover"
+
+
+def put_keys(role: str, segment: Segment) -> list[str]:
+    """The key expressions `role` may put on the `segment` router (deny everything else)."""
+    if segment not in ROLES.get(role, ()):
+        return []
+    keys = []
+    for t in _TOPICS:
+        if router_segment(t.segment) != segment:
+            continue
+        if t.publishers == EVERY_ROLE or role in t.publishers:
+            keys.append(t.key(**{p: role for p in t.placeholders}))
+    return keys
+
+
 def topic(name: str) -> Topic:
     try:
         return TOPICS[name]
@@ -200,6 +274,13 @@ def topic_for_key(key: str) -> Topic | None:
 def liveliness_key(service: str, segment: Segment = "rover") -> str:
     prefix = GROUND_LIVELINESS_PREFIX if segment == "ground" else LIVELINESS_PREFIX
     return f"{prefix}/{service}"
+
+
+def session_liveliness_key(role: str, segment: Segment = "rover") -> str:
+    """The token of a session that is not a service (supervisor, tools): <prefix>/<role>/<pid>, one
+    chunk deeper than a service's, so service tables (<prefix>/*) never list it."""
+    import os
+    return f"{liveliness_key(role, segment)}/{os.getpid()}"
 
 
 def logged_topics(segment: Segment | None = None) -> list[Topic]:

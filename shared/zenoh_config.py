@@ -50,13 +50,16 @@ def _base(mode: str) -> dict:
 
 
 def router_config(port: int = DEFAULT_ROVER_PORT, *, connect: list[str] | None = None,
-                  dictionary_file: str | Path | None = None) -> dict:
-    """A router listening on loopback `port`; with `dictionary_file`, only listed users get in."""
+                  dictionary_file: str | Path | None = None, access_control: dict | None = None) -> dict:
+    """A router listening on loopback `port`; with `dictionary_file`, only listed users get in;
+    with `access_control` (shared/acl.py), each user may do only what its role may."""
     cfg = _base("router")
     cfg["listen"]["endpoints"] = [endpoint(port)]
     cfg["connect"]["endpoints"] = list(connect or [])
     if dictionary_file is not None:
         cfg["transport"] = {"auth": {"usrpwd": {"dictionary_file": str(dictionary_file)}}}
+    if access_control is not None:
+        cfg["access_control"] = access_control
     assert_loopback_only(cfg)
     return cfg
 
@@ -103,6 +106,9 @@ def load_config_file(path: str | Path) -> dict:
 
     zc = zenoh.Config.from_file(str(path))
     cfg = {key: json.loads(zc.get_json(key)) for key in ("mode", "scouting", "listen", "connect")}
+    acl = json.loads(zc.get_json("access_control"))
+    if acl.get("enabled"):
+        cfg["access_control"] = acl
     assert_loopback_only(cfg)
     return cfg
 

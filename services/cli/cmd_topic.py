@@ -174,7 +174,8 @@ def run_status(args) -> int:
         if ep is None:
             continue
         try:
-            b = open_cli_bus("grains-status", ep, args.credentials, retry_s=0.5)
+            b = open_cli_bus("grains-status", ep, args.credentials, retry_s=0.5,
+                             segment="ground" if prefix == T.GROUND_LIVELINESS_PREFIX else "rover")
         except ConnectionError:
             continue
         b.subscribe(hb_topic, on_hb)
@@ -184,11 +185,15 @@ def run_status(args) -> int:
                        + ": is the graph running (grains up)?")
     sup = None
     alive: set[str] = set()
+    roles: dict[str, int] = {}      # role -> sessions connected (services, supervisor, tools), per token
     for b, prefix in buses:
         if sup is None:
             replies = b.query(T.topic("supervisor_status").key(), timeout_s=1.0)
             sup = b.decode(T.topic("supervisor_status"), replies[0][1]) if replies else None
         alive |= {k.rsplit("/", 1)[-1] for k in b.liveliness_get(f"{prefix}/*")}
+        for k in b.liveliness_get(f"{prefix}/**"):
+            role = k[len(prefix) + 1:].split("/", 1)[0]
+            roles[role] = roles.get(role, 0) + 1
     time.sleep(args.window)   # measuring window
     for b, _prefix in buses:
         b.close()
@@ -207,10 +212,13 @@ def run_status(args) -> int:
                      "detail": last.detail if last else "", "rates_hz": rates,
                      "rejected": last.rejected if last else None,
                      "restarts": p.restarts if p else None, "state": p.state if p else None})
+    connected = {role: roles.get(role, 0) for role in T.ROLES}
     if args.json:
-        print(json.dumps({"profile": sup.profile if sup else None, "services": rows}, indent=1))
+        print(json.dumps({"profile": sup.profile if sup else None, "services": rows, "roles": connected}, indent=1))
         return 0
     print(f"profile: {sup.profile if sup else 'unknown (no supervisor answered)'}")
+    print("roles connected: " + ", ".join(f"{r}{'' if n else ' NO'}" + (f" x{n}" if n > 1 else "")
+                                          for r, n in connected.items()))
     print(f"{'service':18s} {'alive':5s} {'ready':5s} {'state':8s} {'restarts':>8s} {'rejected':>8s}  rates (Hz)")
     for r in rows:
         rates = ", ".join(f"{k} {v:g}" for k, v in r["rates_hz"].items() if k != "heartbeat") or "-"

@@ -14,8 +14,8 @@ def register(sub) -> None:
     p.add_argument("--log-dir", default=None, help="write each process's output to DIR/NAME.log")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--credentials", default=None,
-                   help="user:password file for profiles with auth (default $GRAINS_CREDENTIALS, "
-                        "~/.config/grains/credentials; sim: a generated dev default)")
+                   help="credentials directory, one file per role, for profiles with auth (default "
+                        "$GRAINS_CREDENTIALS, ~/.config/grains/credentials/; sim: a generated dev default)")
     p.set_defaults(func=run_up)
 
     s = sub.add_parser("service", help="run one service in the foreground (what the supervisor runs)")
@@ -29,6 +29,8 @@ def register(sub) -> None:
     r.add_argument("--name", default="rover")
     r.add_argument("--dictionary-file", default=None, help="user:password lines; only those users get in")
     r.add_argument("--config", default=None, help="a JSON5 router config (checked: loopback only)")
+    r.add_argument("--acl", action="store_true",
+                   help="per-role access control generated from shared/topics.py (the --name segment's rules)")
     r.set_defaults(func=run_router)
 
 
@@ -72,4 +74,5 @@ def run_service_cmd(args) -> int:
 
 def run_router(args) -> int:
     from services.router.main import run_router as run
-    return run(args.port, name=args.name, dictionary_file=args.dictionary_file, config_file=args.config)
+    return run(args.port, name=args.name, dictionary_file=args.dictionary_file, config_file=args.config,
+               acl=args.acl)

@@ -28,6 +28,7 @@ COMMAND_MODULES = [
     "services.cli.cmd_bag",
     "services.cli.cmd_rake",
     "services.cli.cmd_explore",
+    "services.cli.cmd_credentials",
 ]
 
 

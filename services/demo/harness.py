@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from shared import topics as T
 from shared.bus import ZenohBus
 from shared.clock import SimClock
 from shared.messages import (CalibrationUpload, ExploreCommand, Heartbeat, RakeCommand, RakeOutcome, RakeResult,
@@ -66,6 +67,7 @@ class GraphSession:
     def __init__(self, *, connect: str, credentials=None, name: str = "harness", stall_s: float = 60.0):
         self.clock = SimClock()
         self.bus = ZenohBus(name, client_config(connect, credentials=credentials), clock=self.clock, retry_s=20.0)
+        self.bus.liveliness_token(T.session_liveliness_key("operator"))   # the harness acts as the operator
         self.stall_s = stall_s
         self.on_wait_tick = None
         self.last_probe = None

@@ -1,7 +1,8 @@
 """A Zenoh router in a Python process (the embedded default on one machine).
 
 Listens on tcp/127.0.0.1:PORT only, multicast and gossip scouting off. With a dictionary file,
-admits only sessions presenting a listed user/password. On a real deployment a stock zenohd can
+admits only sessions presenting a listed user/password; with `acl`, each of them may do only what
+its role may (shared/acl.py, generated from shared/topics.py). On a real deployment a stock zenohd can
 take its place with deploy/zenoh/rover_router.json5 (same endpoints, same rules).
 """
 from __future__ import annotations
@@ -17,7 +18,7 @@ log = logging.getLogger("grains.router")
 
 
 def run_router(port: int, *, name: str = "rover", dictionary_file: str | None = None,
-               config_file: str | None = None) -> int:
+               config_file: str | None = None, acl: bool = False) -> int:
     logging.basicConfig(level="INFO", format=f"%(asctime)s router_{name} %(levelname)s %(message)s")
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -27,9 +28,12 @@ def run_router(port: int, *, name: str = "rover", dictionary_file: str | None = 
         if dictionary_file:
             cfg["transport"] = {"auth": {"usrpwd": {"dictionary_file": dictionary_file}}}
     else:
-        cfg = router_config(port, dictionary_file=dictionary_file)
+        from shared.acl import access_control
+        cfg = router_config(port, dictionary_file=dictionary_file,
+                            access_control=access_control(name) if acl else None)
     session = open_session(cfg, retry_s=0)
-    log.info("router %s listening on %s", name, cfg["listen"]["endpoints"])
+    log.info("router %s listening on %s%s", name, cfg["listen"]["endpoints"],
+             ", access control on" if cfg.get("access_control") else "")
     _watch_parent(stop)
     stop.wait()
     session.close()

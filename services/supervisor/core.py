@@ -21,7 +21,9 @@ import time
 from dataclasses import dataclass, field
 
 from shared.process_registry import ProcessSpec, Registry, REPO_ROOT
+from shared.credentials import DICTIONARY
 from shared.procs import grains_cmd, port_open
+from shared.topics import ROLES
 from shared.zenoh_config import endpoint
 
 log = logging.getLogger("grains.supervisor")
@@ -77,28 +79,38 @@ class Supervisor:
         self.lock = threading.RLock()
         self.children: list[Managed] = []
         env_extra = extra_args or {}
-        # segment -> credentials file: its router gets it as the dictionary, its clients present it
+        # segment -> credentials directory (shared/credentials.py): its router gets the dictionary and
+        # the role rules (shared/acl.py), each of its processes presents its own role's file
         self.credentials = {seg: path for seg, path in (credentials or {}).items() if path}
-        placeholders = {"rover_endpoint": self.endpoint_for("rover"), "ground_endpoint": self.endpoint_for("ground"),
-                        "rover_credentials": self.credentials.get("rover", ""),
-                        "ground_credentials": self.credentials.get("ground", ""), "run_dir": run_dir,
-                        # the simulated F/T sensor's CAN hub sits beside the rover router's port, so
-                        # two graphs on different --port never share a sensor bus
-                        "sim_can_channel": endpoint(self.ports["rover"] + SIM_CAN_PORT_OFFSET)}
+        base = {"rover_endpoint": self.endpoint_for("rover"), "ground_endpoint": self.endpoint_for("ground"),
+                "run_dir": run_dir,
+                # the simulated F/T sensor's CAN hub sits beside the rover router's port, so
+                # two graphs on different --port never share a sensor bus
+                "sim_can_channel": endpoint(self.ports["rover"] + SIM_CAN_PORT_OFFSET)}
         for rname in self.profile.routers:
             if rname == "rover" and connect:
                 continue
-            auth = ["--dictionary-file", self.credentials[rname]] if rname in self.credentials else []
+            auth = (["--dictionary-file", os.path.join(self.credentials[rname], DICTIONARY), "--acl"]
+                    if rname in self.credentials else [])
             self.children.append(Managed(None, f"router_{rname}", grains_cmd(
                 "router", "--port", str(self.ports[rname]), "--name", rname, *auth), is_router=True,
                 port=self.ports[rname]))
         for spec in registry.for_profile(profile):
             ep = self.endpoint_for(spec.segment)
-            auth = ["--credentials", self.credentials[spec.segment]] if spec.segment in self.credentials else []
+            own = {seg: self.role_credentials(seg, spec.name) for seg in self.credentials}
+            placeholders = {**base, "rover_credentials": own.get("rover", ""), "ground_credentials": own.get("ground", "")}
+            auth = ["--credentials", own[spec.segment]] if spec.segment in own else []
             own_args = [_fill(a, placeholders) for a in spec.args_for(profile)]
             argv = grains_cmd("service", "--registry", str(registry.path), spec.name, "--connect", ep, "--clock", self.profile.clock,
                               "--profile", profile, *auth, *own_args, *env_extra.get(spec.name, []))
             self.children.append(Managed(spec, spec.name, argv))
+
+    def role_credentials(self, segment: str, role: str) -> str:
+        """The credentials file `role` presents to the `segment` router (every process has its own)."""
+        if role not in ROLES:
+            raise RuntimeError(f"process {role!r} has no role in shared/topics.py ROLES: its router "
+                               f"would let it do nothing")
+        return os.path.join(self.credentials[segment], role)
 
     def endpoint_for(self, segment: str) -> str:
         if segment == "rover" and self.external_rover:

@@ -31,16 +31,18 @@ class GraphError(RuntimeError):
     """The graph could not start (port in use, missing credentials, a router that died)."""
 
 
-def _auth_files(prof, run_dir: str, connect, explicit) -> dict[str, str]:
-    """segment -> credentials file, for a profile with `auth = true` (shared/credentials.py).
+def _auth_dirs(prof, connect, explicit) -> dict[str, str]:
+    """segment -> credentials directory, for a profile with `auth = true` (shared/credentials.py).
     An external rover router (--connect) gets credentials only if some are configured."""
     if not prof.auth:
         return {}
-    path = str(credentials.resolve_for_profile(prof.name, run_dir, explicit))
-    files = {seg: path for seg in prof.routers}
+    path = str(credentials.resolve_for_profile(prof.name, explicit))
+    dirs = {seg: path for seg in prof.routers}
     if connect and credentials.find(explicit) is None:
-        files.pop("rover", None)
-    return files
+        dirs.pop("rover", None)
+    elif connect:
+        dirs["rover"] = path
+    return dirs
 
 
 class SupervisedGraph:
@@ -53,19 +55,23 @@ class SupervisedGraph:
         self._own_run_dir = None if log_dir else tempfile.mkdtemp(prefix="grains-run-")
         self.run_dir = log_dir or self._own_run_dir
         try:
-            self.auth = _auth_files(self.registry.profiles[profile], self.run_dir, connect, credentials_file)
-        except credentials.CredentialsError as exc:
+            self.auth = _auth_dirs(self.registry.profiles[profile], connect, credentials_file)
+            self.sup = Supervisor(self.registry, profile, rover_port=rover_port, ground_port=ground_port,
+                                  connect=connect, log_dir=log_dir, extra_args=extra_args, credentials=self.auth,
+                                  run_dir=self.run_dir)
+        except (credentials.CredentialsError, RuntimeError) as exc:
             raise GraphError(str(exc)) from None
-        self.sup = Supervisor(self.registry, profile, rover_port=rover_port, ground_port=ground_port,
-                              connect=connect, log_dir=log_dir, extra_args=extra_args, credentials=self.auth,
-                              run_dir=self.run_dir)
         self.connect = connect
         self.buses: list[ZenohBus] = []
         self._status_pub = None
         self._last_status = 0.0
 
-    def credentials_for(self, segment: str):
-        return credentials.load(self.auth[segment]) if segment in self.auth else None
+    def credentials_for(self, segment: str, role: str = credentials.CLIENT_ROLE):
+        """What a session of `role` presents to the `segment` router (the demo harness, tools and
+        tests driving the graph are the operator)."""
+        if segment not in self.auth:
+            return None
+        return credentials.load(credentials.role_file(self.auth[segment], role))
 
     def start(self) -> None:
         try:
@@ -78,8 +84,9 @@ class SupervisedGraph:
             if seg not in routers and not (seg == "rover" and self.connect):
                 continue
             bus = ZenohBus("supervisor", client_config(self.sup.endpoint_for(seg),
-                                                       credentials=self.credentials_for(seg)))
+                                                       credentials=self.credentials_for(seg, "supervisor")))
             bus.subscribe(hb_topic, lambda hb, _k: self.sup.on_heartbeat(hb.service))
+            bus.liveliness_token(T.session_liveliness_key("supervisor", seg))   # `grains status`: roles connected
             self.buses.append(bus)
         if self.buses:
             rover_bus = self.buses[0]
@@ -127,8 +134,9 @@ def up(profile: str, *, registry_path=None, rover_port=None, ground_port=None, c
         print(f"grains up: error: {exc}", file=sys.stderr)
         return 2
     if graph.auth and not quiet:
-        print(f"[supervisor] routers require credentials; other grains commands find them, or: "
-              f"export {credentials.ENV_VAR}={next(iter(graph.auth.values()))}", flush=True)
+        print(f"[supervisor] routers admit one credential per role (access control on); other grains "
+              f"commands find the operator's, or: export {credentials.ENV_VAR}={next(iter(graph.auth.values()))}",
+              flush=True)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
