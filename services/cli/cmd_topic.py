@@ -8,7 +8,8 @@ import time
 
 def _connect_arg(p) -> None:
     p.add_argument("--connect", default=None, help="router endpoint (default: the rover router of the registry)")
-    p.add_argument("--credentials", default=None, help="user:password file if the router requires auth")
+    p.add_argument("--credentials", default=None,
+                   help="credentials directory (the operator's file is used) or a user:password file")
 
 
 def register(sub) -> None:
