@@ -17,9 +17,15 @@ from typing import ClassVar, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
+# Every model on the wire. NaN and infinities travel as the JSON strings "NaN", "Infinity" (valid
+# JSON, read back as floats): pydantic's default writes null, which every receiver then rejected, so
+# e.g. an alarm with an unknown probe position (NaN) never arrived anywhere (found by the fuzz suite).
+WIRE_CONFIG = ConfigDict(extra="forbid", ser_json_inf_nan="strings")
+
+
 class Header(BaseModel):
     """The envelope of every message."""
-    model_config = ConfigDict(extra="forbid")
+    model_config = WIRE_CONFIG
 
     schema_name: str = ""          # e.g. "grains.WrenchSample"
     schema_version: int = 0
@@ -32,7 +38,7 @@ class Header(BaseModel):
 
 class Message(BaseModel):
     """Base of every payload. Subclasses set SCHEMA and VERSION."""
-    model_config = ConfigDict(extra="forbid")
+    model_config = WIRE_CONFIG
 
     SCHEMA: ClassVar[str] = "grains.Message"
     VERSION: ClassVar[int] = 1
@@ -166,7 +172,7 @@ class StopCommand(Message):
 # --- arm controller link (rover/hw/...: the driver <-> controller stream, RTDE-like) -----------------
 class PathSpec(BaseModel):
     """A raking path the controller follows itself (shared.trajectory.TrajectorySpec on the wire)."""
-    model_config = ConfigDict(extra="forbid")
+    model_config = WIRE_CONFIG
     kind: Literal["spiral", "linear"]
     start: Vec2
     goal: Vec2
@@ -227,7 +233,7 @@ class JammingAlarm(Message):
 
 
 class CalibrationRow(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = WIRE_CONFIG
     mv: float
     period_prior: float
     rmse: float
@@ -391,7 +397,7 @@ class Heartbeat(Message):
 
 
 class ProcessStatus(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = WIRE_CONFIG
     name: str
     state: str                      # starting | running | backoff | failed | stopped
     pid: int | None = None
@@ -410,7 +416,7 @@ class SupervisorStatus(Message):
 
 # --- downlink ----------------------------------------------------------------------------------------
 class SummaryItem(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = WIRE_CONFIG
     kind: str                       # "alarm", "fault", "rake_result", "map", "health", "force_stats", ...
     priority: int                   # 0 = most urgent
     rover_ns: int                   # rover stamp of what it speaks for
