@@ -61,8 +61,9 @@ def read_force_csv(path: str) -> ForceTrace:
                     cols.append(lower.index(want.lower()))
             missing = [w for w in REQUIRED_COLUMNS if w not in names and w.lower() not in lower]
             if missing:
-                raise ForceCsvError(f"{path}: missing column(s) {', '.join(missing)} "
-                                    f"(found: {', '.join(names) or 'none'})")
+                # header cells escaped and cut: a quoted cell may hold a newline, the message is one line
+                found = ", ".join(repr(n)[1:-1][:30] for n in names[:12])
+                raise ForceCsvError(f"{path}: missing column(s) {', '.join(missing)} (found: {found or 'none'})")
             t, fx, fy = [], [], []
             for row in reader:
                 line = reader.line_num
