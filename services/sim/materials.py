@@ -73,5 +73,5 @@ def gravity(planet: str | float) -> float:
 def get_material(name: str) -> Material:
     try:
         return MATERIALS[name]
-    except KeyError:
+    except (KeyError, TypeError):        # TypeError: not even a string (a scene file's "material": [])
         raise ValueError(f"unknown material {name!r}; known: {', '.join(MATERIALS)}") from None

@@ -91,6 +91,8 @@ class GranularBed:
         self.material = self.scene.material
         self.g = gravity(planet)
         self.packing = float(packing if packing is not None else self.scene.packing_fraction)
+        if not 0.0 < self.packing < 1.0:      # exp(gain * packing) overflows the physics otherwise
+            raise ValueError(f"packing fraction must be in (0, 1), got {packing!r}")
         # independent streams, so that adding an object or a rake never reshuffles the others
         bed_ss, noise_ss, rake_ss, obj_ss = np.random.SeedSequence(seed).spawn(4)
         bed_rng = np.random.default_rng(bed_ss)

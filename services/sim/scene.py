@@ -270,29 +270,90 @@ class Scene:
         raise KeyError(name)
 
 
+# A scene file is input: every number must be finite and in range, or the physics overflows, divides
+# by zero or allocates a grid for a kilometre-wide bed (found by tests/unit/test_fuzz_scene.py).
+MAX_BED_SIDE_M = 2.0
+
+
+def _num(value, what: str, lo: float = -math.inf, hi: float = math.inf, *, open_lo: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{what} must be a number, got {value!r}"[:120])
+    v = float(value)
+    if not math.isfinite(v) or v > hi or v < lo or (open_lo and v == lo):
+        raise ValueError(f"{what} = {value!r} is out of range"[:120])
+    return v
+
+
+def _name(value, what: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise ValueError(f"{what} must be a non-empty string, got {value!r}"[:120])
+    return value
+
+
+def _xy(value, what: str) -> tuple[float, float]:
+    if not isinstance(value, (list, tuple)) or len(value) != 2:
+        raise ValueError(f"{what} must be [x, y], got {value!r}"[:120])
+    return _num(value[0], f"{what}[0]"), _num(value[1], f"{what}[1]")
+
+
 def object_from_dict(d: dict) -> BuriedObject:
     kind = d.get("type")
-    top = float(d.get("top_depth_m", 0.0))
+    name = _name(d.get("name"), "object name")
+    top = _num(d.get("top_depth_m", 0.0), f"object {name!r} top_depth_m")
     if kind == "cylinder":
-        return Cylinder(d["name"], float(d["x"]), float(d["y"]), float(d["radius"]), top)
+        return Cylinder(name, _num(d["x"], "x"), _num(d["y"], "y"),
+                        _num(d["radius"], f"object {name!r} radius", 0.0, MAX_BED_SIDE_M, open_lo=True), top)
     if kind == "box":
-        return Box(d["name"], d["x"], d["y"], d["width"], d["length"], d.get("yaw_deg", 0.0), top)
+        return Box(name, _num(d["x"], "x"), _num(d["y"], "y"),
+                   _num(d["width"], f"object {name!r} width", 0.0, MAX_BED_SIDE_M, open_lo=True),
+                   _num(d["length"], f"object {name!r} length", 0.0, MAX_BED_SIDE_M, open_lo=True),
+                   _num(d.get("yaw_deg", 0.0), f"object {name!r} yaw_deg"), top)
     if kind == "prism":
-        return Prism(d["name"], d["vertices"], top)
-    raise ValueError(f"unknown object type {kind!r}")
+        vertices = d["vertices"]
+        if not isinstance(vertices, list):
+            raise ValueError(f"prism {name!r}: vertices must be a list")
+        return Prism(name, [_xy(v, f"object {name!r} vertex") for v in vertices], top)
+    raise ValueError(f"unknown object type {kind!r}"[:120])
+
+
+def _rake_from_dict(r: dict) -> RakeSpec:
+    name = _name(r["name"], "rake name")
+    if r["kind"] not in ("spiral", "linear"):
+        raise ValueError(f"rake {name!r}: kind must be spiral or linear, got {r['kind']!r}"[:120])
+    return RakeSpec(name, r["kind"], _xy(r["start"], f"rake {name!r} start"), _xy(r["goal"], f"rake {name!r} goal"),
+                    _num(r.get("mv", 0.2), f"rake {name!r} mv", 0.0, 1.0, open_lo=True),
+                    _num(r.get("cr", 0.02), f"rake {name!r} cr", 0.0, MAX_BED_SIDE_M, open_lo=True),
+                    _num(r.get("av", 0.01), f"rake {name!r} av", 0.0, MAX_BED_SIDE_M, open_lo=True),
+                    _num(r.get("depth_m", 0.04), f"rake {name!r} depth_m", 0.0, 1.0, open_lo=True))
 
 
 def scene_from_dict(d: dict) -> Scene:
+    """A Scene from its JSON document; ValueError (one line) if it is not a usable scene."""
+    try:
+        return _scene_from_dict(d)
+    except ValueError:
+        raise
+    except (KeyError, TypeError, AttributeError, IndexError) as exc:    # wrong shape somewhere
+        raise ValueError(f"not a valid scene ({type(exc).__name__}: {exc})"[:200]) from None
+
+
+def _scene_from_dict(d: dict) -> Scene:
     b = d["bed"]
-    bed = Bed(float(b["x_min"]), float(b["x_max"]), float(b["y_min"]), float(b["y_max"]),
-              float(b.get("depth_m", 0.15)))
-    rakes = [RakeSpec(r["name"], r["kind"], tuple(r["start"]), tuple(r["goal"]), float(r.get("mv", 0.2)),
-                      float(r.get("cr", 0.02)), float(r.get("av", 0.01)), float(r.get("depth_m", 0.04)))
-             for r in d.get("rakes", [])]
-    return Scene(name=d["name"], material=get_material(d["material"]), bed=bed,
+    bed = Bed(_num(b["x_min"], "bed x_min"), _num(b["x_max"], "bed x_max"), _num(b["y_min"], "bed y_min"),
+              _num(b["y_max"], "bed y_max"), _num(b.get("depth_m", 0.15), "bed depth_m", 0.0, 1.0, open_lo=True))
+    for lo, hi, axis in ((bed.x_min, bed.x_max, "x"), (bed.y_min, bed.y_max, "y")):
+        if not 0.0 < hi - lo <= MAX_BED_SIDE_M:
+            raise ValueError(f"bed {axis} extent must be in (0, {MAX_BED_SIDE_M:g}] m, got {hi - lo:g}")
+    packing = d.get("packing")
+    if packing is not None:
+        packing = _num(packing, "packing", 0.0, 1.0, open_lo=True)
+    search_area = d.get("search_area")
+    if search_area is not None:
+        search_area = {k: _num(search_area[k], f"search_area {k}") for k in ("x_min", "x_max", "y_min", "y_max")}
+    return Scene(name=_name(d["name"], "scene name"), material=get_material(d["material"]), bed=bed,
                  objects=[object_from_dict(o) for o in d.get("objects", [])],
-                 packing=d.get("packing"), rakes=rakes, search_area=d.get("search_area"),
-                 description=d.get("description", ""))
+                 packing=packing, rakes=[_rake_from_dict(r) for r in d.get("rakes", [])],
+                 search_area=search_area, description=str(d.get("description", "")))
 
 
 def list_scenes() -> list[str]:
@@ -306,4 +367,8 @@ def load_scene(name_or_path: str | Path) -> Scene:
         p = SCENES_DIR / f"{name_or_path}.json"
     if not p.is_file():
         raise FileNotFoundError(f"no scene {str(name_or_path)!r}; known: {', '.join(list_scenes())}")
-    return scene_from_dict(json.loads(p.read_text()))
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"))
+    except (ValueError, OSError) as exc:          # JSONDecodeError, UnicodeDecodeError are ValueErrors
+        raise ValueError(f"{p}: not a readable scene file ({exc})"[:200]) from None
+    return scene_from_dict(doc)
