@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 
 from services.cli.main import main as grains
 from shared import bag
-from tests.fuzzing import examples
+from tests.fuzzing import SCALE, examples
 from tests.unit.logger_examples import record_all
 
 WORK = Path(tempfile.mkdtemp(prefix="grains-fuzz-bag-"))
@@ -47,14 +47,14 @@ def _recover_and_check(data: bytes, records) -> None:
     assert rc == 0 or (rc == 2 and len(err.splitlines()) == 1), err
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(300 * SCALE)
 @examples(120)
 @given(cut=st.integers(0, len(GOOD)))
 def test_recover_of_a_file_cut_anywhere(cut):
     _recover_and_check(GOOD[:cut], RECORDS)
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(300 * SCALE)
 @examples(60)
 @given(data=st.data())
 def test_recover_of_a_file_with_bytes_overwritten(data):

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from services.cli.main import main as grains
 from services.jamming_detector.csvio import ForceCsvError, read_force_csv
-from tests.fuzzing import NASTY_FLOATS, examples
+from tests.fuzzing import SCALE, NASTY_FLOATS, examples
 
 REPO = Path(__file__).resolve().parents[2]
 WORK = Path(tempfile.mkdtemp(prefix="grains-fuzz-csv-"))
@@ -85,7 +85,7 @@ def test_reader_returns_a_trace_or_one_clear_error(data):
     assert len(trace.t_s) == len(trace.f_xy) > 0
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(300 * SCALE)
 @examples(40)
 @given(data=csv_text())
 def test_detect_csv_never_shows_a_traceback(data):
@@ -95,7 +95,7 @@ def test_detect_csv_never_shows_a_traceback(data):
     _one_line_error_or_success(rc, err, "detect")
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(300 * SCALE)
 @examples(25)
 @given(a=csv_text(), b=csv_text())
 def test_calibrate_csv_never_shows_a_traceback(a, b):

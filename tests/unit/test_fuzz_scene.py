@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from services.cli.main import main as grains
 from services.sim.scene import SCENES_DIR, load_scene
-from tests.fuzzing import examples, mutated_json
+from tests.fuzzing import SCALE, examples, mutated_json
 
 WORK = Path(tempfile.mkdtemp(prefix="grains-fuzz-scene-"))
 SHIPPED = {p.stem: json.loads(p.read_text()) for p in sorted(SCENES_DIR.glob("*.json"))}
@@ -41,7 +41,7 @@ def test_arbitrary_bytes(data):
     assert _load_or_clean_error(_write(data)) is None
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(300 * SCALE)
 @examples(60)
 @given(name=st.sampled_from(sorted(SHIPPED)), data=st.data())
 def test_mutated_shipped_scenes_load_or_fail_cleanly_and_rake(name, data):
