@@ -192,7 +192,7 @@ def run_status(args) -> int:
             replies = b.query(T.topic("supervisor_status").key(), timeout_s=1.0)
             sup = b.decode(T.topic("supervisor_status"), replies[0][1]) if replies else None
         alive |= {k.rsplit("/", 1)[-1] for k in b.liveliness_get(f"{prefix}/*")}
-        for k in b.liveliness_get(f"{prefix}/**"):
+        for k in set(b.liveliness_get(f"{prefix}/**")):     # a session sees its own token twice
             role = k[len(prefix) + 1:].split("/", 1)[0]
             roles[role] = roles.get(role, 0) + 1
     time.sleep(args.window)   # measuring window
