@@ -28,7 +28,8 @@ def register(sub) -> None:
     p.add_argument("--until-outlines", type=int, default=0, metavar="N",
                    help="done once the map holds N outlines, before the slide budget is used (0: use it all)")
     p.add_argument("--connect", default=None, help="use a running graph at this rover router endpoint")
-    p.add_argument("--credentials", default=None, help="user:password file for the router")
+    p.add_argument("--credentials", default=None,
+                   help="credentials directory (the operator's file is presented) or a user:password file")
     p.add_argument("--log-dir", default=None, help="process logs of the started graph (default OUT/graph)")
     p.set_defaults(func=run)
 

@@ -31,7 +31,8 @@ def register(sub) -> None:
     p.add_argument("--depth", type=float, default=0.04, help="m below the surface")
     p.add_argument("--kind", choices=["spiral", "linear"], default="spiral")
     p.add_argument("--connect", default=None, help="rover router endpoint (default tcp/127.0.0.1:7447)")
-    p.add_argument("--credentials", default=None, help="file with user:password for the router")
+    p.add_argument("--credentials", default=None,
+                   help="credentials directory (the operator's file is presented) or a user:password file")
     p.add_argument("--timeout", type=float, default=None,
                    help="seconds (wall) to wait for the result; default: 3 x the rake's duration + 30 s")
     p.set_defaults(func=run)
