@@ -40,8 +40,6 @@ def _auth_dirs(prof, connect, explicit) -> dict[str, str]:
     dirs = {seg: path for seg in prof.routers}
     if connect and credentials.find(explicit) is None:
         dirs.pop("rover", None)
-    elif connect:
-        dirs["rover"] = path
     return dirs
 
 
