@@ -106,7 +106,7 @@ ROLES: dict[str, tuple[Segment, ...]] = {
     "explorer": ("rover",),
     "logger": ("rover",),
     "summariser": ("rover",),
-    "space_link": ("rover", "ground"),      # the only role on both segments that puts on both
+    "space_link": ("rover", "ground"),      # the only role that carries data between the segments
     "ground_station": ("ground",),
     "operator": ("rover", "ground"),
     "supervisor": ("rover", "ground"),
