@@ -106,7 +106,8 @@ def _open_reader(f, path):
     try:
         reader = make_reader(f)
         summary = reader.get_summary()
-    except (McapError, ValueError, EOFError, struct.error) as exc:
+    # OSError: a file shorter than a footer makes the reader seek before its start (found by the fuzz suite)
+    except (McapError, ValueError, EOFError, struct.error, OSError) as exc:
         raise BagError(f"{path}: not a readable MCAP file ({exc}); if its writer died, "
                        f"try `grains bag recover {path}`") from None
     if summary is None:

@@ -33,6 +33,11 @@ def _number(name: str, value, *, positive: bool = False, finite: bool = True) ->
     return float(value)
 
 
+def _one_line(exc: Exception) -> str:
+    """An error text that may quote uploaded field names (any characters) as one line."""
+    return str(exc).replace("\r", "\\r").replace("\n", "\\n")[:300]
+
+
 def _integer(name: str, value, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise CalibrationRejected(f"{name} must be an integer >= {minimum}, got {value!r}")
@@ -50,7 +55,7 @@ def validate_calibration(data: dict, material: str) -> Calibration:
     except KeyError as exc:
         raise CalibrationRejected(f"missing field {exc.args[0]!r}") from None
     except TypeError as exc:                           # unknown or missing dataclass fields
-        raise CalibrationRejected(f"bad fields: {exc}") from None
+        raise CalibrationRejected(f"bad fields: {_one_line(exc)}") from None
     if not isinstance(cal.material, str) or not re.fullmatch(r"[A-Za-z0-9_.-]+", cal.material) \
             or cal.material.startswith("."):
         raise CalibrationRejected(f"material {cal.material!r} is not a plain name")
@@ -75,10 +80,19 @@ def validate_calibration(data: dict, material: str) -> Calibration:
     for i, row in enumerate(cal.rows):
         for name in ("mv", "t_prior", "rmse", "max_z_sustained"):
             _number(f"rows[{i}].{name}", getattr(row, name))
+        # the detector publishes it (CalibrationInfo): a non-integer here was saved, then failed the
+        # detector at every start (found by the long fuzz run)
+        _integer(f"rows[{i}].n_segments", row.n_segments, 0)
     try:
         cal.detector_config(cal.cr, cal.av, cal.mv_star)
     except (ValueError, TypeError) as exc:
-        raise CalibrationRejected(f"unusable detector settings: {exc}") from None
+        raise CalibrationRejected(f"unusable detector settings: {_one_line(exc)}") from None
+    try:
+        cap = cal.skip_cap_periods                     # published too; derived from `sizing`
+    except (ValueError, TypeError, KeyError, AttributeError) as exc:
+        raise CalibrationRejected(f"bad sizing: {_one_line(exc)}") from None
+    if cap is not None:
+        _number("skip_cap_periods", cap)
     return cal
 
 

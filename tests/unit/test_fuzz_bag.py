@@ -8,7 +8,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 
@@ -50,6 +50,7 @@ def _recover_and_check(data: bytes, records) -> None:
 @pytest.mark.timeout(300 * SCALE)
 @examples(120)
 @given(cut=st.integers(0, len(GOOD)))
+@example(cut=8)          # the magic alone: `bag info` seeked before the start (found by the long run)
 def test_recover_of_a_file_cut_anywhere(cut):
     _recover_and_check(GOOD[:cut], RECORDS)
 

@@ -2,7 +2,8 @@
 calibration_store.validate_calibration, then the service's upload handler on a FakeNetwork).
 Mutated shipped calibrations: validation returns a usable Calibration or CalibrationRejected (one
 line), never another exception; the service counts every upload as accepted or rejected, its
-callback never raises, and an accepted calibration builds a detector."""
+callback never raises, an accepted calibration builds a detector, and a detector restarted on what
+an upload saved still starts."""
 import argparse
 import json
 import tempfile
@@ -45,6 +46,23 @@ def test_validation_accepts_a_usable_calibration_or_rejects_with_one_line(name, 
     cal.detector_config(cal.cr, cal.av, cal.mv_star)
 
 
+def test_found_by_the_long_run_rows_must_be_what_the_detector_publishes():
+    doc = json.loads(json.dumps(SHIPPED["sand"]))
+    doc["rows"][0]["n_segments"] = {"refits": 3}      # accepted and saved before, then every start failed
+    try:
+        validate_calibration(doc, "sand")
+    except CalibrationRejected as exc:
+        assert "n_segments" in str(exc)
+    else:
+        raise AssertionError("a calibration the detector cannot publish was accepted")
+    doc = json.loads(json.dumps(SHIPPED["sand"]))
+    doc["rows"][0]["x\ny"] = 1                         # an unknown field with a newline in its name
+    try:
+        validate_calibration(doc, "sand")
+    except CalibrationRejected as exc:
+        assert "\n" not in str(exc)
+
+
 class _Detector:
     def __init__(self, material: str):
         self.net = FakeNetwork()
@@ -74,3 +92,4 @@ def test_the_detector_counts_every_upload_and_never_raises(name, data):
         assert after == before + 1
     finally:
         det.close()
+    _Detector(name).close()      # whatever was saved, the detector still starts on it (no restart loop)
