@@ -73,7 +73,7 @@ def validate_calibration(data: dict, material: str) -> Calibration:
     _integer("refit_every", cal.refit_every, 1)
     _integer("start_skip", cal.start_skip, 0)
     _integer("min_consecutive", cal.min_consecutive, 1)
-    if cal.engine not in ENGINES:
+    if not isinstance(cal.engine, str) or cal.engine not in ENGINES:    # a list is not even hashable
         raise CalibrationRejected(f"unknown engine {cal.engine!r} (known: {', '.join(ENGINES)})")
     if not cal.rows:
         raise CalibrationRejected("no calibration rows (Table 2)")

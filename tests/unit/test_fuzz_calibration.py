@@ -10,6 +10,7 @@ import tempfile
 import threading
 from pathlib import Path
 
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -18,7 +19,7 @@ from services.jamming_detector.main import JammingDetector
 from shared.bus import FakeNetwork
 from shared.clock import ManualClock
 from shared.messages import CalibrationUpload
-from tests.fuzzing import examples, mutated_json
+from tests.fuzzing import SCALE, examples, mutated_json
 
 REPO = Path(__file__).resolve().parents[2]
 SHIPPED = {p.stem: json.loads(p.read_text()) for p in sorted((REPO / "deploy" / "calibration").glob("*.json"))}
@@ -34,6 +35,7 @@ def _mutated(data, name):
         return None
 
 
+@pytest.mark.timeout(300 * SCALE)
 @examples(200)
 @given(name=st.sampled_from(sorted(SHIPPED)), data=st.data())
 def test_validation_accepts_a_usable_calibration_or_rejects_with_one_line(name, data):
@@ -61,6 +63,10 @@ def test_found_by_the_long_run_rows_must_be_what_the_detector_publishes():
         validate_calibration(doc, "sand")
     except CalibrationRejected as exc:
         assert "\n" not in str(exc)
+    doc = json.loads(json.dumps(SHIPPED["sand"]))
+    doc["engine"] = []                                  # unhashable: a TypeError escaped the validation
+    with pytest.raises(CalibrationRejected, match="engine"):
+        validate_calibration(doc, "sand")
 
 
 class _Detector:
@@ -77,6 +83,7 @@ class _Detector:
         self.svc.close()
 
 
+@pytest.mark.timeout(300 * SCALE)
 @examples(60)
 @given(name=st.sampled_from(sorted(SHIPPED)), data=st.data())
 def test_the_detector_counts_every_upload_and_never_raises(name, data):
