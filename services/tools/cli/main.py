@@ -32,6 +32,7 @@ COMMAND_MODULES = [
     "services.tools.cli.cmd_explore",
     "services.tools.cli.cmd_foxglove",
     "services.tools.dem.cmd_dem_trace",
+    "services.tools.cli.cmd_credentials",
 ]
 
 
