@@ -325,6 +325,10 @@ class CalibrationUpload(Message):
 
 
 # --- exploration ------------------------------------------------------------------------------------
+PRESENCE = 7.0   # observation value where jamming was detected (paper, text S7/S8)
+ABSENCE = 0.0    # observation value every 1 cm of raking without jamming
+
+
 class ExplorationObservation(Message):
     SCHEMA: ClassVar[str] = "grains.ExplorationObservation"
     x: float

@@ -33,8 +33,8 @@ import numpy as np
 from bayes_opt import BayesianOptimization, acquisition
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
-PRESENCE = 7.0   # observation value where jamming was detected (paper, text S7/S8)
-ABSENCE = 0.0    # observation value every 1 cm of raking without jamming
+from shared.messages import ABSENCE, PRESENCE   # noqa: F401 (re-exported: the map's observation values)
+
 
 ZERO_CELLS_M = (0.01, 0.015, 0.02, 0.03)
 RAKED_PATH_STEP_M = 0.002

@@ -42,6 +42,7 @@ from scipy.stats import norm
 from .outline import OUTLINE_FRACTION, object_mask, outlines
 from .presence_map import PRESENCE, MapConfig, PresenceMap, half_level_radius
 from .safety import SafetyPolicy
+from shared.map_grid import round_cells, round_xy
 
 XY = tuple[float, float]
 # Expected sensing range per material: rod centre to object surface at a GRAINS alarm (MV 0.3,
@@ -375,7 +376,7 @@ class _Planner:
         confirmed, mean = self._estimate()
         polygons = outlines(mean, self.map.grid)
         if encoding == "list":
-            mean, var = np.round(self.map.mean, 3).tolist(), np.round(self.map.var, 3).tolist()
+            mean, var = round_cells(self.map.mean).tolist(), round_cells(self.map.var).tolist()
         elif encoding == "f16":   # little-endian float16, row-major [ny, nx], as hex: ~4 chars/cell
             mean = self.map.mean.astype("<f2").tobytes().hex()
             var = self.map.var.astype("<f2").tobytes().hex()
@@ -388,7 +389,7 @@ class _Planner:
             "var": var,
             "slides_done": self.slides_done,
             "max_slides": self.config.max_slides,
-            "outlines": [np.round(p, 4).tolist() for p in polygons],
+            "outlines": [round_xy(p).tolist() for p in polygons],
             "outline_threshold": OUTLINE_FRACTION * PRESENCE,
             "observations": int(len(y)),
             "presence_points": [list(p) for p in self.map.presence_points],

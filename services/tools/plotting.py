@@ -15,6 +15,7 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from services.explorer.workflow import decode_grid  # noqa: E402
+from shared.messages import PRESENCE  # noqa: E402
 
 
 def _closed(poly) -> np.ndarray:
@@ -39,7 +40,7 @@ def plot_map(state: dict, truth_shapes=(), path=None, title: str = "") -> bytes:
     for k, (key, cmap, label) in enumerate((("mean", "jet", "mean"), ("var", "viridis", "variance"))):
         ax = fig.add_subplot(1, 2, k + 1)
         im = ax.imshow(decode_grid(state, key), origin="lower", extent=extent, cmap=cmap,
-                       vmin=0.0 if key == "var" else -1.0, vmax=None if key == "var" else 7.0)
+                       vmin=0.0 if key == "var" else -1.0, vmax=None if key == "var" else PRESENCE)
         fig.colorbar(im, ax=ax, shrink=0.85, label=label)
         for shape in truth_shapes:
             ring = _truth_ring(shape)

@@ -62,9 +62,9 @@ class Harness:
         self.pub_wrench.put(WrenchSample(fx=f_xy, fy=0.0, fz=0.0, tx=0.0, ty=0.0, tz=0.0, f_xy=f_xy,
                                          sample_ns=self.clock.now_ns(), sensor_seq=self.seq, tared=True,
                                          rake_id=rake_id))
-        rake = self.svc.rake
+        rake = self.svc.core.rake
         if wait_refit and rake is not None and rake.in_flight:
-            wait_until(lambda: self.svc._landed is not None, 10.0, what="the refit to land")
+            wait_until(lambda: self.svc.core._landed is not None, 10.0, what="the refit to land")
 
     def keys(self, *names: str) -> list[tuple[int, str]]:
         """(log index, topic name) of every message on these topics, in publication order."""
@@ -110,7 +110,7 @@ def test_refuses_to_arm_without_a_calibration(tmp_path):
         h.start_rake(1)
         for x in trace(50):
             h.sample(float(x), 1)
-        assert h.svc.rake is None and h.net.messages("stop") == []
+        assert h.svc.core.rake is None and h.net.messages("stop") == []
         assert h.net.messages("flow_ack")[-1].last_seq == 48      # acks still flow (every 8 samples)
     finally:
         h.close()
@@ -166,9 +166,9 @@ def test_no_alarm_during_the_start_transient(harness):
     for i, v in enumerate(x):
         harness.sample(float(v), 3)
         if i < SKIP + WINDOW:
-            assert harness.svc.rake.detector.prediction is None
+            assert harness.svc.core.rake.detector.prediction is None
     assert harness.net.messages("stop") == [] and harness.net.messages("alarm") == []
-    assert harness.svc.rake.detector.prediction is not None     # trained after the transient
+    assert harness.svc.core.rake.detector.prediction is not None     # trained after the transient
 
 
 def test_detector_resets_at_every_rake(harness):
@@ -177,11 +177,11 @@ def test_detector_resets_at_every_rake(harness):
     for v in x:
         harness.sample(float(v), 1)
     assert [s.rake_id for s in harness.net.messages("stop")] == [1]
-    first = harness.svc.rake.detector
+    first = harness.svc.core.rake.detector
     harness.end_rake(1)
-    assert harness.svc.rake is None
+    assert harness.svc.core.rake is None
     harness.start_rake(2, mv=0.3)
-    rake = harness.svc.rake
+    rake = harness.svc.core.rake
     assert rake.rake_id == 2 and rake.detector is not first and rake.detector.prediction is None
     assert rake.config.period_prior_s * FS == pytest.approx(period_prior_samples(0.02, 0.01, 0.3, FS))
     assert "differs from the calibrated MV* 0.5" in harness.net.messages("detector_status")[-1].reason
@@ -195,10 +195,10 @@ def test_fail_safe_stop_when_the_horizon_runs_out(harness):
     harness.start_rake(5)
     x = trace(SKIP + WINDOW + 3 * HORIZON)
     i = 0
-    while harness.svc.rake.detector.prediction is None:
+    while harness.svc.core.rake.detector.prediction is None:
         harness.sample(float(x[i]), 5)
         i += 1
-    det = harness.svc.rake.detector
+    det = harness.svc.core.rake.detector
     release = threading.Event()
     real_refit = det.refit
 
@@ -251,7 +251,7 @@ def test_an_uploaded_calibration_is_saved_armed_and_published(tmp_path):
         status = h.net.messages("detector_status")[-1]
         assert status.armed and status.upload.startswith("calibration upload 1 from test accepted")
         h.start_rake(1)                    # the next rake scores with it
-        assert h.svc.rake.config.threshold == 7.5
+        assert h.svc.core.rake.config.threshold == 7.5
     finally:
         h.close()
 
@@ -276,7 +276,7 @@ def test_a_bad_upload_is_rejected_and_the_calibration_in_force_stays(harness, ca
     status = harness.net.messages("detector_status")[-1]
     assert "calibration upload 1 from test rejected" in status.upload and why in status.upload, status.upload
     assert status.armed and harness.svc.heartbeat().ready
-    assert harness.svc.calibration.threshold == 6.0 and harness.net.messages("calibration")[-1].threshold == 6.0
+    assert harness.svc.core.calibration.threshold == 6.0 and harness.net.messages("calibration")[-1].threshold == 6.0
     assert (cal_dir / "sand.json").read_bytes() == before
     assert harness.svc.counters["uploads_rejected"] == 1
 
@@ -284,4 +284,4 @@ def test_a_bad_upload_is_rejected_and_the_calibration_in_force_stays(harness, ca
 def test_an_upload_for_another_material_is_rejected(harness):
     _upload(harness, small_calibration("soybean").to_dict(), material="soybean")
     assert "this detector senses 'sand'" in harness.net.messages("detector_status")[-1].upload
-    assert harness.svc.calibration.material == "sand"
+    assert harness.svc.core.calibration.material == "sand"

@@ -7,6 +7,7 @@ import threading
 import numpy as np
 import pytest
 
+from services.explorer import runner
 from services.explorer.main import ExplorerService
 from shared.bus import FakeNetwork
 from shared.clock import ManualClock
@@ -85,7 +86,7 @@ def explore(net, svc, slides=3):
     # stretches, which the fake arm's sampled path rarely matches within the safety rule's 2 mm)
     cmd = ExploreCommand(explore_id=7, slides=slides, bounds=BOUNDS, x_init=(0.10, 0.10), seed=0,
                          container=(0.0, 0.49, 0.0, 0.47))
-    svc.explore(cmd)
+    svc.core.explore(cmd)
     return net.messages("explore_status")
 
 
@@ -121,9 +122,9 @@ def test_no_unsafe_command_is_ever_published():
     checker = net.bus("checker")
 
     def check(cmd, _key):   # at the moment it is published, the map the explorer holds must admit it
-        ex = svc.explorer
+        ex = svc.core.explorer
         from services.explorer.workflow import Rake
-        seen.append(svc.check_safe(ex, Rake(tuple(cmd.start), tuple(cmd.goal), cmd.kind,
+        seen.append(runner.check_safe(ex, Rake(tuple(cmd.start), tuple(cmd.goal), cmd.kind,
                                              penetrate_at=tuple(cmd.start))) == "")
     checker.subscribe("rake_cmd", check)
     FakeArm(net, alarm_on={0, 2})
@@ -135,7 +136,7 @@ def test_unsafe_action_is_refused_and_the_exploration_stops(monkeypatch):
     net = FakeNetwork()
     arm = FakeArm(net)
     svc = service(net)
-    monkeypatch.setattr(svc, "check_safe", lambda ex, a: "object likely within sensing radius")
+    monkeypatch.setattr(runner, "check_safe", lambda ex, a: "object likely within sensing radius")
     statuses = explore(net, svc)
     assert statuses[-1].state == "failed" and "unsafe" in statuses[-1].reason
     assert arm.commands == [] and net.messages("rake_cmd") == []
@@ -152,21 +153,21 @@ def test_fail_safe_on_an_arm_fault_and_refusal_when_the_detector_is_not_armed():
     net2 = FakeNetwork()
     arm2 = FakeArm(net2)
     svc2 = service(net2, armed=False)
-    import services.explorer.main as em
-    em.ARMED_WAIT_S, saved = 0.1, em.ARMED_WAIT_S
+    runner.ARMED_WAIT_S, saved = 0.1, runner.ARMED_WAIT_S
     try:
         statuses = explore(net2, svc2)
     finally:
-        em.ARMED_WAIT_S = saved
+        runner.ARMED_WAIT_S = saved
     assert statuses[-1].state == "refused" and "not armed" in statuses[-1].reason
     assert arm2.commands == []
 
 
 def test_a_known_container_gives_the_explorer_its_free_margin_and_wall_rule():
     svc = service(FakeNetwork())
-    plain = svc.build_explorer(ExploreCommand(explore_id=1, bounds=BOUNDS, x_init=(0.10, 0.10)))
-    boxed = svc.build_explorer(ExploreCommand(explore_id=2, bounds=BOUNDS, x_init=(0.10, 0.10),
-                                              container=(0.0, 0.49, 0.0, 0.47)))
+    settings = (svc.core.settings, svc.core.calibration)
+    plain = runner.build_explorer(ExploreCommand(explore_id=1, bounds=BOUNDS, x_init=(0.10, 0.10)), *settings)
+    boxed = runner.build_explorer(ExploreCommand(explore_id=2, bounds=BOUNDS, x_init=(0.10, 0.10),
+                                                 container=(0.0, 0.49, 0.0, 0.47)), *settings)
     assert plain.safety.free_frame is None and plain.config.container is None
     assert boxed.config.container == ((0.0, 0.49), (0.0, 0.47))
     assert np.allclose(boxed.safety.free_frame, ((0.01, 0.48), (0.01, 0.46)))
