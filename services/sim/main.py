@@ -22,39 +22,14 @@ slips instead).
 """
 from __future__ import annotations
 
-import logging
-import math
 import sys
-import threading
-import time
 
 import can
-import numpy as np
 
 from shared.clock import ManualClock, SimClock
 from shared.flow import FlowGate
 from shared.lifecycle import Service, run_service
-from shared.messages import ArmHwState, ClockTick, SceneTruth, SimWorldCommand, TruthSample
 from shared.topics import LIVELINESS_PREFIX
-
-log = logging.getLogger("grains.sim")
-
-CONTROL_DT_NS = 2_000_000           # 500 Hz controller
-CLOCK_TICK_SIM_NS = 10_000_000      # ClockTick every 10 ms of sim time ...
-CLOCK_TICK_MIN_WALL_S = 0.002       # ... but at most 500 per wall second
-STATE_MIN_WALL_S = 0.001            # arm state at most 1 kHz wall when faster than real time
-# At rest (nothing moves) the arm state goes out at 50 Hz and the clock at 20 Hz of sim time: an idle
-# graph must cost next to nothing (every service follows the clock); a command or mode change is
-# reported at once all the same.
-STATE_REST_NS = 20_000_000
-CLOCK_TICK_REST_NS = 50_000_000
-SCENE_REPEAT_WALL_S = 5.0
-NO_OBJECT_GAP_M = 10.0              # gap reported when no object is in reach (JSON has no inf)
-MAX_SUBSTEP_M = 0.001               # physics substeps of <= 1 mm between sensor samples
-# At --speed 0 sim time races only while the arm moves; at rest it follows wall time, so a planner
-# that thinks for 2 s sees 2 s pass (not minutes), and an idle graph costs what it costs at 1x.
-REST_SPEED = 1.0
-MOVING_MODES = ("penetrating", "moving", "retracting")
 
 
 class Sim(Service):
@@ -81,182 +56,30 @@ class Sim(Service):
         p.add_argument("--retract-speed", type=float, default=0.05, help="m/s")
 
     def setup(self):
-        from services.sim.ft_model import FTSensorModel
-        from services.sim.hardware import FtCanEncoder, SimArmController
-        a = self.args
-        if a.speed < 0:
-            raise ValueError("--speed must be >= 0")
-        if not 0 < a.sensor_rate <= 500:
-            raise ValueError("--sensor-rate must be in (0, 500] Hz")
+        from services.sim.core import Outputs, Settings, SimCore     # numpy/scipy only when the sim runs
+        a, bus = self.args, self.bus
         if not isinstance(self.clock, SimClock):
             # Run standalone on a wall-clock bus: the sim still owns sim time and stamps with it.
             self.clock = ManualClock(0)
             self.bus.clock = self.clock
-        self.planet = a.planet
-        self.bed = self._build_bed(a.scene, a.material, a.seed, a.planet, a.packing)
-        self.scene = self.bed.scene
-        bed_box = self.scene.bed
-        home = ((bed_box.x_min + bed_box.x_max) / 2, (bed_box.y_min + bed_box.y_max) / 2)
-        self.arm = SimArmController(self.bed, penetrate_speed_m_s=a.penetrate_speed,
-                                    retract_speed_m_s=a.retract_speed, start_xy=home)
-        self._world_requests: list[SimWorldCommand] = []
-        self.sensor = FTSensorModel(rate_hz=a.sensor_rate, seed=a.seed + 7919)
-        self.encoder = FtCanEncoder()
-        self.canbus = can.Bus(interface=a.can_interface, channel=a.can_channel)
         consumers = [c for c in a.flow_consumers.split(",") if c]
-        self.gate = FlowGate(consumers, a.flow_lag, a.flow_release_s)
-        self.pub_state = self.bus.publisher("arm_hw_state")
-        self.pub_clock = self.bus.publisher("clock")
-        self.pub_truth = self.bus.publisher("truth")
-        self.pub_scene = self.bus.publisher("scene")
-        self._state_lock = threading.Lock()
-        self._wake = threading.Event()      # a command arrived: the paced loop stops waiting
-        self.bus.subscribe("arm_hw_cmd", self._on_cmd)
-        self.bus.subscribe("sim_world", lambda cmd, _k: self._world_requests.append(cmd))
-        self.bus.subscribe("flow_ack", lambda ack, _k: self.gate.on_ack(ack.consumer, ack.last_seq))
+        gate = FlowGate(consumers, a.flow_lag, a.flow_release_s)
+        settings = Settings(scene=a.scene, material=a.material, seed=a.seed, planet=a.planet, packing=a.packing,
+                            speed=a.speed, sensor_rate=a.sensor_rate, penetrate_speed=a.penetrate_speed,
+                            retract_speed=a.retract_speed)
+        out = Outputs(state=bus.publisher("arm_hw_state").put, clock=bus.publisher("clock").put,
+                      truth=bus.publisher("truth").put, scene=bus.publisher("scene").put,
+                      send_frame=lambda frame: self.canbus.send(frame))
+        self.core = core = SimCore(settings, self.clock, out, gate, self.counters)   # validates the settings
+        self.canbus = can.Bus(interface=a.can_interface, channel=a.can_channel)
+        bus.subscribe("arm_hw_cmd", lambda cmd, _k: core.on_cmd(cmd))
+        bus.subscribe("sim_world", lambda cmd, _k: core.on_world(cmd))
+        bus.subscribe("flow_ack", lambda ack, _k: gate.on_ack(ack.consumer, ack.last_seq))
         for c in consumers:     # a dead consumer releases the gate at once
-            self.bus.liveliness_subscribe(f"{LIVELINESS_PREFIX}/{c}",
-                                          lambda _key, alive, c=c: self.gate.on_liveliness(c, alive))
-        self.sensor_seq = 0
-        self._phys_xy: tuple[float, float] | None = None
-        self.counters.update(sensor_samples=0, can_errors=0, flow_waits=0, flow_releases=0, halts=0, slips=0)
+            bus.liveliness_subscribe(f"{LIVELINESS_PREFIX}/{c}", lambda _key, alive, c=c: gate.on_liveliness(c, alive))
 
-    @staticmethod
-    def _build_bed(scene_name, material, seed, planet, packing):
-        from services.sim.physics import GranularBed
-        from services.sim.scene import load_scene
-
-        scene = load_scene(scene_name)
-        if material:
-            scene = scene.with_material(material, packing)
-        return GranularBed(scene, seed=seed, planet=planet, packing=packing)
-
-    def _switch_world(self) -> None:
-        """Apply a pending SimWorldCommand between control ticks, only while the arm is idle."""
-        cmd = self._world_requests[0]
-        if self.arm.buried or self.arm.mode not in ("idle", "halted", "fault"):
-            return   # wait for the current motion to end
-        self._world_requests.pop(0)
-        a = self.args
-        try:
-            bed = self._build_bed(cmd.scene, cmd.material, a.seed if cmd.seed is None else cmd.seed,
-                                  cmd.planet or self.planet, cmd.packing)
-        except (KeyError, ValueError, FileNotFoundError) as exc:
-            log.error("cannot load world %s: %s", cmd.scene, exc)
-            return
-        self.planet = cmd.planet or self.planet
-        self.bed, self.scene = bed, bed.scene
-        self.arm.bed = bed
-        self._phys_xy = None
-        log.info("world is now %s (%s, %s)", self.scene.name, self.scene.material.name, self.planet)
-        self._publish_scene()
-
-    # --- arm link -------------------------------------------------------------------------------
-    def _on_cmd(self, cmd, _key) -> None:
-        self.arm.command(cmd)
-        self._wake.set()
-        if cmd.op == "halt":
-            # The halt took effect now: report it at once, not at the next tick.
-            self.counters["halts"] += 1
-            self._publish_state()
-
-    def _publish_state(self) -> None:
-        with self._state_lock:
-            self.pub_state.put(ArmHwState(**self.arm.state_fields()))
-            self._last_state_wall = time.monotonic()
-
-    # --- sensor and truth -----------------------------------------------------------------------------
-    def _sensor_sample(self, t_ns: int) -> None:
-        x, y, vx, vy, buried = self.arm.motion()
-        truth = None
-        if buried:
-            if self._phys_xy is None:
-                self._phys_xy = (x, y)
-            px, py = self._phys_xy
-            n_sub = max(1, int(math.ceil(math.hypot(x - px, y - py) / MAX_SUBSTEP_M)))
-            dt = 1.0 / self.args.sensor_rate
-            wrench = np.zeros(6)
-            for k in range(1, n_sub + 1):
-                f = k / n_sub
-                w, truth = self.bed.step(px + (x - px) * f, py + (y - py) * f, vx, vy, dt / n_sub)
-                wrench += w / n_sub
-            self._phys_xy = (x, y)
-        else:
-            self._phys_xy = None
-            wrench = np.zeros(6)
-        self.sensor_seq += 1
-        measured = self.sensor.measure(wrench, t_ns / 1e9)
-        for frame in self.encoder.frames(self.sensor_seq, t_ns // 1000, measured):
-            try:
-                self.canbus.send(frame)
-            except can.CanError:
-                self.counters["can_errors"] += 1
-        self.counters["sensor_samples"] += 1
-        if truth is not None:
-            gap = truth.gap_m if math.isfinite(truth.gap_m) else NO_OBJECT_GAP_M
-            self.pub_truth.put(TruthSample(x=truth.x_m, y=truth.y_m, gap_m=gap, contact=bool(truth.contact),
-                                           nearest_object=truth.nearest_object))
-
-    def _publish_scene(self) -> None:
-        self.pub_scene.put(SceneTruth(scene=self.scene.name, material=self.scene.material.name,
-                                      planet=str(self.planet), objects=[o.to_dict() for o in self.scene.objects]))
-
-    # --- the world loop ---------------------------------------------------------------------------
     def run(self) -> None:
-        speed = self.args.speed
-        sensor_period_ns = int(round(1e9 / self.args.sensor_rate))
-        t = self.clock.now_ns()
-        t_anchor, wall_anchor = t, time.monotonic()
-        next_sensor, last_tick_t, last_state_t = t + sensor_period_ns, t, t
-        last_tick_wall = 0.0
-        self._last_state_wall = 0.0
-        self._publish_scene()
-        last_scene_wall = time.monotonic()
-        pace = speed
-        while not self.stop.is_set():
-            resting = self.arm.mode not in MOVING_MODES
-            # At rest nothing moves between sensor samples: step straight to the next one (a command
-            # wakes the wait early and the controller is back to 2 ms ticks on its next step).
-            t += max(CONTROL_DT_NS, next_sensor - t) if resting else CONTROL_DT_NS
-            if speed == 0 and (REST_SPEED if resting else 0.0) != pace:
-                pace = REST_SPEED if resting else 0.0
-                t_anchor, wall_anchor = t, time.monotonic()
-            if pace > 0:
-                target = wall_anchor + (t - t_anchor) / 1e9 / pace
-                lag = target - time.monotonic()
-                if lag > 0:
-                    if self._wake.wait(lag):
-                        self._wake.clear()
-                        t_anchor, wall_anchor = t, time.monotonic()   # a command came: act on it now
-                elif lag < -0.1:            # overloaded: slip, never burst to catch up
-                    t_anchor, wall_anchor = t, time.monotonic()
-                    self.counters["slips"] += 1
-            if t >= next_sensor:
-                if not self.gate.wait_for(self.sensor_seq + 1, self.stop):
-                    break
-                self.counters["flow_waits"] = self.gate.waits
-                self.counters["flow_releases"] = self.gate.releases
-            if self._world_requests:
-                self._switch_world()
-            self.clock.advance_to(t, pace)
-            self.arm.tick(t)
-            if t >= next_sensor:
-                self._sensor_sample(t)
-                next_sensor += sensor_period_ns
-            now = time.monotonic()
-            state_period = STATE_REST_NS if resting else CONTROL_DT_NS
-            if self.arm.changed.is_set() or (t - last_state_t >= state_period
-                                             and (pace and pace <= 1 or now - self._last_state_wall >= STATE_MIN_WALL_S)):
-                self.arm.changed.clear()
-                self._publish_state()
-                last_state_t = t
-            tick_period = CLOCK_TICK_REST_NS if resting else CLOCK_TICK_SIM_NS
-            if t - last_tick_t >= tick_period and now - last_tick_wall >= CLOCK_TICK_MIN_WALL_S:
-                self.pub_clock.put(ClockTick(sim_time_ns=t, speed=pace))
-                last_tick_t, last_tick_wall = t, now
-            if now - last_scene_wall >= SCENE_REPEAT_WALL_S:
-                self._publish_scene()
-                last_scene_wall = now
+        self.core.run(self.stop)
 
     def close(self) -> None:
         self.canbus.shutdown()

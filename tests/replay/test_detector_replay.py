@@ -92,7 +92,7 @@ def test_late_refits_are_replayed_where_they_landed(tmp_path):
     x = trace(SKIP + WINDOW + 5 * HORIZON, ramp_start=SKIP + WINDOW + 3 * HORIZON, ramp_gain=3.0)
     try:
         h.start_rake(11)
-        rake = h.svc.rake
+        rake = h.svc.core.rake
         gate = threading.Event()
         real_refit = rake.detector.refit
         rake.detector.refit = lambda window: gate.wait(10.0) and real_refit(window)
@@ -103,7 +103,7 @@ def test_late_refits_are_replayed_where_they_landed(tmp_path):
             h.sample(float(v), 11, wait_refit=False)
             if rake.in_flight and rake.n_seen - rake.take_n >= lag:
                 gate.set()                              # let the refit land now, `lag` samples late
-                wait_until(lambda: h.svc._landed is not None, 10.0, what="the refit to land")
+                wait_until(lambda: h.svc.core._landed is not None, 10.0, what="the refit to land")
                 gate.clear()
                 lag = int(rng.integers(1, HORIZON // 2))
         h.end_rake(11)

@@ -25,13 +25,13 @@ def test_world_switch_loads_scene_and_material_and_announces_it():
     sim = _sim(net)
     try:
         net.bus("harness").publisher("sim_world").put(SimWorldCommand(scene="four_cylinders_sand", material="soybean"))
-        assert sim._world_requests
-        sim._switch_world()
-        assert not sim._world_requests
-        assert sim.scene.material.name == "soybean" and sim.scene.objects
+        assert sim.core.world_requests
+        sim.core.switch_world()
+        assert not sim.core.world_requests
+        assert sim.core.scene.material.name == "soybean" and sim.core.scene.objects
         announced = net.messages("scene")[-1]
-        assert announced.material == "soybean" and len(announced.objects) == len(sim.scene.objects)
-        assert sim.arm.bed is sim.bed
+        assert announced.material == "soybean" and len(announced.objects) == len(sim.core.scene.objects)
+        assert sim.core.arm.bed is sim.core.bed
     finally:
         sim.close()
 
@@ -40,9 +40,9 @@ def test_world_switch_waits_while_the_probe_is_buried():
     net = FakeNetwork()
     sim = _sim(net)
     try:
-        sim.arm.buried = True
-        sim._world_requests.append(SimWorldCommand(scene="sandbox_square"))
-        sim._switch_world()
-        assert sim._world_requests and sim.scene.name == "sample_container"
+        sim.core.arm.buried = True
+        sim.core.world_requests.append(SimWorldCommand(scene="sandbox_square"))
+        sim.core.switch_world()
+        assert sim.core.world_requests and sim.core.scene.name == "sample_container"
     finally:
         sim.close()

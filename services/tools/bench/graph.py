@@ -70,7 +70,7 @@ def _losses(session) -> dict[str, float]:
 def _run_graph(speed: float, idle_s: float, rake_s: float) -> dict:
     from services.jamming_detector.calibration import Calibration
     from services.tools.harness.harness import GraphSession
-    from services.supervisor.main import SupervisedGraph
+    from services.supervisor.graph import SupervisedGraph
     from shared.messages import RakeCommand, RakeState
     from shared.procs import free_port_block
     import tempfile

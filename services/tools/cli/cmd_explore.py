@@ -41,7 +41,7 @@ def run(args) -> int:
     from services.tools.bench.explore import truth_shapes
     from services.tools.plotting import plot_map
     from services.sim.scene import load_scene
-    from services.supervisor.main import GraphError, SupervisedGraph
+    from services.supervisor.graph import GraphError, SupervisedGraph
     from shared import credentials
 
     try:

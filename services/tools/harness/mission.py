@@ -251,7 +251,7 @@ class Mission:
 
 
 def run_demo(opts: DemoOptions) -> DemoResult:
-    from services.supervisor.main import GraphError, SupervisedGraph
+    from services.supervisor.graph import GraphError, SupervisedGraph
 
     validate(opts)
     stamp = time.strftime("%Y%m%d-%H%M%S")
