@@ -55,8 +55,9 @@ from typing import Callable
 import numpy as np
 
 from services.jamming_detector.core import (DEFAULT_HORIZON, DEFAULT_MIN_CONSECUTIVE, DEFAULT_TRAIN_WINDOW, DetectorConfig,
-                                            PeriodSizing, default_refit_every, run_trace)
+                                            PeriodSizing, default_refit_every, held_statistic, run_trace)
 from services.jamming_detector.engines import make_engine
+from shared import messages
 
 CALIBRATION_VERSION = 1
 THRESHOLD_RULES = ("evt", "paper")
@@ -154,6 +155,14 @@ class Calibration:
         with open(path, encoding="utf-8") as fh:
             return cls.from_dict(json.load(fh))
 
+    def info(self) -> messages.CalibrationInfo:
+        """The CalibrationInfo message of this calibration: its fields are read off the message's
+        declaration (INFO_FIELDS, INFO_ROW_FIELDS), so a field added there is filled from here."""
+        return messages.CalibrationInfo(
+            **{f: getattr(self, f) for f in INFO_FIELDS},
+            rows=[messages.CalibrationRow(**{f: getattr(r, src) for f, src in INFO_ROW_FIELDS.items()})
+                  for r in self.rows])
+
     def detector_config(self, cr: float, av: float, mv: float, *, fs: float | None = None,
                         train_window: int | None = None, horizon: int | None = None,
                         refit_every: int | None = None, engine: str | None = None,
@@ -246,6 +255,13 @@ class Calibration:
 
 
 DEFAULT_SIZING = PeriodSizing()
+
+
+# CalibrationInfo field -> Calibration attribute (same names but the rows); the rows' renames: the
+# message names the period prior and the sustained max z as the detector reports them.
+INFO_FIELDS = tuple(f for f in messages.CalibrationInfo.model_fields if f not in ("header", "rows"))
+_ROW_RENAMES = {"period_prior": "t_prior", "max_z": "max_z_sustained"}
+INFO_ROW_FIELDS = {f: _ROW_RENAMES.get(f, f) for f in messages.CalibrationRow.model_fields}
 
 
 def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 62.5,
@@ -355,18 +371,6 @@ def choose_mv_star(rows: list[CalibrationRow], rule: str = "tied_slowest") -> Ca
     if rule == "paper" or best.rmse_se is None:
         return best
     return min((r for r in rows if r.rmse <= best.rmse + best.rmse_se), key=lambda r: r.mv)
-
-
-def held_statistic(stat: np.ndarray, run: int) -> np.ndarray:
-    """The statistic an alarm rule with `run` consecutive exceedances compares with the threshold:
-    the running minimum of `run` scored values (scored values only, in order; run = 1: itself)."""
-    s = np.asarray(stat, dtype=float)
-    s = s[np.isfinite(s)]
-    if run <= 1 or len(s) < run:
-        return s if run <= 1 else s[:0]
-    from numpy.lib.stride_tricks import sliding_window_view
-
-    return np.min(sliding_window_view(s, run), axis=1)
 
 
 def extremal_index(exceed_positions: list[np.ndarray]) -> float:

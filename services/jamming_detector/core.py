@@ -590,18 +590,23 @@ def run_trace(t_s, x, config: DetectorConfig, engine: GPEngine | None = None) ->
                        n_scored=int(scored.sum()), predictions=preds, stats=det.stats())
 
 
-def sustained_max(stat: np.ndarray, run: int) -> float:
-    """Largest value exceeded by `run` consecutive scored samples (NaNs dropped): the threshold
-    below which a detector with min_consecutive=run would have alarmed."""
+def held_statistic(stat: np.ndarray, run: int) -> np.ndarray:
+    """The statistic an alarm rule with `run` consecutive exceedances compares with the threshold:
+    the running minimum of `run` scored values (scored values only, in order; run = 1: itself)."""
     s = np.asarray(stat, dtype=float)
     s = s[np.isfinite(s)]
-    if len(s) < run:
-        return math.nan
-    if run == 1:
-        return float(np.max(s))
+    if run <= 1 or len(s) < run:
+        return s if run <= 1 else s[:0]
     from numpy.lib.stride_tricks import sliding_window_view
 
-    return float(np.max(np.min(sliding_window_view(s, run), axis=1)))
+    return np.min(sliding_window_view(s, run), axis=1)
+
+
+def sustained_max(stat: np.ndarray, run: int) -> float:
+    """Largest value exceeded by `run` consecutive scored samples (NaNs dropped): the threshold
+    below which a detector with min_consecutive=run would have alarmed (NaN: fewer samples)."""
+    held = held_statistic(stat, run)
+    return float(np.max(held)) if len(held) else math.nan
 
 
 def with_overrides(config: DetectorConfig, **kw) -> DetectorConfig:

@@ -37,7 +37,7 @@ from services.jamming_detector.core import Detector, DetectorConfig, Prediction
 from services.jamming_detector.replay import config_to_dict, decision_score, deterministic_refit
 from shared.clock import Clock
 from shared.messages import STOP_REASON_ALARM
-from shared.messages import (CalibrationInfo, CalibrationRow, CalibrationUpload, DetectorRake, DetectorRefit, DetectorStatus, FlowAck,
+from shared.messages import (CalibrationInfo, CalibrationUpload, DetectorRake, DetectorRefit, DetectorStatus, FlowAck,
                              JammingAlarm, ProbeState, RakeCommand, RakeState, StopCommand, WrenchSample)
 
 log = logging.getLogger("grains.jamming_detector")
@@ -165,13 +165,7 @@ class DetectorServiceCore:
         log.warning("%s", self.detail)          # once: the calibration is loaded once, at start
 
     def _calibration_info(self) -> CalibrationInfo:
-        c = self.calibration
-        return CalibrationInfo(material=c.material, mv_star=c.mv_star, t_star=c.t_star, threshold=c.threshold,
-                               cr=c.cr, av=c.av, fs=c.fs, train_window=c.train_window, horizon=c.horizon,
-                               skip_cap_periods=c.skip_cap_periods,
-                               rows=[CalibrationRow(mv=r.mv, period_prior=r.t_prior, rmse=r.rmse,
-                                                    max_z=r.max_z_sustained, n_segments=r.n_segments)
-                                     for r in c.rows])
+        return self.calibration.info()
 
     # --- calibration upload (bus thread) -----------------------------------------------------------------
     def on_calibration_upload(self, up: CalibrationUpload) -> None:
