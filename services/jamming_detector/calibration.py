@@ -17,30 +17,11 @@ and detection share every choice: start skip, despiking, one/two-sided score, sc
 warm-started refits. Segments are `refit_every` samples long (default = the detector's cadence,
 stored in the file and reused by detection). Several runs at the same MV are pooled.
 
-MV* (`mv_rule`):
-  "paper"  argmin RMSE_i.
-  "tied_slowest" (default)  RMSE_i has a sampling error (the z of one segment are correlated, and a
-           few segments dominate): it is estimated by a block bootstrap over `refit_every`-sample
-           blocks. The one-standard-error rule (Breiman et al. 1984; Hastie et al., ESL 7.10): MVs
-           whose RMSE is within one standard error of the minimum (the SE of the best MV) are
-           not distinguishable from it; among them the slowest is chosen (shorter stopping
-           distance and more samples per cm of advance: the safe side).
-
-Threshold (`threshold_rule`), on the detection statistic s (the score; with min_consecutive = c the
-running minimum of c scores, since an alarm needs c in a row):
-  "paper"  max s at MV* over the calibration data (+ margin). An online rake scoring B samples has
-           its own max, which exceeds the max of a calibration set of similar size about half the
-           time: the per-rake false-alarm rate of this rule is uncontrolled.
-  "evt" (default)  the (1 - alpha) quantile of the maximum of s over an online rake of
-           `rake_span` scored samples (alpha = per-rake false-alarm rate, default 0.05), from a
-           peaks-over-threshold model of the calibration tail: exceedances of s over its
-           (1 - tail_fraction) quantile u follow a generalised Pareto law (sigma, xi); exceedances
-           come in clusters (s is autocorrelated), whose rate is the extremal index theta
-           (intervals estimator of Ferro & Segers 2003, no cluster-length choice needed); then
-               P(max over B samples <= x) = F(x)^(theta B),  1 - F(x) = zeta_u (1 + xi (x-u)/sigma)^(-1/xi)
-           and the threshold solves P = 1 - alpha. xi is held >= 0: a bounded (xi < 0) tail is not
-           extrapolated from a few dozen clusters, and z-like statistics are in the Gumbel domain
-           (xi = 0); heavier tails (spiky materials) give xi > 0 and a higher threshold.
+MV* (`mv_rule`): "paper" argmin RMSE_i; "tied_slowest" (default) the slowest MV within one
+bootstrap standard error of the minimum. Threshold (`threshold_rule`) on the detection statistic:
+"paper" its max at MV* over the calibration data (+ margin); "evt" (default) the (1 - alpha)
+quantile of its maximum over an online rake of `rake_span` scored samples, from a
+peaks-over-threshold model of the calibration tail. Why, and the formulas: docs/detector.md.
 
 The result is a plain dataclass saved as JSON: the calibration file the detector service loads.
 """
@@ -66,8 +47,7 @@ DEFAULT_ALPHA = 0.05          # per-rake false-alarm rate on object-free rakes
 DEFAULT_RAKE_SPAN = 2000      # scored samples of an online rake (~32 s at 62.5 Hz)
 DEFAULT_TAIL_FRACTION = 0.02  # exceedances of the top 2 % of s (>= ~40 clusters on 12 000 samples)
 BOOTSTRAP_SAMPLES = 400
-# Median of 5 z: robust to 2 impulsive samples in a row (measured on sim soybean object-free rakes:
-# isolated 10-20 sigma collisions and a 2-sample 86/12 sigma pair), ~3 samples (48 ms) of delay.
+# Median of 5 z: robust to 2 impulsive samples in a row, ~3 samples (48 ms) of delay (docs/detector.md).
 CALIBRATION_SCORE_WINDOW = 5
 
 
@@ -207,8 +187,7 @@ class Calibration:
 
             # Window, horizon and cadence: the sample counts this MV was calibrated with (periods of
             # the calibration spiral at this MV): the z statistics depend on the samples a window
-            # holds, not only on its revolutions (measured: the same periods at half the samples,
-            # CR 0.01 vs 0.02, doubled to sextupled the false alarms of the calibrated threshold).
+            # holds, not only on its revolutions (docs/detector.md, "Sizing in periods").
             # The transient rule compares revolutions of this rake: its own period.
             sizing = PeriodSizing.from_dict(self.sizing)
             n = sizing.samples(period_prior_samples(self.cr, self.av, mv, fs))

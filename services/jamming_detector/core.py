@@ -4,52 +4,21 @@ Pure library (numpy/scipy; sklearn only for the reference engine). The detector 
 
 Per sample x at time t (paper text S6):  z = (x - mu(t)) / sigma(t), with mu, sigma the predictive
 mean and std of the GP trained on the last `train_window` valid samples (paper: 2000) and evaluated
-over the next `horizon` samples (paper: 1000) at fit time. Choices where the paper is silent:
+over the next `horizon` samples (paper: 1000) at fit time. Choices where the paper is silent (the
+reasoning and the measurements behind each: docs/detector.md):
 
-* One-sided by default: alarm when z > threshold. Granular jamming *raises* the drag force; a force
-  drop (a void, loosened material) is not an approaching object. `two_sided=True` uses |z| instead.
-* Spikes: an alarm needs `min_consecutive` (default 2) scored samples in a row above threshold, so
-  a single-sample glitch of a real F/T sensor does not stop the arm, while a jamming ramp (hundreds
-  of samples) is caught one sample (16 ms) later. The calibration computes its threshold with the
-  same rule (max of the running minimum of z over that many samples), so on object-free calibration
-  data the detector stays silent; min_consecutive=1 is exactly the paper's rule. Training windows
-  are despiked (single-sample glitches beyond 6 robust sigmas, see `despike`) so a glitch does not
-  inflate the fitted noise; the scored samples themselves are never altered.
-* Score window (`score_window` m, default 1 = the paper's raw z): the statistic compared with the
-  threshold is the median of the last m z-scores, which ignores up to (m-1)//2 impulsive samples
-  (grain collisions in coarse media reach z 10-90 far from any object) while a sustained jamming
-  excess passes it within (m+1)//2 samples. Calibration scores the same statistic.
-* Fit-quality guard (`fit_guard`): the joint optimiser can land in a bad optimum (a flat mean with
-  the periodic pattern absorbed by the noise term, or a wrong period mode kept by warm starts); a
-  fit whose in-sample residual variance exceeds FIT_GUARD_RATIO x that of the seasonal (phase-fold)
-  mean of the best period in the band is refitted from the prior, and the better fit by marginal
-  likelihood kept.
-* Start transient (static friction, paper: the first ~500 of 2000 samples): the first `start_skip`
-  valid samples of a rake (default train_window // 4) are neither trained on nor scored. Nothing is
-  scored before the first window is trained, so the transient can never alarm. With
-  `transient_period` P > 0 (samples of the rake's prior period) the end of the transient is found
-  in the data instead of assumed: after start_skip, training begins once the mean of the last P
-  samples is no lower than the mean of the P before them, within two standard errors of the
-  difference under the measurement noise (a full-period mean cancels the periodic
-  pattern, so what is left is the level: it stops falling when the static-friction excess has
-  decayed into the noise), with those last P samples as the first training samples; at the latest
-  after `transient_cap` skipped samples. The rule holds whether the transient decays in time or in
-  distance (it looks at neither), and a transient-free start costs only one period of comparison.
-  A decaying level left in the window would be extrapolated by the trend term into a low
-  prediction and positive z (false alarms), which is why the skip is not simply made short.
-* Time, not index: the model uses t_s (seconds); the period prior is given in seconds; predictions
-  are tabulated on a grid spaced by the window's median sample interval and linearly interpolated
-  at the real sample time (exact on uniform sampling), so jitter and dropped samples are harmless.
-* NaN/inf samples and non-increasing timestamps are skipped and counted; they neither train nor
-  score nor break a run of consecutive exceedances.
-* Drift: the GP gets a linear trend term by default (prior slope std = one window std per half
-  window; `trend=False` is the paper's periodic + white kernel). Without it a drift of 0.005 N/s
-  already shifts the mean z by ~1 at a 2000-sample window (the prediction is centred on the window
-  mean, ~16 s old); with it z stays N(0, 1), and a jamming ramp is caught ~5 samples later (measured
-  on synthetic ramps), since the ramp is scored before any refit has seen enough of it to tilt the trend.
-* Refit cadence: a new window is fitted every `refit_every` valid samples (default 250, see
-  `grains bench gp`); each prediction is valid for `horizon` samples after its window ends, so
-  refit_every <= horizon. A failed optimisation keeps the previous hyperparameters.
+* One-sided by default: alarm when z > threshold (jamming raises the drag); `two_sided` uses |z|.
+* `min_consecutive` (default 2) scored samples in a row above threshold make an alarm (1 = the
+  paper's rule); the calibration's threshold uses the same rule. Training windows are despiked.
+* `score_window` m: the statistic is the median of the last m z-scores (1 = the paper's raw z).
+* `fit_guard`: a fit much worse than the seasonal (phase-fold) mean is refitted from the prior.
+* Start transient: the first `start_skip` valid samples are neither trained on nor scored; with
+  `transient_period` the end of the transient is found in the data (at most `transient_cap`).
+  Nothing is scored before the first window is trained.
+* Time, not index: the model uses t_s; predictions are interpolated at the real sample time.
+* NaN/inf samples and non-increasing timestamps are skipped and counted.
+* Drift: a linear trend term by default (`trend=False` is the paper's periodic + white kernel).
+* Refit cadence: a new window every `refit_every` valid samples (default 250); refit_every <= horizon.
 
 Hot path vs refit. `observe(x, t)` is O(1): interpolate the installed prediction, z-score, append
 to a ring buffer. Refits are split so a service can run them in a background thread:

@@ -43,7 +43,7 @@ PERIOD_WARM_BAND = 0.02
 
 def _one_blas_thread():
     """The fast engine's matrices are tiny (D <= ~160): BLAS threads only spin against each other
-    (measured 10x slower with 2 threads on a loaded 2-core machine), whatever the process set."""
+    (docs/detector.md, "Threads"), whatever the process set."""
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:            # sklearn brings threadpoolctl; without it, run as configured

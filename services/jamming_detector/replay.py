@@ -16,12 +16,11 @@ same installs give the same hyperparameters; both are compared with the recorded
 difference is reported (`mismatches`), as is a window taken elsewhere than live (a changed core).
 
 Deterministic fits: multi-threaded BLAS sums in a thread-count dependent order, and the optimiser
-amplifies the last-bit differences (measured: 2 threads vs 1 moved a fitted length scale by 1e-6
-relative and z by 1e-6). So every refit, live (the service's worker) and offline, runs through
-`deterministic_refit`: single-threaded BLAS for the whole fit and prediction. The same CPU kernel is
-still assumed (another OpenBLAS architecture path may round differently): `hyper="recorded"`
-replays with the recorded hyperparameters instead of re-optimising (the GP posterior on the same
-window at the same hyper), which agrees to ~1e-12 on any machine.
+amplifies the last-bit differences (docs/detector.md, "Replay"). So every refit, live (the service's
+worker) and offline, runs through `deterministic_refit`: single-threaded BLAS for the whole fit and
+prediction. The same CPU kernel is still assumed (another OpenBLAS architecture path may round
+differently): `hyper="recorded"` replays with the recorded hyperparameters instead of re-optimising
+(the GP posterior on the same window at the same hyper), which agrees to ~1e-12 on any machine.
 
 Decision = the first alarm: the sample (index in the rake, sensor_seq, t) and its z; `same_as_live`
 when the alarm sample is the live one and z and the rake's max score agree within 1e-9.
@@ -40,8 +39,8 @@ from services.jamming_detector.engines import Hyper
 
 REASON_ALARM = STOP_REASON_ALARM      # the live service's stop reason for an alarm
 Z_TOLERANCE = 1e-9
-# Fitted hyperparameters of a refit on another CPU kernel differ by ~1e-9 relative (measured 1.3e-9
-# on this machine vs the fixture's recorder); decisions (alarm sample, z to 1e-9) still agree.
+# Refits on another CPU kernel differ in their last bits (docs/detector.md, "Replay"); decisions
+# (alarm sample, z to 1e-9) still agree.
 HYPER_RTOL = 1e-6
 
 

@@ -30,6 +30,7 @@ from shared.clock import ManualClock, SimClock
 from shared.flow import FlowGate
 from shared.lifecycle import Service, run_service
 from shared.topics import LIVELINESS_PREFIX
+from shared.zenoh_config import DEFAULT_ROVER_PORT, SIM_CAN_PORT_OFFSET, endpoint
 
 
 class Sim(Service):
@@ -50,7 +51,7 @@ class Sim(Service):
         p.add_argument("--flow-release-s", type=float, default=3.0,
                        help="wall seconds without an ack after which a consumer no longer holds the sim")
         p.add_argument("--can-interface", default="grains_loopback")
-        p.add_argument("--can-channel", default="tcp/127.0.0.1:7460")
+        p.add_argument("--can-channel", default=endpoint(DEFAULT_ROVER_PORT + SIM_CAN_PORT_OFFSET))
         p.add_argument("--sensor-rate", type=float, default=62.5, help="F/T sample rate, Hz (<= 500)")
         p.add_argument("--penetrate-speed", type=float, default=0.02, help="m/s")
         p.add_argument("--retract-speed", type=float, default=0.05, help="m/s")

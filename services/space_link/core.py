@@ -14,14 +14,9 @@ flight keep flying. Anything put on the air during an outage (e.g. a ground ack)
 Ground side (services/ground_station/core.py `GroundLedger`): dedups by (link_epoch, summary_seq),
 delivers in order, holds back out-of-order summaries, and acks every copy it has stored.
 
-Why sqlite3 for the outbox: one transaction per intake/ack is atomic and durable (WAL,
-synchronous=FULL), so a SIGKILL at any instant leaves either the old or the new state, never a torn
-record; lookups by seq and by digest are indexed; it is in the stdlib. An append-only journal would
-need our own framing, torn-tail recovery, fsync discipline and compaction for the same guarantees.
-
-Why the epoch: if the outbox file is ever replaced (new rover disk, wiped state), its seqs restart at
-1; the ground must not take them for duplicates of the old queue's. The epoch is a random id created
-with the outbox and stamped on every summary and ack.
+The outbox is sqlite3 (atomic, durable transactions: a SIGKILL never leaves a torn record) and every
+summary carries the outbox's random `link_epoch` (a replaced outbox restarts its seqs at 1); the
+reasoning: docs/link.md.
 
 What a restart of the link process loses: frames in flight on the simulated radio (as a real one
 would). Everything unacknowledged is still in the outbox and is transmitted again at start.

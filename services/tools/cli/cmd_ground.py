@@ -1,6 +1,6 @@
 """`grains ground`: the operator's view of the downlink.
 
-  grains ground [--connect tcp/127.0.0.1:7448] [--credentials FILE]
+  grains ground [--connect tcp/127.0.0.1:PORT] [--credentials FILE]
       live terminal dashboard: a read-only client of the ground router (subscribes to
       ground/downlink/summary; it neither acknowledges nor archives: that is the ground station's job)
   grains ground --report OUT [--archive DIR]
@@ -11,13 +11,14 @@ from __future__ import annotations
 import sys
 
 from services.tools.cli.errors import CliError
+from shared.zenoh_config import DEFAULT_GROUND_PORT, endpoint
 
 
 def register(sub) -> None:
     p = sub.add_parser("ground", help="ground dashboard (live) or --report OUT (HTML digest of the archive)")
     p.add_argument("--report", default=None, metavar="OUT", help="write the HTML digest to OUT and exit")
     p.add_argument("--archive", default=None, help="ground station archive dir (default its --archive-dir default)")
-    p.add_argument("--connect", default=None, help="ground router endpoint (default tcp/127.0.0.1:7448)")
+    p.add_argument("--connect", default=None, help=f"ground router endpoint (default {endpoint(DEFAULT_GROUND_PORT)})")
     p.add_argument("--credentials", default=None, help="user:password file (default $GRAINS_CREDENTIALS)")
     p.add_argument("--delay", default="moon", help="one-way light delay to show (moon | mars-min | mars-max | SECONDS)")
     p.add_argument("--duration-s", type=float, default=None, help="stop the dashboard after this long")

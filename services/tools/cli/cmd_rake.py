@@ -12,6 +12,7 @@ import threading
 import time
 
 from services.tools.cli.errors import CliError
+from shared.zenoh_config import DEFAULT_ROVER_PORT, endpoint
 
 RAN = {"reached_goal", "stopped_by_detector", "stopped_by_operator"}
 
@@ -32,7 +33,7 @@ def register(sub) -> None:
     p.add_argument("--av", type=float, default=0.01, help="advance per revolution, m")
     p.add_argument("--depth", type=float, default=0.04, help="m below the surface")
     p.add_argument("--kind", choices=["spiral", "linear"], default="spiral")
-    p.add_argument("--connect", default=None, help="rover router endpoint (default tcp/127.0.0.1:7447)")
+    p.add_argument("--connect", default=None, help=f"rover router endpoint (default {endpoint(DEFAULT_ROVER_PORT)})")
     p.add_argument("--credentials", default=None, help="file with user:password for the router")
     p.add_argument("--timeout", type=float, default=None,
                    help="seconds (wall) to wait for the result; default: 3 x the rake's duration + 30 s")
