@@ -8,7 +8,7 @@ no key string is written anywhere else. Keys are rooted per segment:
 A key may hold `{placeholder}` parts (e.g. the service of a heartbeat); `Topic.key(**parts)` fills
 them and `Topic.pattern` is the wildcard expression that subscribes to all of them.
 
-QoS by purpose (see ../shared/notes/architecture.md):
+QoS by purpose (the classes below; health also has liveliness tokens and a heartbeat deadline):
   never lost, latency matters (stop, commands, results, alarms): BLOCK, real-time/interactive, express
   never lost, volume (force samples, probe state, summaries): BLOCK, data priority
   latest value is enough (status, map previews): DROP
