@@ -13,6 +13,11 @@ CR/AV/MV (from its RakeCommand) and scored span; an end state ends it. The Detec
 (started / ended) and one DetectorRefit per installed refit are the schedule `grains detect --bag`
 replays exactly (replay.py). On an alarm the stop goes out first, then the JammingAlarm.
 
+Calibration upload (`on_calibration_upload`): validated (calibration_store.validate_calibration), saved
+atomically as calibration_dir/<material>.json, then installed (armed, CalibrationInfo published); a
+rejected upload leaves the calibration in force; the outcome is logged and carried by every
+DetectorStatus (`upload`). Validation and the fsynced save run outside the hot path's lock.
+
 Fail-safe: when no prediction covers the current sample (the horizon ran out before a refit landed)
 the core sends a stop with reason "detector_behind" instead of letting the arm rake blind; the first
 prediction must land within one horizon of its window likewise. To make that rare when the sim runs
