@@ -74,6 +74,7 @@ class RecorderStats:
     unknown_key: int = 0                     # keys the registry does not know
     files: int = 0
     bytes_closed: int = 0                    # size of the files already finished
+    derived: int = 0                         # view messages (e.g. Foxglove's) written beside them
     per_topic: dict[str, int] = field(default_factory=dict)
     last_seq: dict[str, int] = field(default_factory=dict)   # topic name -> header.seq last written
     progress: dict[str, int] = field(default_factory=dict)   # topic name -> progress field last written
@@ -85,9 +86,14 @@ class McapRecorder:
     def __init__(self, out_dir: str | Path, topics: list[T.Topic] | None = None, *,
                  chunk_bytes: int = DEFAULT_CHUNK_BYTES, flush_s: float = DEFAULT_FLUSH_S,
                  rotate_bytes: int | None = None, rotate_s: float | None = None,
-                 run_stamp: str | None = None, progress_fields: dict[str, str] | None = None):
+                 run_stamp: str | None = None, progress_fields: dict[str, str] | None = None,
+                 views=None):
         """`progress_fields` {topic name: integer field}: remember that field of the last message
-        written (e.g. the wrench `sensor_seq`, which the simulator's flow gate counts in)."""
+        written (e.g. the wrench `sensor_seq`, which the simulator's flow gate counts in).
+        `views`: extra channels derived from some topics (the logger's Foxglove views): an object with
+        `sources` (topic names), `derive(topic_name, payload) -> [(channel, schema name, data)]` and
+        `schema_bytes(schema name)`."""
+        self._views = views
         self.out_dir = Path(out_dir)
         self.topics = list(topics) if topics is not None else T.logged_topics()
         self.chunk_bytes = chunk_bytes
@@ -133,6 +139,11 @@ class McapRecorder:
                                  sequence=seq & 0xFFFFFFFF)
         self._unflushed += 1
         st = self.stats
+        if self._views is not None and topic.name in self._views.sources:
+            for view_topic, schema_name, data in self._views.derive(topic.name, payload):
+                self._writer.add_message(self._register_view(view_topic, schema_name), log_time=log_time_ns,
+                                         data=data, publish_time=wall_ns, sequence=seq & 0xFFFFFFFF)
+                st.derived += 1
         st.written += 1
         st.per_topic[topic.name] = st.per_topic.get(topic.name, 0) + 1
         st.last_seq[topic.name] = seq
@@ -142,6 +153,18 @@ class McapRecorder:
             if m is not None:
                 st.progress[topic.name] = int(m.group(1))
         return True
+
+    def _register_view(self, view_topic: str, schema_name: str) -> int:
+        channel = self._channels.get(view_topic)
+        if channel is None:
+            schema = self._schemas.get(schema_name)
+            if schema is None:
+                schema = self._writer.register_schema(name=schema_name, encoding="jsonschema",
+                                                      data=self._views.schema_bytes(schema_name))
+                self._schemas[schema_name] = schema
+            channel = self._channels[view_topic] = self._writer.register_channel(
+                topic=view_topic, message_encoding="json", schema_id=schema, metadata={"view_of": "grains"})
+        return channel
 
     def tick(self, now_ns: int) -> bool:
         """Close the open chunk if it has waited `flush_s`; call often from the writer loop."""
@@ -161,6 +184,26 @@ class McapRecorder:
         """Finish the open file (summary, indexes, footer). Idempotent."""
         if self._writer is not None:
             self._close()
+
+    def abandon(self) -> None:
+        """Give up the open file without finishing it (a write failed: disk full). What reached the
+        disk stays readable up to its last complete chunk (`grains bag recover`); the next write
+        opens a new file."""
+        if self._file is not None:
+            try:
+                self._file.close()
+            except OSError:
+                pass
+        self._writer, self._file = None, None
+        self._unflushed = 0
+
+    def note_progress(self, key: str, payload: bytes) -> None:
+        """Advance the progress fields for a record that is dropped, not written (so flow acks go on)."""
+        topic = self._topic(key)
+        progress = self._progress.get(topic.name) if topic is not None else None
+        m = progress.search(payload) if progress is not None else None
+        if m is not None:
+            self.stats.progress[topic.name] = int(m.group(1))
 
     # --- introspection ----------------------------------------------------------------------------
     @property

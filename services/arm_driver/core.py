@@ -11,7 +11,8 @@ controller follows shared.trajectory waypoints at 500 Hz) -> RETRACTING -> IDLE,
 RakeResult. Any abort halts the backend at once, in the thread that detected it:
   stop key          -> STOPPED_BY_DETECTOR (sent by jamming_detector) / STOPPED_BY_OPERATOR
   |F_xy| > cap      -> FORCE_LIMIT (checked on every force sample)
-  no force sample for `force_deadline_s` on the service clock or in wall time -> STALE_FORCE
+  no valid force sample for `force_deadline_s` on the service clock or in wall time -> STALE_FORCE
+  a force sample flagged invalid (frozen sensor, overload) while in the bed        -> at once, same
   no detector heartbeat for `detector_deadline_s`, likewise                   -> DETECTOR_DEADMAN
   ft_reader's or jamming_detector's liveliness token gone (a dead process)    -> at once, same outcomes
 Both clocks, because in the sim profile sim time can be held (flow control waits for a consumer):
@@ -130,7 +131,8 @@ class ArmDriverCore:
         self.calibration_rake = False   # the running rake is a calibration rake (no detector needed)
         self._last_state_t_ns: int | None = None
         self._state_lock = threading.Lock()
-        self.counters = {"rakes": 0, "refused": 0, "stops": 0, "aborts": 0, "halts": 0}
+        self._stop = threading.Event()        # the worker's stop (set at shutdown)
+        self.counters = {"rakes": 0, "refused": 0, "stops": 0, "aborts": 0, "halts": 0, "invalid_force": 0}
         backend.on_status(self._on_arm_status)
 
     # --- inputs (bus threads) ---------------------------------------------------------------------
@@ -180,15 +182,24 @@ class ArmDriverCore:
         self._halt(outcome, f"stop from {stop.header.source or '?'}: {stop.reason}")
 
     def on_wrench(self, w: WrenchSample) -> None:
-        self.last_wrench_ns = self.clock.now_ns()
-        self.last_wrench_wall_ns = self.wall_ns()
+        # A sample its reader marks invalid (frozen sensor, overload) is no evidence of a working
+        # sensor: it does not refresh the stale-force deadline; the cap still applies to it.
+        if w.header.valid:
+            self.last_wrench_ns = _fresher(self.clock.now_ns(), w.sample_ns)
+            self.last_wrench_wall_ns = self.wall_ns()
+        else:
+            self.counters["invalid_force"] += 1
+            if self.phase in (RakeState.PENETRATING, RakeState.RAKING) and self._abort is None:
+                # the reader says the force cannot be trusted now: no reason to wait for the deadline
+                self._halt(RakeOutcome.STALE_FORCE, f"force sample {w.sensor_seq} flagged invalid by ft_reader "
+                                                    f"(frozen sensor or overload)")
         if self.phase in (RakeState.PENETRATING, RakeState.RAKING) and w.f_xy > self.config.force_limit_n:
             self._halt(RakeOutcome.FORCE_LIMIT,
                        f"|F_xy| {w.f_xy:.2f} N > cap {self.config.force_limit_n:g} N (sample {w.sensor_seq})")
 
     def on_detector_heartbeat(self, hb: Heartbeat) -> None:
         if hb.service == DETECTOR_SERVICE:
-            self.detector_seen_ns = self.clock.now_ns()
+            self.detector_seen_ns = _fresher(self.clock.now_ns(), hb.header.stamp_ns)
             self.detector_seen_wall_ns = self.wall_ns()
             self.detector_ready = hb.ready
 
@@ -245,13 +256,20 @@ class ArmDriverCore:
                 self._abort_event.set()
                 log.warning("rake %s halted: %s", self.rake_id, reason)
 
+    def _ages(self, seen_ns: int | None, seen_wall_ns: int | None) -> str:
+        if seen_ns is None or seen_wall_ns is None:
+            return "never seen"
+        return (f"last {(self.clock.now_ns() - seen_ns) / 1e9:.2f} s ago on the service clock, "
+                f"{(self.wall_ns() - seen_wall_ns) / 1e9:.2f} s in wall time")
+
     def _watchdogs(self) -> None:
+        c = self.config
         if self._force_stale():
-            self._halt(RakeOutcome.STALE_FORCE,
-                       f"no force sample for > {self.config.force_deadline_s:g} s")
-        elif self.config.require_detector and not self.calibration_rake and self._detector_missing():
-            self._halt(RakeOutcome.DETECTOR_DEADMAN,
-                       f"jamming_detector heartbeat missing for > {self.config.detector_deadline_s:g} s")
+            self._halt(RakeOutcome.STALE_FORCE, f"no force sample for > {c.force_deadline_s:g} s "
+                       f"({self._ages(self.last_wrench_ns, self.last_wrench_wall_ns)})")
+        elif c.require_detector and not self.calibration_rake and self._detector_missing():
+            self._halt(RakeOutcome.DETECTOR_DEADMAN, f"jamming_detector heartbeat missing for > "
+                       f"{c.detector_deadline_s:g} s ({self._ages(self.detector_seen_ns, self.detector_seen_wall_ns)})")
 
     # --- probe state ------------------------------------------------------------------------------------
     def _on_arm_status(self, st: ArmStatus) -> None:
@@ -274,7 +292,23 @@ class ArmDriverCore:
         self._emit_state()      # every transition goes out at once
 
     # --- execution (worker thread) ----------------------------------------------------------------
+    def clear_the_bed(self) -> bool:
+        """The probe is still in the bed or moving (the predecessor of a restarted driver died
+        mid-rake, or a stop halted a retract): halt and retract first. True if it had to."""
+        st = self.backend.status()
+        if st is None or (st.z >= 0 and st.mode not in MOVING_MODES):
+            return False
+        log.warning("arm found %s at z=%.3f m: halting and retracting first", st.mode, st.z)
+        self.backend.halt()
+        self.counters["start_recoveries"] = self.counters.get("start_recoveries", 0) + 1
+        if not self.backend.retract(timeout_s=10.0):
+            log.error("retract at start did not finish")
+        self._emit_state()
+        return True
+
     def run(self, stop: threading.Event) -> None:
+        self._stop = stop
+        self.clear_the_bed()
         while not stop.is_set():
             try:
                 cmd, wp = self._queue.get(timeout=0.05)
@@ -298,6 +332,7 @@ class ArmDriverCore:
             self._abort_event.clear()
             self.rake_id = cmd.rake_id
         abort_or_stop = _AnyEvent(self._abort_event, stop)
+        self.clear_the_bed()
         self._set_phase(RakeState.PENETRATING)
         speed = self.config.penetrate_speed_m_s or 0.02
         ok, why = self.backend.penetrate(cmd.start[0], cmd.start[1], cmd.depth, rake_id=cmd.rake_id,
@@ -350,15 +385,18 @@ class ArmDriverCore:
 
     def _finish(self, cmd: RakeCommand, outcome: RakeOutcome, reason: str, t0_ns: int) -> None:
         latency = None
+        # Shutting down: the halt and the retract are sent, but not waited for (the controller, or
+        # the sim, may be stopping too): the process must exit within seconds.
+        shutting_down = self._stop.is_set()
         if self._abort is not None:
             _o, _r, halt_id, t_mono = self._abort
-            st = self.backend.wait_halted(halt_id, self.config.halt_confirm_s)
+            st = None if shutting_down else self.backend.wait_halted(halt_id, self.config.halt_confirm_s)
             if st is not None:
                 latency = max(0, st.received_mono_ns - t_mono)
             self._set_phase(RakeState.STOPPED)
         end = self.backend.status()
         self._set_phase(RakeState.RETRACTING)
-        if not self.backend.retract(timeout_s=5.0):
+        if not self.backend.retract(timeout_s=5.0, stop=self._stop) and not shutting_down:
             log.error("rake %s: retract did not finish", cmd.rake_id)
         with self._lock:
             self.busy = False
@@ -371,6 +409,16 @@ class ArmDriverCore:
     def _result(self, cmd: RakeCommand, outcome: RakeOutcome, reason: str = "", **extra) -> None:
         self._publish_result(RakeResult(rake_id=cmd.rake_id, outcome=outcome, reason=reason,
                                         start=tuple(cmd.start), **extra))
+
+
+def _fresher(received_ns: int, stamped_ns: int) -> int:
+    """How new an input is, on the service clock: its own stamp when that is later than our clock at
+    receipt (a sim clock follows ClockTicks, which can arrive in a burst after the data they precede:
+    judging by the receipt time then calls a sample 1.6 s stale that is 20 ms old). A stamp far
+    ahead of our clock is not trusted."""
+    if received_ns < stamped_ns <= received_ns + 2_000_000_000:
+        return stamped_ns
+    return received_ns
 
 
 class _AnyEvent:

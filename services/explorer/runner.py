@@ -24,8 +24,10 @@ from dataclasses import dataclass
 from typing import Callable
 
 from services.explorer.safety import SafetyPolicy, blind_advance_m
-from services.explorer.workflow import (PRESENCE_OFFSET_M, Explorer, ExplorerConfig, MapConfig, Rake, RakeOutcome,
-                                        run_exploration)
+from services.explorer.actions import Rake, RakeOutcome, run_exploration
+from services.explorer.bpes import Explorer
+from services.explorer.config import PRESENCE_OFFSET_M, ExplorerConfig
+from services.explorer.presence_map import MapConfig
 from shared.clock import Clock
 from shared.messages import (PRESENCE, CalibrationInfo, DetectorStatus, ExplorationObservation, ExploreCommand,
                              ExploreStatus, JammingAlarm, MapSummary, ProbeState, RakeCommand,

@@ -91,10 +91,25 @@ class SimCore:
         self._last_state_wall = 0.0
         self.sensor_seq = 0
         self._phys_xy: tuple[float, float] | None = None
-        self.counters.update(sensor_samples=0, can_errors=0, flow_waits=0, flow_releases=0, halts=0, slips=0)
+        self._frozen_until = 0.0                 # wall monotonic: the sensor repeats itself until then
+        self._last_measured = None
+        self.counters.update(sensor_samples=0, can_errors=0, flow_waits=0, flow_releases=0, halts=0, slips=0,
+                             frozen_sensor=0, driver_lost_halts=0)
 
     def on_world(self, cmd: SimWorldCommand) -> None:
         self.world_requests.append(cmd)
+
+    def on_fault(self, cmd) -> None:
+        if cmd.kind == "freeze_sensor":
+            log.warning("fault injected: the F/T sensor freezes for %.1f s", cmd.duration_s)
+            self._frozen_until = time.monotonic() + cmd.duration_s
+
+    def on_driver_liveliness(self, alive: bool) -> None:
+        if alive or self.arm.mode not in MOVING_MODES:
+            return
+        log.warning("arm_driver is gone (liveliness lost) while the arm is %s: halting", self.arm.mode)
+        self.counters["driver_lost_halts"] += 1
+        self.on_cmd(ArmHwCommand(cmd_id=self.arm.last_cmd_id, op="halt"))
 
     @staticmethod
     def _build_bed(scene_name, material, seed, planet, packing):
@@ -158,6 +173,10 @@ class SimCore:
             wrench = np.zeros(6)
         self.sensor_seq += 1
         measured = self.sensor.measure(wrench, t_ns / 1e9)
+        if self._last_measured is not None and time.monotonic() < self._frozen_until:
+            measured = self._last_measured
+            self.counters["frozen_sensor"] += 1
+        self._last_measured = measured
         for frame in self.encoder.frames(self.sensor_seq, t_ns // 1000, measured):
             try:
                 self.out.send_frame(frame)

@@ -4,7 +4,8 @@ It stands in for hardware and speaks as the hardware does:
   arm controller  subscribes rover/hw/arm/cmd (ArmHwCommand), publishes rover/hw/arm/state
                   (ArmHwState) every 2 ms control tick while the arm moves (capped at 1 kHz wall
                   when faster than real time), every 20 ms at rest; always at once after a halt
-                  or a mode change
+                  or a mode change; halts by itself when the arm driver's liveliness token goes
+                  (rover/alive/arm_driver: a dead driver, or the router between them gone)
   F/T sensor      three CAN frames per sample (shared/ft300.dbc) on a python-can bus, by default
                   the grains_loopback TCP hub; the sensor model and the physics run at the sensor
                   rate (at most one sample per control tick, so <= 500 Hz)
@@ -12,6 +13,8 @@ It stands in for hardware and speaks as the hardware does:
                   (50 ms at rest), at most every 2 ms of wall time
   ground truth    sim/truth/probe (TruthSample) per sensor sample while the probe is in the bed,
                   sim/truth/scene (SceneTruth) at start and every 5 s of wall time
+  fault hook      sim/control/fault (SimFaultCommand, from the fault-injection bench): freeze_sensor
+                  repeats the sensor's last reading for a while (a stuck sensor, counted frozen_sensor)
 Flow control: subscribes rover/flow/* (FlowAck). With `--flow-consumers a,b` the sim never emits
 sensor sample n while some listed consumer has acknowledged less than n - `--flow-lag` (a consumer
 that joins or restarts counts as caught up at that moment; consumers ack at least every 0.1 s); so
@@ -22,7 +25,9 @@ slips instead).
 """
 from __future__ import annotations
 
+import logging
 import sys
+import threading
 
 import can
 
@@ -31,6 +36,11 @@ from shared.flow import FlowGate
 from shared.lifecycle import Service, run_service
 from shared.topics import LIVELINESS_PREFIX
 from shared.zenoh_config import DEFAULT_ROVER_PORT, SIM_CAN_PORT_OFFSET, endpoint
+
+log = logging.getLogger("grains.sim")
+
+RESUME_WAIT_S = 1.5                 # services heartbeat at least once a wall second
+RESUME_MARGIN_NS = 100_000_000      # start a little after the newest time any service saw
 
 
 class Sim(Service):
@@ -64,7 +74,9 @@ class Sim(Service):
             self.clock = ManualClock(0)
             self.bus.clock = self.clock
         consumers = [c for c in a.flow_consumers.split(",") if c]
-        gate = FlowGate(consumers, a.flow_lag, a.flow_release_s)
+        # the other consumers read ft_reader's wrench samples: without it their acks cannot move on
+        gate = FlowGate(consumers, a.flow_lag, a.flow_release_s,
+                        upstream="ft_reader" if "ft_reader" in consumers else None)
         settings = Settings(scene=a.scene, material=a.material, seed=a.seed, planet=a.planet, packing=a.packing,
                             speed=a.speed, sensor_rate=a.sensor_rate, penetrate_speed=a.penetrate_speed,
                             retract_speed=a.retract_speed)
@@ -75,11 +87,41 @@ class Sim(Service):
         self.canbus = can.Bus(interface=a.can_interface, channel=a.can_channel)
         bus.subscribe("arm_hw_cmd", lambda cmd, _k: core.on_cmd(cmd))
         bus.subscribe("sim_world", lambda cmd, _k: core.on_world(cmd))
+        bus.subscribe("sim_fault", lambda cmd, _k: core.on_fault(cmd))
         bus.subscribe("flow_ack", lambda ack, _k: gate.on_ack(ack.consumer, ack.last_seq))
+        # The controller's own watchdog (a UR stops when its RTDE control client goes away): the arm
+        # driver's liveliness token gone (a dead driver, or our router gone) halts any motion.
+        bus.liveliness_subscribe(f"{LIVELINESS_PREFIX}/arm_driver", lambda _key, alive: core.on_driver_liveliness(alive))
         for c in consumers:     # a dead consumer releases the gate at once
             bus.liveliness_subscribe(f"{LIVELINESS_PREFIX}/{c}", lambda _key, alive, c=c: gate.on_liveliness(c, alive))
 
+    def _resume_graph_time(self, wait_s: float = RESUME_WAIT_S) -> None:
+        """A restarted sim must not take the graph back to t=0: every service keeps the newest sim time
+        it saw (SimClock never goes back) and would ignore our clock until it caught up. If other
+        services are alive, start from the newest stamp on their heartbeats (one a wall second at least)."""
+        own = f"{LIVELINESS_PREFIX}/{self.name}"
+        if not [k for k in self.bus.liveliness_get(f"{LIVELINESS_PREFIX}/*") if k != own]:
+            return
+        newest = [0]
+        heard = threading.Event()
+
+        def on_heartbeat(hb, _key):
+            if hb.service != self.name and hb.header.stamp_ns > 0:
+                newest[0] = max(newest[0], hb.header.stamp_ns)
+                heard.set()
+        sub = self.bus.subscribe("heartbeat", on_heartbeat)
+        heard.wait(wait_s)
+        try:
+            sub.undeclare()
+        except Exception:       # a fake bus hands back a plain entry
+            pass
+        if newest[0] > self.clock.now_ns():
+            log.warning("resuming the graph's sim time at %.3f s", newest[0] / 1e9)
+            self.clock.advance_to(newest[0] + RESUME_MARGIN_NS)
+            self.counters["resumed_at_s"] = round(newest[0] / 1e9, 3)
+
     def run(self) -> None:
+        self._resume_graph_time()
         self.core.run(self.stop)
 
     def close(self) -> None:

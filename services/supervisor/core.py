@@ -28,7 +28,7 @@ from shared.zenoh_config import endpoint
 log = logging.getLogger("grains.supervisor")
 
 STOP_SERVICES_S = 3.0   # SIGINT -> SIGKILL for services
-STOP_ROUTERS_S = 1.0    # then the same for routers
+STOP_ROUTERS_S = 2.0    # then the same for routers (services + routers stay within 5 s)
 
 
 @dataclass
@@ -119,8 +119,11 @@ class Supervisor:
         if self.log_dir:
             os.makedirs(self.log_dir, exist_ok=True)
             out = open(os.path.join(self.log_dir, f"{m.name}.log"), "ab")
+        # Own session: a terminal's Ctrl-C reaches the supervisor alone, which stops the graph in order
+        # (no child exits on its own and gets restarted mid-shutdown); GRAINS_PARENT_PID keeps orphans out.
         m.proc = subprocess.Popen(m.argv, env=self._env(), cwd=str(REPO_ROOT), stdin=subprocess.DEVNULL,
-                                  stdout=out or subprocess.DEVNULL, stderr=subprocess.STDOUT if out else None)
+                                  stdout=out or subprocess.DEVNULL, stderr=subprocess.STDOUT if out else None,
+                                  start_new_session=True)
         if out:
             out.close()
         m.state = "starting"
@@ -187,7 +190,10 @@ class Supervisor:
             m.reason = f"{why}; gave up after {spec.max_restarts} restarts in {spec.restart_window_s:.0f} s"
             log.error("%s: %s", m.name, m.reason)
             return
-        delay = min(spec.backoff_max_s, spec.backoff_initial_s * (2 ** len(m.restart_times)))
+        # The first crash in a window restarts at once (a crash costs what the start costs: the
+        # fault bench measured 0.5 s of a 1.3 s ft_reader outage in the backoff); repeats back off.
+        recent = len(m.restart_times)
+        delay = 0.0 if recent == 0 else min(spec.backoff_max_s, spec.backoff_initial_s * (2 ** (recent - 1)))
         m.restart_times.append(now)
         m.state = "backoff"
         m.next_start = now + delay
@@ -204,7 +210,12 @@ class Supervisor:
                         m.last_exit = rc
                         self._schedule_restart(m, now, f"exited with {rc}")
                         continue
-                    if m.is_router or not m.spec.watchdog_s:
+                    if m.is_router:
+                        # a restarted router has no heartbeat: it is running again once it accepts connections
+                        if m.state == "starting" and port_open(m.port, timeout_s=0.05):
+                            m.state = "running"
+                        continue
+                    if not m.spec.watchdog_s:
                         continue
                     last = m.last_heartbeat
                     if last is None and now - m.started_at > m.spec.startup_grace_s:

@@ -60,6 +60,7 @@ class World:
         self.wall_offset_ns = 0         # the driver's wall clock runs with sim time, plus this
         self.stop = threading.Event()
         self.seq = 0
+        self.force_valid = True         # False: samples flagged untrustworthy (a frozen sensor)
         self.thread = threading.Thread(target=self._loop, daemon=True)
 
     def _loop(self):
@@ -76,7 +77,8 @@ class World:
             if tick % 8 == 0 and self.feed_force:
                 self.seq += 1
                 self.pub_wrench.put(WrenchSample(fx=self.force_n, fy=0, fz=0, tx=0, ty=0, tz=0, f_xy=self.force_n,
-                                                 sample_ns=self.clock.now_ns(), sensor_seq=self.seq, tared=True))
+                                                 sample_ns=self.clock.now_ns(), sensor_seq=self.seq, tared=True),
+                                    valid=self.force_valid)
             if tick % 100 == 0 and self.detector_alive:
                 self.pub_hb.put(Heartbeat(service="jamming_detector", pid=1, uptime_s=1.0, ready=self.detector_ready))
             lag = wall0 + tick * 0.002 / self.speedup - time.monotonic()
@@ -186,6 +188,15 @@ def test_stale_force_halts(rig):
     _wait_raking(rig, 4)
     rig.world.feed_force = False
     res = _result(rig, 4)
+    assert res.outcome == RakeOutcome.STALE_FORCE
+    assert rig.world.arm.halt_cmd_id is not None
+
+
+def test_samples_flagged_invalid_halt_like_no_samples(rig):
+    _rake(rig, 14)
+    _wait_raking(rig, 14)
+    rig.world.force_valid = False     # ft_reader flags a frozen sensor's samples invalid
+    res = _result(rig, 14)
     assert res.outcome == RakeOutcome.STALE_FORCE
     assert rig.world.arm.halt_cmd_id is not None
 
@@ -304,3 +315,37 @@ def test_calibration_rake_needs_no_armed_detector_inside_the_container(rig):
     assert _result(rig, 22).outcome == RakeOutcome.REACHED_GOAL
     _rake(rig, 23, goal=(0.12, 0.1), mv=1.0)          # a survey rake still needs the detector
     assert _result(rig, 23).outcome == RakeOutcome.DETECTOR_NOT_ARMED
+
+
+class _QuietBackend:
+    def on_status(self, _cb):
+        pass
+
+
+def test_force_freshness_follows_the_samples_own_time_when_clock_ticks_come_late():
+    # A sim clock follows ClockTicks; a burst of late ticks must not make a 20 ms old sample look
+    # 1.6 s stale (a calibration rake under load was halted so).
+    clock = ManualClock(10_000_000_000)
+    core = ArmDriverCore(_QuietBackend(), clock, lambda _s: None, lambda _r: None,
+                         config=DriverConfig(force_deadline_s=1.0), wall_ns=lambda: 0)   # no wall time passes
+    sample = dict(fx=0.5, fy=0, fz=0, tx=0, ty=0, tz=0, f_xy=0.5, sensor_seq=1, tared=True)
+    core.on_wrench(WrenchSample(sample_ns=clock.now_ns() + 1_580_000_000, **sample))   # our clock lags
+    clock.tick(1.6)                                   # the late ticks arrive at once
+    assert not core._force_stale()
+    core.on_wrench(WrenchSample(sample_ns=clock.now_ns() + 60_000_000_000, **sample))  # nonsense stamp
+    clock.tick(1.1)
+    assert core._force_stale()
+
+
+def test_a_restarted_driver_retracts_a_probe_left_in_the_bed(rig):
+    """Its predecessor died mid-rake: the new driver halts and retracts before taking commands."""
+    _rake(rig, 15)
+    _wait_raking(rig, 15)
+    backend = SimArmBackend(rig.net.bus("arm_driver", rig.world.clock))
+    backend.connect(timeout_s=5.0)
+    fresh = ArmDriverCore(backend, rig.world.clock, lambda _m: None, lambda _m: None)
+    assert fresh.clear_the_bed()
+    assert rig.world.arm.halt_cmd_id is not None
+    _wait(lambda: not rig.world.arm.buried and rig.world.arm.mode == "idle" and rig.world.arm.z >= 0,
+          "the probe out of the bed")
+    assert not fresh.clear_the_bed()     # nothing left to recover

@@ -7,7 +7,7 @@ import can
 import numpy as np
 import pytest
 
-from services.ft_reader.core import FrameDecoder, SensorTimeMap, StaleMonitor, Tare, unwrap
+from services.ft_reader.core import FrameDecoder, FrozenMonitor, SensorTimeMap, StaleMonitor, Tare, unwrap
 from services.ft_reader.main import FtReader
 from services.sim.hardware import FtCanEncoder
 from shared.bus import FakeNetwork
@@ -38,12 +38,35 @@ def test_sequence_gaps_are_counted_across_the_wrap():
     assert dec.stats.samples == 5 and dec.stats.gaps == 1 and dec.stats.lost == 3
 
 
+def test_late_samples_are_dropped_but_a_counter_restart_is_followed():
+    dec, enc = FrameDecoder(), FtCanEncoder()
+    for seq in range(1, 301):
+        _feed(dec, enc, seq, t_us=seq * 16000)
+    assert _feed(dec, enc, 290, t_us=290 * 16000) is None          # a replayed old frame: late
+    assert dec.stats.out_of_order == 1 and dec.stats.resets == 0
+    raw = _feed(dec, enc, 1, t_us=301 * 16000)                        # the sensor (sim) restarted
+    assert raw is not None and raw.seq == 1 and dec.stats.resets == 1
+    assert _feed(dec, enc, 2, t_us=302 * 16000).seq == 2 and dec.stats.gaps == 0
+
+
 def test_a_sample_missing_a_frame_is_dropped_not_misread():
     dec, enc = FrameDecoder(), FtCanEncoder()
     assert _feed(dec, enc, 1, drop=(1,)) is None       # torque frame lost
     assert dec.stats.incomplete == 1
     assert _feed(dec, enc, 2) is not None
     assert dec.feed(0x7FF, b"\0" * 8) is None and dec.stats.bad_frames == 1
+
+
+def test_frozen_monitor_flags_a_repeated_value_and_recovers():
+    mon = FrozenMonitor(frozen_after=4)
+    rng = np.random.default_rng(0)
+    assert not any(mon.feed(rng.normal(size=6)) for _ in range(50))     # noise never repeats
+    stuck = rng.normal(size=6)
+    flags = [mon.feed(stuck) for _ in range(6)]
+    assert flags == [False, False, False, True, True, True]             # the 4th identical sample on
+    assert (mon.frozen_samples, mon.frozen_events) == (3, 1)
+    assert not mon.feed(stuck + 1e-3)                                    # a new value: trusted again
+    assert FrozenMonitor(frozen_after=0).feed(stuck) is False
 
 
 def test_stale_monitor():
@@ -78,7 +101,7 @@ def reader():
     clock = ManualClock(1_000_000_000)
     bus = net.bus("ft_reader", clock)
     stop = threading.Event()
-    args = argparse.Namespace(can_interface="virtual", can_channel=f"ft{id(net)}", stale_after_s=0.1,
+    args = argparse.Namespace(can_interface="virtual", can_channel=f"ft{id(net)}", stale_after_s=0.1, frozen_after=16,
                               tare_samples=4, flow_ack=True, ack_every=2)
     svc = FtReader(bus, stop, args)
     svc.setup()

@@ -30,6 +30,8 @@ COMMAND_MODULES = [
     "services.tools.cli.cmd_bag",
     "services.tools.cli.cmd_rake",
     "services.tools.cli.cmd_explore",
+    "services.tools.cli.cmd_foxglove",
+    "services.tools.dem.cmd_dem_trace",
 ]
 
 
