@@ -67,3 +67,19 @@ class IngestQueue:
                 item = None
         recorder.tick(time.time_ns())
         return taken
+
+
+class Discard:
+    """The recorder's stand-in while the disk is full: counts the record, keeps the flow ack's progress."""
+
+    def __init__(self, recorder: McapRecorder):
+        self.recorder = recorder
+        self.dropped = 0
+
+    def write(self, key: str, payload: bytes, _log_time_ns: int) -> bool:
+        self.dropped += 1
+        self.recorder.note_progress(key, payload)
+        return False
+
+    def tick(self, _now_ns: int) -> bool:
+        return False

@@ -29,7 +29,7 @@ from shared import topics as T
 from shared.lifecycle import Service, run_service
 from shared.messages import FlowAck
 from services.logger import foxglove
-from services.logger.core import DEFAULT_CHUNK_BYTES, DEFAULT_FLUSH_S, IngestQueue, McapRecorder
+from services.logger.core import DEFAULT_CHUNK_BYTES, DEFAULT_FLUSH_S, Discard, IngestQueue, McapRecorder
 
 log = logging.getLogger("grains.logger")
 
@@ -62,6 +62,7 @@ class Logger(Service):
             rotate_s=a.rotate_s if a.rotate_s > 0 else None, progress_fields={ACK_STREAM: ACK_FIELD},
             views=foxglove.FoxgloveView() if a.foxglove_views else None)
         self.ingest = IngestQueue(a.queue)
+        self.discard = Discard(self.recorder)    # stands in for the recorder while the disk is full
         self._subs = [self.bus.subscribe_raw(t.pattern, self.ingest.offer) for t in self.recorder.topics]
         self._ack = self.bus.publisher("flow_ack", consumer=self.name)
         self._acked_seq = 0
@@ -78,7 +79,7 @@ class Logger(Service):
             if self._disk_error is not None and time.monotonic() >= self._retry_at:
                 self._disk_error = None          # try again: the next record opens a new file
             try:
-                self.ingest.drain_into(self.recorder if self._disk_error is None else _Discard(self),
+                self.ingest.drain_into(self.recorder if self._disk_error is None else self.discard,
                                        timeout_s=0.05)
             except OSError as exc:
                 self._on_write_error(exc)
@@ -109,7 +110,8 @@ class Logger(Service):
             written=st.written, dropped=q.dropped, queue_depth=q.depth(), queue_high_water=q.high_water,
             queue_capacity=q.maxsize, rejected=st.rejected + st.unknown_key, files=st.files,
             bytes=self.recorder.bytes_written())
-        self.counters.update(write_errors=self.write_errors, dropped_disk_full=self.dropped_disk_full)
+        self.counters.update(write_errors=self.write_errors,
+                             dropped_disk_full=self.dropped_disk_full + self.discard.dropped)
         path = self.recorder.current_path
         self.ready = self._disk_error is None
         if self._disk_error is not None:
@@ -124,7 +126,7 @@ class Logger(Service):
             except Exception:
                 pass
         try:
-            while self.ingest.drain_into(self.recorder if self._disk_error is None else _Discard(self), timeout_s=0.0):
+            while self.ingest.drain_into(self.recorder if self._disk_error is None else self.discard, timeout_s=0.0):
                 pass
             self.recorder.finish()
         except OSError as exc:
@@ -134,21 +136,6 @@ class Logger(Service):
         log.info("logger: %d messages in %d file(s), %d dropped, %d rejected: %s",
                  self.recorder.stats.written, self.recorder.stats.files, self.ingest.dropped,
                  self.recorder.stats.rejected, ", ".join(str(p) for p in self.recorder.paths))
-
-
-class _Discard:
-    """The recorder's stand-in while the disk is full: counts the record, keeps the flow ack's progress."""
-
-    def __init__(self, logger: Logger):
-        self.logger = logger
-
-    def write(self, key: str, payload: bytes, _log_time_ns: int) -> bool:
-        self.logger.dropped_disk_full += 1
-        self.logger.recorder.note_progress(key, payload)
-        return False
-
-    def tick(self, _now_ns: int) -> bool:
-        return False
 
 
 def main(argv: list[str] | None = None) -> int:
