@@ -35,6 +35,10 @@ PURE_CORES = {
     "services.jamming_detector.calibration", "services.jamming_detector.replay",
     "services.explorer.workflow", "services.explorer.presence_map", "services.explorer.safety",
     "services.explorer.outline", "services.explorer.oracle",
+    "services.explorer.actions", "services.explorer.config", "services.explorer.planner",
+    "services.explorer.bpes", "services.explorer.raster",
+    # the service cores their shells wire to the bus
+    "services.jamming_detector.service_core", "services.explorer.runner", "services.sim.core",
 }
 FORBIDDEN_IN_CORES = ("zenoh", "shared.bus")
 SIM_TOPIC_NAMES = frozenset(t.name for t in T.TOPICS.values() if t.key_template.startswith("sim/"))

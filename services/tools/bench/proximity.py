@@ -296,7 +296,7 @@ def _run_all(tasks: list[Task], workers: int) -> list[dict]:
 def bench_proximity(args) -> dict:
     from pathlib import Path
 
-    if args.dem:
+    if getattr(args, "dem", None):      # a Namespace built by hand (tests) may not have it
         from services.tools.dem.judge import bench_dem
         return bench_dem(args.dem, progress=_log)
 
