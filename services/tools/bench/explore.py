@@ -27,8 +27,11 @@ EMPTY = "empty_sandbox"      # sandbox_square without its brick: false outlines 
 MV, CR, AV = 0.2, 0.02, 0.01
 
 
+DEFAULT_SLIDES = "10,15,20"
+
+
 def bench_explore_arguments(parser) -> None:
-    parser.add_argument("--slides", default="10,15,20", help="comma-separated checkpoints (slide budgets)")
+    parser.add_argument("--slides", default=DEFAULT_SLIDES, help="comma-separated checkpoints (slide budgets)")
     parser.add_argument("--random", type=int, default=2, help="random scenes")
     parser.add_argument("--quick", action="store_true", help="sandbox_square only, 10 slides")
     parser.add_argument("--planning-only", action="store_true",
@@ -182,8 +185,9 @@ def bench_explore(args) -> dict:
         return bench_planning(args.calibration_dir)
     checkpoints = sorted({int(s) for s in str(args.slides).split(",") if s.strip()})
     scenes = list(SCENES) + [f"random{args.seed + k + 1}" for k in range(args.random)]
-    if args.quick:
-        scenes, checkpoints = ["sandbox_square"], [10]
+    if args.quick:          # sandbox only; 10 slides unless --slides says otherwise
+        scenes = ["sandbox_square"]
+        checkpoints = checkpoints if str(args.slides) != DEFAULT_SLIDES else [10]
     elif not args.no_empty:
         scenes.append(EMPTY)
     base = {"seed": args.seed, "calibration_dir": args.calibration_dir, "plots": args.plots, "mv": args.mv}
