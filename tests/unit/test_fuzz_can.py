@@ -58,7 +58,8 @@ def _feed_all(frames):
         assert np.all(np.isfinite(tare.apply(raw.wrench)))
     s = dec.stats
     assert s.samples == len(out)
-    assert all(b.seq > a.seq for a, b in zip(out, out[1:]))
+    # the counter moves forward, except where the sensor restarted (a counted reset)
+    assert sum(1 for a, b in zip(out, out[1:]) if b.seq <= a.seq) <= s.resets
     for raw in out:
         assert raw.wrench.shape == (6,) and np.all(np.isfinite(raw.wrench))
         assert np.all(np.abs(raw.wrench[:3]) <= 327.68) and np.all(np.abs(raw.wrench[3:]) <= 32.768)
@@ -99,4 +100,4 @@ def test_clean_in_order_samples_all_come_out(samples):
              and all(len(d) == 8 for _i, d in s)]
     dec, out = _feed_all([f for s in clean for f in s])
     # each complete sample comes out unless its counter does not move forward (repeats, wraps back)
-    assert len(out) + dec.stats.out_of_order == len(clean)
+    assert len(out) + dec.stats.out_of_order == len(clean)     # a reset sample comes out too
