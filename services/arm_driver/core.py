@@ -47,6 +47,10 @@ FORCE_SERVICE = "ft_reader"
 PROBE_STATE_PERIOD_NS = 10_000_000     # 100 Hz on the public key while the arm moves ...
 PROBE_STATE_REST_NS = 100_000_000      # ... 10 Hz at rest (an idle graph must cost next to nothing)
 MOVING_MODES = ("penetrating", "moving", "retracting")
+# On a sim clock an input is stale only if nothing came for this long in wall time too: ClockTicks
+# can arrive in a burst (1.1 s of sim time in 10 ms) while the samples of that second are still on
+# their way, and two fresh-clone runs halted rakes so. Dead sources are caught by liveliness at once.
+SIM_STALE_WALL_GRACE_NS = 50_000_000
 
 
 @dataclass(frozen=True)
@@ -228,7 +232,10 @@ class ArmDriverCore:
         if seen_ns is None or seen_wall_ns is None:
             return True
         wall = deadline_s if wall_deadline_s is None else wall_deadline_s
-        return self.clock.now_ns() - seen_ns > deadline_s * 1e9 or self.wall_ns() - seen_wall_ns > wall * 1e9
+        wall_age = self.wall_ns() - seen_wall_ns
+        sim_stale = self.clock.now_ns() - seen_ns > deadline_s * 1e9 and (
+            not self.clock.is_sim or wall_age > SIM_STALE_WALL_GRACE_NS)
+        return sim_stale or wall_age > wall * 1e9
 
     def _detector_why(self) -> str:
         if self.detector_seen_ns is None:

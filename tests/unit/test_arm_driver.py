@@ -326,15 +326,18 @@ def test_force_freshness_follows_the_samples_own_time_when_clock_ticks_come_late
     # A sim clock follows ClockTicks; a burst of late ticks must not make a 20 ms old sample look
     # 1.6 s stale (a calibration rake under load was halted so).
     clock = ManualClock(10_000_000_000)
+    wall = [0]
     core = ArmDriverCore(_QuietBackend(), clock, lambda _s: None, lambda _r: None,
-                         config=DriverConfig(force_deadline_s=1.0), wall_ns=lambda: 0)   # no wall time passes
+                         config=DriverConfig(force_deadline_s=1.0), wall_ns=lambda: wall[0])   # no wall time passes ...
     sample = dict(fx=0.5, fy=0, fz=0, tx=0, ty=0, tz=0, f_xy=0.5, sensor_seq=1, tared=True)
     core.on_wrench(WrenchSample(sample_ns=clock.now_ns() + 1_580_000_000, **sample))   # our clock lags
     clock.tick(1.6)                                   # the late ticks arrive at once
     assert not core._force_stale()
     core.on_wrench(WrenchSample(sample_ns=clock.now_ns() + 60_000_000_000, **sample))  # nonsense stamp
     clock.tick(1.1)
-    assert core._force_stale()
+    assert not core._force_stale()                    # ... so a late burst of ticks is forgiven ...
+    wall[0] += 100_000_000
+    assert core._force_stale()                        # ... but not once nothing came for 0.1 s wall
 
 
 def test_a_restarted_driver_retracts_a_probe_left_in_the_bed(rig):
