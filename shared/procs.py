@@ -5,6 +5,7 @@ One place for what the supervisor, the benchmarks, the harness and the tests all
 """
 from __future__ import annotations
 
+import os
 import signal
 import socket
 import subprocess
@@ -85,7 +86,9 @@ def spawn(argv: list[str], log=None, **popen_kw) -> subprocess.Popen:
     """Start a project process from the repository root; output to `log` (a path) or discarded."""
     from shared.process_registry import REPO_ROOT
 
-    popen_kw.setdefault("env", grains_env())
+    # a service or router started so stops by itself if we die (shared/lifecycle.py watch_parent):
+    # a bench that failed half-way once left a sim running for an hour
+    popen_kw.setdefault("env", grains_env(GRAINS_PARENT_PID=str(os.getpid())))
     popen_kw.setdefault("cwd", str(REPO_ROOT))
     popen_kw.setdefault("stdin", subprocess.DEVNULL)
     if log is None:

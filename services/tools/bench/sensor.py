@@ -46,8 +46,14 @@ def bench_sensor(args) -> dict:
     out: dict = {"method": "this process sends FT300-like CAN frames on grains_loopback; a real ft_reader "
                            "process decodes and publishes; latency = last frame sent -> WrenchSample received "
                            "here (router hop included)", "rates": {}}
-    # its own router may take a while to start on a loaded machine
-    bus = ZenohBus("bench_sensor", client_config(ep), retry_s=60.0)
+    try:
+        # its own router may take a while to start on a loaded machine
+        bus = ZenohBus("bench_sensor", client_config(ep), retry_s=60.0)
+    except ConnectionError:
+        for p in (reader, router):
+            _stop(p)
+        canbus.shutdown()
+        raise
     try:
         received: dict[int, int] = {}
         counters: dict = {}

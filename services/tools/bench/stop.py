@@ -48,8 +48,13 @@ def bench_stop(args) -> dict:
                          "--can-channel", can_channel]))
     procs.append(_start(["service", "arm_driver", *common, "--require-detector", "false", "--tare-dwell-s", "0.02",
                          "--penetrate-speed", "1.0"]))
-    # its own router may take a while to start on a loaded machine
-    bus = ZenohBus("bench_stop", client_config(ep), retry_s=60.0)
+    try:
+        # its own router may take a while to start on a loaded machine
+        bus = ZenohBus("bench_stop", client_config(ep), retry_s=60.0)
+    except ConnectionError:
+        for p in reversed(procs):
+            _stop(p)
+        raise
     cond = threading.Condition()
     seen = {"moving_cmd": 0, "halt_id": None, "halt_t": 0, "results": {}, "driver_ready": False}
 
