@@ -51,6 +51,10 @@ MOVING_MODES = ("penetrating", "moving", "retracting")
 # can arrive in a burst (1.1 s of sim time in 10 ms) while the samples of that second are still on
 # their way, and two fresh-clone runs halted rakes so. Dead sources are caught by liveliness at once.
 SIM_STALE_WALL_GRACE_NS = 50_000_000
+# The same for the detector's heartbeat, which comes 2 Hz in sim time and >= 1 Hz in wall time: at
+# max speed 1.5 s of sim time is a quarter second of wall time, and a CPU hog starved the detector's
+# heartbeat thread that long (0.33 s) in a CI-like run while it kept up with every sample.
+SIM_HEARTBEAT_WALL_GRACE_NS = 500_000_000
 
 
 @dataclass(frozen=True)
@@ -225,16 +229,17 @@ class ArmDriverCore:
     def _detector_missing(self) -> bool:
         c = self.config
         return DETECTOR_SERVICE in self.peers_gone or self._expired(
-            self.detector_seen_ns, self.detector_seen_wall_ns, c.detector_deadline_s, c.detector_deadline_wall_s)
+            self.detector_seen_ns, self.detector_seen_wall_ns, c.detector_deadline_s, c.detector_deadline_wall_s,
+            SIM_HEARTBEAT_WALL_GRACE_NS)
 
     def _expired(self, seen_ns: int | None, seen_wall_ns: int | None, deadline_s: float,
-                 wall_deadline_s: float | None) -> bool:
+                 wall_deadline_s: float | None, sim_grace_ns: int = SIM_STALE_WALL_GRACE_NS) -> bool:
         if seen_ns is None or seen_wall_ns is None:
             return True
         wall = deadline_s if wall_deadline_s is None else wall_deadline_s
         wall_age = self.wall_ns() - seen_wall_ns
         sim_stale = self.clock.now_ns() - seen_ns > deadline_s * 1e9 and (
-            not self.clock.is_sim or wall_age > SIM_STALE_WALL_GRACE_NS)
+            not self.clock.is_sim or wall_age > sim_grace_ns)
         return sim_stale or wall_age > wall * 1e9
 
     def _detector_why(self) -> str:
