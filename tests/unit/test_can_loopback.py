@@ -69,7 +69,7 @@ def test_a_bus_that_only_sends_reconnects_when_its_hub_goes_away():
             sender.send(frame)       # the first send after the hub died may still be accepted by the kernel
         except can.CanOperationError:
             failures += 1
-        time.sleep(0.01)             # pacing sends against a deadline
+        time.sleep(0.01)             # polling: pacing sends against a deadline
     try:
         assert sender.hosts_hub and failures == 0
         with can.Bus(interface="grains_loopback", channel=ch, hub=False) as reader:
