@@ -6,6 +6,7 @@ One place for what the supervisor, the benchmarks, the harness and the tests all
 from __future__ import annotations
 
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -19,8 +20,31 @@ def grains_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "services.tools.cli.main", *args]
 
 
+# Listening ports come from below the kernel's ephemeral range (32768+ on Linux), so the outgoing
+# connections of other processes never take a port between our check and our router's bind; under
+# pytest-xdist each worker draws from its own slice, so two workers never pick the same port.
+PORT_RANGE = (20000, 32000)
+_rng = random.SystemRandom()
+
+
+def _port_slice() -> tuple[int, int]:
+    lo, hi = PORT_RANGE
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")           # "gw0", "gw1", ...
+    count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") or 1)
+    if worker.startswith("gw") and worker[2:].isdigit() and count > 1:
+        width = (hi - lo) // count
+        lo = lo + int(worker[2:]) % count * width
+        hi = lo + width
+    return lo, hi
+
+
 def free_port() -> int:
-    with socket.socket() as s:
+    lo, hi = _port_slice()
+    for _ in range(200):
+        port = _rng.randrange(lo, hi)
+        if port_free(port):
+            return port
+    with socket.socket() as s:                  # a crowded range: any port the kernel gives
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
@@ -46,9 +70,10 @@ def port_open(port: int, timeout_s: float = 0.2) -> bool:
 def free_port_block(span: int = SIM_CAN_PORT_OFFSET + 1, attempts: int = 100) -> int:
     """A port P with P .. P+span-1 all free (rover router P, ground router P+1, sim CAN hub P+13:
     shared/zenoh_config.py)."""
+    lo, hi = _port_slice()
     for _ in range(attempts):
-        base = free_port()
-        if base + span < 65535 and all(port_free(base + k) for k in range(span)):
+        base = _rng.randrange(lo, hi - span)
+        if all(port_free(base + k) for k in range(span)):
             return base
     raise RuntimeError("no free block of loopback ports")
 
