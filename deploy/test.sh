@@ -11,4 +11,6 @@ if ! command -v chromium >/dev/null 2>&1 && [[ $(id -u) -eq 0 ]] && command -v a
     || echo "chromium could not be installed: the browser tests will skip" >&2
 fi
 export OPENBLAS_NUM_THREADS=1
-exec .venv/bin/python -m pytest -q -p no:cacheprovider "$@"
+# Two workers (pytest-xdist): most tests wait on the processes they start, so two at once fit 2 cores;
+# GRAINS_TEST_WORKERS=0 runs everything in one process.
+exec .venv/bin/python -m pytest -q -p no:cacheprovider -n "${GRAINS_TEST_WORKERS:-2}" --dist loadgroup "$@"

@@ -62,6 +62,9 @@ class Service:
     def close(self) -> None:
         """Release what setup acquired (the bus itself is closed by run_service)."""
 
+    def beat_if_due(self) -> None:
+        """Publish the heartbeat now if one is due (run_service installs the real one)."""
+
     def heartbeat(self) -> Heartbeat:
         return Heartbeat(service=self.name, pid=os.getpid(), uptime_s=time.monotonic() - self.started_mono,
                          ready=self.ready, detail=self.detail, rejected=self.bus.stats.rejected_total,
@@ -90,26 +93,45 @@ def read_credentials(path: str | None) -> Credentials | None:
     return Credentials(user, password)
 
 
-def _heartbeat_loop(svc: Service, stop: threading.Event) -> None:
-    topic = T.topic("ground_heartbeat" if svc.segment == "ground" else "heartbeat")
-    pub = svc.bus.publisher(topic, service=svc.name)
-    period_ns = int(1e9 / svc.heartbeat_hz)
-    next_due = svc.clock.now_ns()
-    last_wall = 0.0
+class _Beater:
+    """Publishes the service's heartbeat when one is due on its clock (or a wall second has passed).
+    The heartbeat thread calls it, and so may a service's data path: the detector beats from the
+    thread that scores the samples, so a detector that keeps up with the force stream never looks
+    dead in sim time because a loaded machine starved its heartbeat thread."""
+
+    def __init__(self, svc: Service):
+        self.svc = svc
+        topic = T.topic("ground_heartbeat" if svc.segment == "ground" else "heartbeat")
+        self.pub = svc.bus.publisher(topic, service=svc.name)
+        self.period_ns = int(1e9 / svc.heartbeat_hz)
+        self.next_due = svc.clock.now_ns()
+        self.last_wall = 0.0
+        self._lock = threading.Lock()
+
+    def beat_if_due(self) -> None:
+        now_ns = self.svc.clock.now_ns()
+        if now_ns < self.next_due and time.monotonic() - self.last_wall < 1.0:
+            return
+        with self._lock:
+            if now_ns < self.next_due and time.monotonic() - self.last_wall < 1.0:
+                return
+            self.next_due = now_ns + self.period_ns
+            self.last_wall = time.monotonic()
+        try:
+            self.pub.put(self.svc.heartbeat())
+        except Exception:
+            log.exception("%s: heartbeat failed", self.svc.name)
+
+
+def _heartbeat_loop(svc: Service, beater: _Beater, stop: threading.Event) -> None:
     while not stop.is_set():
-        now_ns = svc.clock.now_ns()
-        if now_ns >= next_due or time.monotonic() - last_wall >= 1.0:
-            try:
-                pub.put(svc.heartbeat())
-            except Exception:
-                log.exception("%s: heartbeat failed", svc.name)
-            next_due = now_ns + period_ns
-            last_wall = time.monotonic()
+        beater.beat_if_due()
         # Wake on the service clock, but at least once a wall second (a paused sim is not a dead service).
         if svc.clock.is_sim:
-            svc.clock.sleep_until(next_due, stop, wall_timeout_s=max(0.0, 1.0 - (time.monotonic() - last_wall)))
+            svc.clock.sleep_until(beater.next_due, stop,
+                                  wall_timeout_s=max(0.0, 1.0 - (time.monotonic() - beater.last_wall)))
         else:
-            stop.wait(min(0.2, period_ns / 1e9))
+            stop.wait(min(0.2, beater.period_ns / 1e9))
 
 
 def watch_parent(stop: threading.Event, period_s: float = 0.5) -> None:
@@ -152,7 +174,9 @@ def run_service(service_cls: type[Service], argv: list[str] | None = None) -> in
         svc = service_cls(bus, stop, args)
         svc.setup()
         bus.liveliness_token(T.liveliness_key(svc.name, svc.segment))
-        hb = threading.Thread(target=_heartbeat_loop, args=(svc, stop), name="heartbeat", daemon=True)
+        beater = _Beater(svc)
+        svc.beat_if_due = beater.beat_if_due
+        hb = threading.Thread(target=_heartbeat_loop, args=(svc, beater, stop), name="heartbeat", daemon=True)
         hb.start()
         try:
             svc.run()

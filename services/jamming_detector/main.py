@@ -57,9 +57,13 @@ class JammingDetector(Service):
         self._worker.start()
         bus.subscribe("rake_cmd", lambda msg, _k: core.on_rake_cmd(msg))
         bus.subscribe("probe_state", lambda msg, _k: core.on_probe_state(msg))
-        bus.subscribe("wrench", lambda msg, _k: core.on_wrench(msg))
+        bus.subscribe("wrench", self._on_wrench)
         bus.subscribe("calibration_cmd", lambda msg, _k: core.on_calibration_upload(msg))
         core.start()
+
+    def _on_wrench(self, msg, _key) -> None:
+        self.core.on_wrench(msg)
+        self.beat_if_due()          # alive = keeping up with the force stream, whatever the CPU load
 
     def heartbeat(self):
         self.ready, self.detail = self.core.armed, self.core.detail   # ready = armed

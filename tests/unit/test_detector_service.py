@@ -64,7 +64,7 @@ class Harness:
                                          rake_id=rake_id))
         rake = self.svc.core.rake
         if wait_refit and rake is not None and rake.in_flight:
-            wait_until(lambda: self.svc.core._landed is not None, 10.0, what="the refit to land")
+            wait_until(lambda: self.svc.core._landed is not None, 60.0, what="the refit to land")
 
     def keys(self, *names: str) -> list[tuple[int, str]]:
         """(log index, topic name) of every message on these topics, in publication order."""
