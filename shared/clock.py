@@ -47,6 +47,7 @@ class WallClock:
 # Consecutive ticks are 10-50 ms of sim time apart (a few hundred ms when the sim races at --speed 0):
 # a tick further ahead than this did not come from the running sim.
 MAX_TICK_JUMP_NS = 10_000_000_000
+_NEVER = 1 << 62
 
 
 class SimClock:
@@ -62,6 +63,9 @@ class SimClock:
         self._last_tick_wall = time.monotonic()
         self._cond = threading.Condition()
         self._max_wait_s = max_wait_s
+        # The earliest sim time a sleeper waits for: a tick before it wakes nobody (the sim advances
+        # its clock every 2 ms control tick, services follow 100 Hz ticks; a heartbeat waits 0.5 s).
+        self._wake_at_ns = _NEVER
         self.speed = 1.0
         self.counters: dict[str, int] = {}     # rejected ticks (heartbeat counters)
 
@@ -84,7 +88,9 @@ class SimClock:
                 self._t_ns = t_ns
             self.speed = speed
             self._last_tick_wall = time.monotonic()
-            self._cond.notify_all()
+            if self._t_ns >= self._wake_at_ns:
+                self._wake_at_ns = _NEVER       # the sleepers still waiting register again
+                self._cond.notify_all()
 
     def now_ns(self) -> int:
         return self._t_ns
@@ -105,6 +111,7 @@ class SimClock:
                     return False
                 if give_up is not None and time.monotonic() >= give_up:
                     break
+                self._wake_at_ns = min(self._wake_at_ns, t_ns)
                 self._cond.wait(self._max_wait_s)
         return not (stop and stop.is_set())
 

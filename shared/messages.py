@@ -200,7 +200,8 @@ class ArmHwCommand(Message):
 
 
 class ArmHwState(Message):
-    """Arm controller -> driver, every control tick (500 Hz) and at once after a halt."""
+    """Arm controller -> driver: every 5th 500 Hz control tick while moving (100 Hz), 50 Hz at rest, and
+    at once after a halt or a mode change."""
     SCHEMA: ClassVar[str] = "grains.ArmHwState"
     tick: int                       # controller cycle counter
     t_ns: int                       # controller time (the sim clock in the sim)

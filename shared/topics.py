@@ -127,7 +127,7 @@ _TOPICS: list[Topic] = [
           "tared 6-axis F/T samples from ft_reader",
           publishers=("ft_reader",)),
     Topic("probe_state", "rover/arm/state", m.ProbeState, STREAM, 100.0, True, False,
-          "tool pose and raking state: the 500 Hz controller state decimated 5:1, plus every transition",
+          "tool pose and raking state: the controller state at most every 10 ms, plus every transition",
           publishers=("arm_driver",)),
     Topic("rake_cmd", "rover/arm/cmd/rake", m.RakeCommand, COMMAND, None, True, True,
           "rake commands to the arm driver",
@@ -142,8 +142,9 @@ _TOPICS: list[Topic] = [
     Topic("arm_hw_cmd", "rover/hw/arm/cmd", m.ArmHwCommand, CRITICAL, None, False, False,
           "motion commands and halts to the arm controller (only arm_driver sends them)",
           publishers=("arm_driver",)),
-    Topic("arm_hw_state", "rover/hw/arm/state", m.ArmHwState, QoS("data_high", "block", False), 500.0,
-          False, False, "tool pose and controller mode at the controller rate (only arm_driver reads it)",
+    Topic("arm_hw_state", "rover/hw/arm/state", m.ArmHwState, QoS("data_high", "block", False), 100.0,
+          False, False, "tool pose and controller mode every 5th 500 Hz control tick while moving, 50 Hz at "
+          "rest, at once on a halt or mode change (only arm_driver reads it)",
           publishers=("sim",)),
     # detection
     Topic("alarm", "rover/detector/alarm", m.JammingAlarm, COMMAND, None, True, True,

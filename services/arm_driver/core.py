@@ -19,8 +19,8 @@ Both clocks, because in the sim profile sim time can be held (flow control waits
 a dead or hung source must halt the arm in wall time whatever sim time does.
 The watchdogs run at `watchdog_hz` (100 Hz) on the service clock; the stop key and the force cap
 do not wait for them. ProbeState goes out at most every 10 ms of controller time while the arm
-moves (the 500 Hz controller state decimated 5:1), every 100 ms at rest, and at once on every state
-transition.
+moves (the sim's controller reports every 10 ms while moving: one probe state per report; a 500 Hz
+controller is decimated 5:1), every 100 ms at rest, and at once on every state transition.
 Halt latency (RakeResult.halt_latency_ns) is wall time from the abort to the controller's report
 that the halt took effect.
 """

@@ -7,7 +7,8 @@ Subscribes to: the pattern of every `logged` topic of its segment (shared/topics
   (zenoh 1.x subscribers carry no QoS of their own: priority, reliability and congestion control
   are the publishers', set from the registry by shared/bus.py.)
 Publishes: `flow_ack` (consumer "logger", stream "wrench", last_seq = the `sensor_seq` of the last
-  wrench sample written, the counter the simulator's flow gate and ft_reader's own ack use) so a
+  wrench sample written, the counter the simulator's flow gate and ft_reader's own ack use; every 4th
+  sample and within 0.1 s of wall time) so a
   faster-than-real-time simulator can wait for the logger (list "logger" in its --flow-consumers), and its
   heartbeat with counters written / dropped / queue_depth / queue_high_water / rejected / files /
   bytes, write_errors, dropped_disk_full.
@@ -35,7 +36,11 @@ log = logging.getLogger("grains.logger")
 
 ACK_STREAM = "wrench"
 ACK_FIELD = "sensor_seq"
-ACK_MIN_INTERVAL_S = 0.01     # under a flood, at most 100 acks/s; an idle queue acks at once
+# Ack every 4th wrench sample (like ft_reader and the detector, under the sim's --flow-lag 8) and
+# what is written within 0.1 s of wall time in any case: an ack per sample was a quarter of the
+# messages the sim had to read while raking.
+ACK_EVERY = 4
+ACK_IDLE_S = 0.1
 
 
 class Logger(Service):
@@ -100,7 +105,7 @@ class Logger(Service):
         if seq == self._acked_seq:
             return
         now = time.monotonic()
-        if force or self.ingest.depth() == 0 or now - self._last_ack >= ACK_MIN_INTERVAL_S:
+        if force or seq - self._acked_seq >= ACK_EVERY or now - self._last_ack >= ACK_IDLE_S:
             self._ack.put(FlowAck(consumer=self.name, stream=ACK_STREAM, last_seq=seq))
             self._acked_seq, self._last_ack = seq, now
 

@@ -31,9 +31,12 @@ CONTROL_DT_NS = 2_000_000           # 500 Hz controller
 CLOCK_TICK_SIM_NS = 10_000_000      # ClockTick every 10 ms of sim time ...
 CLOCK_TICK_MIN_WALL_S = 0.002       # ... but at most 500 per wall second
 STATE_MIN_WALL_S = 0.001            # arm state at most 1 kHz wall when faster than real time
-# At rest (nothing moves) the arm state goes out at 50 Hz and the clock at 20 Hz of sim time: an idle
-# graph must cost next to nothing (every service follows the clock); a command or mode change is
+# The arm state goes out every 5th control tick while the arm moves (100 Hz: the arm driver's
+# watchdogs and its public probe state run at 100 Hz; at 500 Hz the state was the graph's biggest
+# stream), at 50 Hz at rest, and the clock at 20 Hz of sim time at rest: an idle graph must cost
+# next to nothing (every service follows the clock). A halt, a command or a mode change is
 # reported at once all the same.
+STATE_MOVING_NS = 10_000_000
 STATE_REST_NS = 20_000_000
 CLOCK_TICK_REST_NS = 50_000_000
 SCENE_REPEAT_WALL_S = 5.0
@@ -235,7 +238,7 @@ class SimCore:
                 self._sensor_sample(t)
                 next_sensor += sensor_period_ns
             now = time.monotonic()
-            state_period = STATE_REST_NS if resting else CONTROL_DT_NS
+            state_period = STATE_REST_NS if resting else STATE_MOVING_NS
             if self.arm.changed.is_set() or (t - last_state_t >= state_period
                                              and (pace and pace <= 1 or now - self._last_state_wall >= STATE_MIN_WALL_S)):
                 self.arm.changed.clear()
