@@ -44,7 +44,7 @@ class WallClock:
         return self.sleep_until(self.now_ns() + int(dt_s * 1e9), stop)
 
 
-# Consecutive ticks are 10-50 ms of sim time apart (a few hundred ms when the sim races at --speed 0):
+# Consecutive ticks are 50 ms of sim time apart (a few hundred ms when the sim races at --speed 0):
 # a tick further ahead than this did not come from the running sim.
 MAX_TICK_JUMP_NS = 10_000_000_000
 _NEVER = 1 << 62
@@ -64,7 +64,7 @@ class SimClock:
         self._cond = threading.Condition()
         self._max_wait_s = max_wait_s
         # The earliest sim time a sleeper waits for: a tick before it wakes nobody (the sim advances
-        # its clock every 2 ms control tick, services follow 100 Hz ticks; a heartbeat waits 0.5 s).
+        # its clock every 2 ms control tick, services follow 20 Hz ticks; a heartbeat waits 0.5 s).
         self._wake_at_ns = _NEVER
         self.speed = 1.0
         self.counters: dict[str, int] = {}     # rejected ticks (heartbeat counters)

@@ -116,7 +116,7 @@ EVERY_ROLE = ("*",)
 
 _TOPICS: list[Topic] = [
     # time and flow control (sim profile)
-    Topic("clock", "rover/clock", m.ClockTick, STREAM, 100.0, True, False,
+    Topic("clock", "rover/clock", m.ClockTick, STREAM, 20.0, True, False,
           "simulator clock; every service follows it in the sim profile",
           publishers=("sim",)),
     Topic("flow_ack", "rover/flow/{consumer}", m.FlowAck, STREAM, 20.0, False, False,

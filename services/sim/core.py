@@ -28,17 +28,20 @@ log = logging.getLogger("grains.sim")
 
 
 CONTROL_DT_NS = 2_000_000           # 500 Hz controller
-CLOCK_TICK_SIM_NS = 10_000_000      # ClockTick every 10 ms of sim time ...
-CLOCK_TICK_MIN_WALL_S = 0.002       # ... but at most 500 per wall second
+# A ClockTick every 50 ms of sim time, moving or not, but at most 500 per wall second. Every service
+# follows the clock (ten subscribers), so at 100 Hz while moving it was half of all the messages
+# delivered during a rake; services need it only for deadlines of 0.1 s and more (stale force 1 s,
+# heartbeats 0.5 s) and stamp their data with it, which at rest (the tare dwell included) was already
+# at this resolution. The sim's own stamps (arm state, CAN frames) keep the 2 ms control tick.
+CLOCK_TICK_NS = 50_000_000
+CLOCK_TICK_MIN_WALL_S = 0.002
 STATE_MIN_WALL_S = 0.001            # arm state at most 1 kHz wall when faster than real time
 # The arm state goes out every 5th control tick while the arm moves (100 Hz: the arm driver's
 # watchdogs and its public probe state run at 100 Hz; at 500 Hz the state was the graph's biggest
-# stream), at 50 Hz at rest, and the clock at 20 Hz of sim time at rest: an idle graph must cost
-# next to nothing (every service follows the clock). A halt, a command or a mode change is
-# reported at once all the same.
+# stream), and at 50 Hz at rest: an idle graph must cost next to nothing. A halt, a command or a
+# mode change is reported at once all the same.
 STATE_MOVING_NS = 10_000_000
 STATE_REST_NS = 20_000_000
-CLOCK_TICK_REST_NS = 50_000_000
 SCENE_REPEAT_WALL_S = 5.0
 NO_OBJECT_GAP_M = 10.0              # gap reported when no object is in reach (JSON has no inf)
 MAX_SUBSTEP_M = 0.001               # physics substeps of <= 1 mm between sensor samples
@@ -244,8 +247,7 @@ class SimCore:
                 self.arm.changed.clear()
                 self._publish_state()
                 last_state_t = t
-            tick_period = CLOCK_TICK_REST_NS if resting else CLOCK_TICK_SIM_NS
-            if t - last_tick_t >= tick_period and now - last_tick_wall >= CLOCK_TICK_MIN_WALL_S:
+            if t - last_tick_t >= CLOCK_TICK_NS and now - last_tick_wall >= CLOCK_TICK_MIN_WALL_S:
                 self.out.clock(ClockTick(sim_time_ns=t, speed=pace))
                 last_tick_t, last_tick_wall = t, now
             if now - last_scene_wall >= SCENE_REPEAT_WALL_S:

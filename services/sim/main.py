@@ -9,8 +9,8 @@ It stands in for hardware and speaks as the hardware does:
   F/T sensor      three CAN frames per sample (shared/ft300.dbc) on a python-can bus, by default
                   the grains_loopback TCP hub; the sensor model and the physics run at the sensor
                   rate (at most one sample per control tick, so <= 500 Hz)
-  clock           owns the sim clock and publishes rover/clock (ClockTick) every 10 ms of sim time
-                  (50 ms at rest), at most every 2 ms of wall time
+  clock           owns the sim clock and publishes rover/clock (ClockTick) every 50 ms of sim time,
+                  at most every 2 ms of wall time
   ground truth    sim/truth/probe (TruthSample) per sensor sample while the probe is in the bed,
                   sim/truth/scene (SceneTruth) at start and every 5 s of wall time
   fault hook      sim/control/fault (SimFaultCommand, from the fault-injection bench): freeze_sensor
