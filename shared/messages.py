@@ -200,7 +200,7 @@ class ArmHwCommand(Message):
 
 
 class ArmHwState(Message):
-    """Arm controller -> driver: every 5th 500 Hz control tick while moving (100 Hz), 50 Hz at rest, and
+    """Arm controller -> driver: every 5th 500 Hz control tick while moving (100 Hz), 10 Hz at rest, and
     at once after a halt or a mode change."""
     SCHEMA: ClassVar[str] = "grains.ArmHwState"
     tick: int                       # controller cycle counter

@@ -108,11 +108,13 @@ class FtReader(Service):
                 log.error("CAN receive failed: %s", exc)
                 self.stop.wait(0.1)   # pacing a retry on a broken bus
                 frame = None
+            raw = None
             if frame is not None and not frame.is_error_frame:
                 raw = self.decoder.feed(frame.arbitration_id, frame.data)
                 if raw is not None:
                     self._publish(raw)
-            self._update_health()
+            if frame is None or raw is not None:    # per sample or idle wait, not per CAN frame (3 a sample)
+                self._update_health()
             if self.acker is not None:
                 self.acker.tick()   # also when idle: the sim learns we are here (and where we are)
 

@@ -3,7 +3,7 @@
 It stands in for hardware and speaks as the hardware does:
   arm controller  subscribes rover/hw/arm/cmd (ArmHwCommand), publishes rover/hw/arm/state
                   (ArmHwState) every 10 ms (5 control ticks) while the arm moves (capped at 1 kHz
-                  wall when faster than real time), every 20 ms at rest; always at once after a halt
+                  wall when faster than real time), every 100 ms at rest; always at once after a halt
                   or a mode change; halts by itself when the arm driver's liveliness token goes
                   (rover/alive/arm_driver: a dead driver, or the router between them gone)
   F/T sensor      three CAN frames per sample (shared/ft300.dbc) on a python-can bus, by default

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from pathlib import Path
 
 from shared import topics as T
@@ -24,6 +25,7 @@ from shared.messages import DownlinkSummary, LinkAck
 from shared.zenoh_config import DEFAULT_GROUND_PORT, client_config, endpoint
 from services.space_link.core import LinkParams, Outbox, SpaceLink, parse_delay
 
+COUNTERS_S = 0.5
 DEFAULT_STATE_DIR = Path(os.environ.get("GRAINS_STATE_DIR", Path.home() / ".local" / "state" / "grains"))
 
 
@@ -79,13 +81,18 @@ class SpaceLinkService(Service):
         self.intake_ack.put(LinkAck(summary_seq=summary.summary_seq, link_epoch=self.outbox.epoch))
 
     def run(self):
+        counted = 0.0
         while not self.stop.wait(0.01):
             out = self.link.step(self.clock.now_ns())
             for payload in out.to_ground:
                 self.to_ground.put_raw(payload)
             for ack in out.acks_to_rover:
                 self.ack_rover.put_raw(ack.model_dump_json().encode())
-            self.counters = {k: float(v) for k, v in self.link.stats().items()}
+            # the counters (an SQLite count of the outbox) go out with the 2 Hz heartbeat: refreshed
+            # at that pace, not at every 10 ms step (that was most of an idle link's CPU)
+            if time.monotonic() - counted >= COUNTERS_S:
+                self.counters = {k: float(v) for k, v in self.link.stats().items()}
+                counted = time.monotonic()
 
     def close(self):
         self.ground.close()
