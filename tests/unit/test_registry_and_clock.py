@@ -36,6 +36,28 @@ def test_sim_clock_sleeps_until_ticked():
     th.join(5.0)
 
 
+def test_sim_clock_ticks_wake_each_sleeper_when_its_own_time_comes():
+    # a tick wakes sleepers only once the earliest deadline is reached: the later sleeper must
+    # register again after that wake-up (a long max_wait_s: only a tick can wake them here)
+    clock = SimClock(max_wait_s=60.0)
+    woke = {1: threading.Event(), 3: threading.Event()}
+
+    def sleeper(s):
+        clock.sleep_until(s * 1_000_000_000)
+        woke[s].set()
+    threads = [threading.Thread(target=sleeper, args=(s,), daemon=True) for s in woke]
+    for th in threads:
+        th.start()
+    clock.advance_to(1_000_000_000)
+    assert woke[1].wait(5.0)
+    clock.advance_to(2_000_000_000)
+    assert not woke[3].is_set()
+    clock.advance_to(3_000_000_000)
+    assert woke[3].wait(5.0)
+    for th in threads:
+        th.join(5.0)
+
+
 def test_sim_clock_sleep_returns_false_on_stop():
     clock = SimClock(max_wait_s=0.01)
     stop = threading.Event()
