@@ -202,7 +202,14 @@ class LoopbackBus(can.BusABC):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send one frame. If the hub went away, reconnect (or host it) and send again: a bus that
         only ever sends (the sim's sensor) would otherwise never notice and stay cut off."""
-        record = encode_frame(msg)
+        self._send_records(encode_frame(msg))
+
+    def send_batch(self, msgs: list[can.Message]) -> None:
+        """Send frames back to back in one write (the sim's three frames of one F/T sample): the hub
+        and the reader then wake once per sample instead of once per frame."""
+        self._send_records(b"".join(encode_frame(m) for m in msgs))
+
+    def _send_records(self, record: bytes) -> None:
         for attempt in (1, 2):
             with self._send_lock:
                 sock = self._sock

@@ -2,7 +2,7 @@
 ground truth) over a granular bed, with the pacing and flow-control rules of services/sim/main.py.
 
 No bus, no zenoh, no CAN bus: main.py hands the core one publish function per output (`Outputs`,
-`send_frame` for the sensor's CAN frames) and the FlowGate; one thread runs `run(stop)`.
+`send_frames` for the sensor's CAN frames) and the FlowGate; one thread runs `run(stop)`.
 """
 from __future__ import annotations
 
@@ -71,7 +71,7 @@ class Outputs:
     clock: Callable[[ClockTick], object]
     truth: Callable[[TruthSample], object]
     scene: Callable[[SceneTruth], object]
-    send_frame: Callable[[can.Message], None]     # raises can.CanError when the frame cannot go out
+    send_frames: Callable[[list[can.Message]], None]   # one sample's frames; raises can.CanError when they cannot go out
 
 
 class SimCore:
@@ -184,11 +184,11 @@ class SimCore:
             measured = self._last_measured
             self.counters["frozen_sensor"] += 1
         self._last_measured = measured
-        for frame in self.encoder.frames(self.sensor_seq, t_ns // 1000, measured):
-            try:
-                self.out.send_frame(frame)
-            except can.CanError:
-                self.counters["can_errors"] += 1
+        frames = self.encoder.frames(self.sensor_seq, t_ns // 1000, measured)
+        try:
+            self.out.send_frames(frames)
+        except can.CanError:
+            self.counters["can_errors"] += len(frames)
         self.counters["sensor_samples"] += 1
         if truth is not None:
             gap = truth.gap_m if math.isfinite(truth.gap_m) else NO_OBJECT_GAP_M

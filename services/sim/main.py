@@ -82,7 +82,7 @@ class Sim(Service):
                             retract_speed=a.retract_speed)
         out = Outputs(state=bus.publisher("arm_hw_state").put, clock=bus.publisher("clock").put,
                       truth=bus.publisher("truth").put, scene=bus.publisher("scene").put,
-                      send_frame=lambda frame: self.canbus.send(frame))
+                      send_frames=self._send_frames)
         self.core = core = SimCore(settings, self.clock, out, gate, self.counters)   # validates the settings
         self.canbus = can.Bus(interface=a.can_interface, channel=a.can_channel)
         bus.subscribe("arm_hw_cmd", lambda cmd, _k: core.on_cmd(cmd))
@@ -94,6 +94,14 @@ class Sim(Service):
         bus.liveliness_subscribe(f"{LIVELINESS_PREFIX}/arm_driver", lambda _key, alive: core.on_driver_liveliness(alive))
         for c in consumers:     # a dead consumer releases the gate at once
             bus.liveliness_subscribe(f"{LIVELINESS_PREFIX}/{c}", lambda _key, alive, c=c: gate.on_liveliness(c, alive))
+
+    def _send_frames(self, frames) -> None:
+        send_batch = getattr(self.canbus, "send_batch", None)     # grains_loopback: one write a sample
+        if send_batch is not None:
+            send_batch(frames)
+        else:
+            for frame in frames:
+                self.canbus.send(frame)
 
     def _resume_graph_time(self, wait_s: float = RESUME_WAIT_S) -> None:
         """A restarted sim must not take the graph back to t=0: every service keeps the newest sim time

@@ -54,6 +54,19 @@ def test_two_buses_in_one_process_first_opener_hosts():
         assert a.recv(timeout=0.05) is None     # no echo to the sender
 
 
+def test_a_batch_of_one_samples_frames_arrives_as_those_frames_in_order():
+    ch = f"tcp/127.0.0.1:{free_port()}"
+    frames = FtCanEncoder().frames(seq=3, sensor_time_us=48_000, wrench6=[1.0, -2.0, 3.0, 0.1, 0.2, -0.3])
+    with can.Bus(interface="grains_loopback", channel=ch) as a, \
+            can.Bus(interface="grains_loopback", channel=ch) as b:
+        a.send_batch(frames)
+        got = [b.recv(timeout=5.0) for _ in frames]
+    assert [(g.arbitration_id, bytes(g.data)) for g in got] == [(f.arbitration_id, bytes(f.data)) for f in frames]
+    dec = FrameDecoder()
+    out = [dec.feed(g.arbitration_id, g.data) for g in got][-1]
+    assert out.seq == 3 and out.sensor_ns == 48_000_000
+
+
 def test_a_bus_that_only_sends_reconnects_when_its_hub_goes_away():
     """The sim's sensor never reads: when the hub's host (ft_reader) dies, its sends must find the
     new hub (or host it) instead of failing for ever."""

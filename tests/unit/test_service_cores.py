@@ -158,7 +158,7 @@ def test_sim_core_switches_worlds_only_at_rest(scene):
     scenes = []
     core = SimCore(SimSettings(scene=scene), ManualClock(0),
                    SimOutputs(state=lambda m: None, clock=lambda m: None, truth=lambda m: None,
-                              scene=scenes.append, send_frame=lambda f: None), FlowGate([], 8, 3.0))
+                              scene=scenes.append, send_frames=lambda f: None), FlowGate([], 8, 3.0))
     core.on_world(SimWorldCommand(scene="four_cylinders_sand", material="soybean"))
     core.arm.buried = True
     core.switch_world()
