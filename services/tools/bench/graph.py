@@ -7,7 +7,9 @@ sim time. CPU is read from /proc (utime + stime of every supervised process, rou
 and reported per service per sim second, in units of one core. At `--speed 0` the sim runs as fast
 as its flow-controlled consumers keep up: the sim/wall ratio while raking is the highest
 sustainable speed with zero lost samples, and the loss counters the services keep say whether
-anything was lost.
+anything was lost. Each window also counts the messages per key per sim second on the rover router,
+and each run reports the load average at its start and end (CPU seconds and the max speed move
+with the load of a shared machine).
 """
 from __future__ import annotations
 
@@ -44,14 +46,20 @@ def _snapshot(graph) -> dict[str, float]:
 
 
 def _measure(graph, session, sim_s: float, wall_limit_s: float, still=lambda: True) -> dict:
-    """CPU per service per sim second over `sim_s` of sim time (or until `still()` is False)."""
+    """CPU per service per sim second over `sim_s` of sim time (or until `still()` is False), and the
+    messages per key per sim second on the rover router (what the CPU is mostly spent on)."""
+    from collections import Counter
+    counts: Counter = Counter()
+    sub = session.bus.subscribe_raw("**", lambda key, _payload: counts.update((key,)))
     c0, t0, w0 = _snapshot(graph), session.clock.now_ns(), time.monotonic()
     session.wait(lambda: session.clock.now_ns() - t0 >= sim_s * 1e9 or not still(), None,
                  f"{sim_s:g} s of sim time", wall_s=wall_limit_s)
     c1, t1, w1 = _snapshot(graph), session.clock.now_ns(), time.monotonic()
+    sub.undeclare()
     sim = max(1e-9, (t1 - t0) / 1e9)
     per = {k: round((c1.get(k, 0.0) - c0.get(k, 0.0)) / sim, 4) for k in c1}
     return {"sim_s": round(sim, 2), "wall_s": round(w1 - w0, 2), "sim_per_wall": round(sim / max(1e-9, w1 - w0), 2),
+            "messages_per_sim_s": {k: round(v / sim, 1) for k, v in counts.most_common()},
             "cpu_cores_per_sim_s": dict(sorted(per.items(), key=lambda kv: -kv[1])),
             "cpu_total_cores": round(sum(per.values()), 4),
             "cpu_total_cores_per_wall_s": round(sum(c1.get(k, 0.0) - c0.get(k, 0.0) for k in c1) / max(1e-9, w1 - w0), 4)}
@@ -87,7 +95,7 @@ def _run_graph(speed: float, idle_s: float, rake_s: float) -> dict:
     graph.start()
     stop = threading.Event()
     graph.supervise_in_background(stop)
-    out: dict = {"speed": speed}
+    out: dict = {"speed": speed, "load_avg_1m_at_start": round(os.getloadavg()[0], 2)}   # a shared machine
     try:
         with GraphSession(connect=graph.sup.endpoint_for("rover"), credentials=graph.credentials_for("rover"),
                           name="bench_graph") as s:
@@ -122,6 +130,7 @@ def _run_graph(speed: float, idle_s: float, rake_s: float) -> dict:
     finally:
         stop.set()
         out["shutdown_s"] = round(graph.stop(), 2)
+        out["load_avg_1m_at_end"] = round(os.getloadavg()[0], 2)
     return out
 
 
@@ -135,5 +144,6 @@ def bench_graph(args) -> dict:
         res[f"idle_cores_{tag}"] = r["idle"]["cpu_total_cores"]
         res[f"rake_cores_per_sim_s_{tag}"] = r["rake"]["cpu_total_cores"]
         res[f"rake_sim_per_wall_{tag}"] = r["rake"]["sim_per_wall"]
+        res[f"load_avg_1m_{tag}"] = [r["load_avg_1m_at_start"], r.get("load_avg_1m_at_end")]
         res[f"lost_during_rake_{tag}"] = sum(r["lost_during_rake"].values())
     return res
