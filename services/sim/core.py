@@ -2,7 +2,7 @@
 ground truth) over a granular bed, with the pacing and flow-control rules of services/sim/main.py.
 
 No bus, no zenoh, no CAN bus: main.py hands the core one publish function per output (`Outputs`,
-`send_frame` for the sensor's CAN frames) and the FlowGate; one thread runs `run(stop)`.
+`send_frames` for the sensor's CAN frames) and the FlowGate; one thread runs `run(stop)`.
 """
 from __future__ import annotations
 
@@ -28,14 +28,21 @@ log = logging.getLogger("grains.sim")
 
 
 CONTROL_DT_NS = 2_000_000           # 500 Hz controller
-CLOCK_TICK_SIM_NS = 10_000_000      # ClockTick every 10 ms of sim time ...
-CLOCK_TICK_MIN_WALL_S = 0.002       # ... but at most 500 per wall second
+# A ClockTick every 50 ms of sim time, moving or not, but at most 500 per wall second. Every service
+# follows the clock (ten subscribers), so at 100 Hz while moving it was half of all the messages
+# delivered during a rake; services need it only for deadlines of 0.1 s and more (stale force 1 s,
+# heartbeats 0.5 s) and stamp their data with it, which at rest (the tare dwell included) was already
+# at this resolution. The sim's own stamps (arm state, CAN frames) keep the 2 ms control tick.
+CLOCK_TICK_NS = 50_000_000
+CLOCK_TICK_MIN_WALL_S = 0.002
 STATE_MIN_WALL_S = 0.001            # arm state at most 1 kHz wall when faster than real time
-# At rest (nothing moves) the arm state goes out at 50 Hz and the clock at 20 Hz of sim time: an idle
-# graph must cost next to nothing (every service follows the clock); a command or mode change is
-# reported at once all the same.
-STATE_REST_NS = 20_000_000
-CLOCK_TICK_REST_NS = 50_000_000
+# The arm state goes out every 5th control tick while the arm moves (100 Hz: the arm driver's
+# watchdogs and its public probe state run at 100 Hz; at 500 Hz the state was the graph's biggest
+# stream), and at 10 Hz at rest (nothing changes then; the driver's probe state is 10 Hz at rest too):
+# an idle graph must cost next to nothing. A halt, a command or a mode change is reported at once
+# all the same.
+STATE_MOVING_NS = 10_000_000
+STATE_REST_NS = 100_000_000
 SCENE_REPEAT_WALL_S = 5.0
 NO_OBJECT_GAP_M = 10.0              # gap reported when no object is in reach (JSON has no inf)
 MAX_SUBSTEP_M = 0.001               # physics substeps of <= 1 mm between sensor samples
@@ -64,7 +71,7 @@ class Outputs:
     clock: Callable[[ClockTick], object]
     truth: Callable[[TruthSample], object]
     scene: Callable[[SceneTruth], object]
-    send_frame: Callable[[can.Message], None]     # raises can.CanError when the frame cannot go out
+    send_frames: Callable[[list[can.Message]], None]   # one sample's frames; raises can.CanError when they cannot go out
 
 
 class SimCore:
@@ -177,11 +184,11 @@ class SimCore:
             measured = self._last_measured
             self.counters["frozen_sensor"] += 1
         self._last_measured = measured
-        for frame in self.encoder.frames(self.sensor_seq, t_ns // 1000, measured):
-            try:
-                self.out.send_frame(frame)
-            except can.CanError:
-                self.counters["can_errors"] += 1
+        frames = self.encoder.frames(self.sensor_seq, t_ns // 1000, measured)
+        try:
+            self.out.send_frames(frames)
+        except can.CanError:
+            self.counters["can_errors"] += len(frames)
         self.counters["sensor_samples"] += 1
         if truth is not None:
             gap = truth.gap_m if math.isfinite(truth.gap_m) else NO_OBJECT_GAP_M
@@ -235,14 +242,13 @@ class SimCore:
                 self._sensor_sample(t)
                 next_sensor += sensor_period_ns
             now = time.monotonic()
-            state_period = STATE_REST_NS if resting else CONTROL_DT_NS
+            state_period = STATE_REST_NS if resting else STATE_MOVING_NS
             if self.arm.changed.is_set() or (t - last_state_t >= state_period
                                              and (pace and pace <= 1 or now - self._last_state_wall >= STATE_MIN_WALL_S)):
                 self.arm.changed.clear()
                 self._publish_state()
                 last_state_t = t
-            tick_period = CLOCK_TICK_REST_NS if resting else CLOCK_TICK_SIM_NS
-            if t - last_tick_t >= tick_period and now - last_tick_wall >= CLOCK_TICK_MIN_WALL_S:
+            if t - last_tick_t >= CLOCK_TICK_NS and now - last_tick_wall >= CLOCK_TICK_MIN_WALL_S:
                 self.out.clock(ClockTick(sim_time_ns=t, speed=pace))
                 last_tick_t, last_tick_wall = t, now
             if now - last_scene_wall >= SCENE_REPEAT_WALL_S:

@@ -2,15 +2,15 @@
 
 It stands in for hardware and speaks as the hardware does:
   arm controller  subscribes rover/hw/arm/cmd (ArmHwCommand), publishes rover/hw/arm/state
-                  (ArmHwState) every 2 ms control tick while the arm moves (capped at 1 kHz wall
-                  when faster than real time), every 20 ms at rest; always at once after a halt
+                  (ArmHwState) every 10 ms (5 control ticks) while the arm moves (capped at 1 kHz
+                  wall when faster than real time), every 100 ms at rest; always at once after a halt
                   or a mode change; halts by itself when the arm driver's liveliness token goes
                   (rover/alive/arm_driver: a dead driver, or the router between them gone)
   F/T sensor      three CAN frames per sample (shared/ft300.dbc) on a python-can bus, by default
                   the grains_loopback TCP hub; the sensor model and the physics run at the sensor
                   rate (at most one sample per control tick, so <= 500 Hz)
-  clock           owns the sim clock and publishes rover/clock (ClockTick) every 10 ms of sim time
-                  (50 ms at rest), at most every 2 ms of wall time
+  clock           owns the sim clock and publishes rover/clock (ClockTick) every 50 ms of sim time,
+                  at most every 2 ms of wall time
   ground truth    sim/truth/probe (TruthSample) per sensor sample while the probe is in the bed,
                   sim/truth/scene (SceneTruth) at start and every 5 s of wall time
   fault hook      sim/control/fault (SimFaultCommand, from the fault-injection bench): freeze_sensor
@@ -82,7 +82,7 @@ class Sim(Service):
                             retract_speed=a.retract_speed)
         out = Outputs(state=bus.publisher("arm_hw_state").put, clock=bus.publisher("clock").put,
                       truth=bus.publisher("truth").put, scene=bus.publisher("scene").put,
-                      send_frame=lambda frame: self.canbus.send(frame))
+                      send_frames=self._send_frames)
         self.core = core = SimCore(settings, self.clock, out, gate, self.counters)   # validates the settings
         self.canbus = can.Bus(interface=a.can_interface, channel=a.can_channel)
         bus.subscribe("arm_hw_cmd", lambda cmd, _k: core.on_cmd(cmd))
@@ -94,6 +94,14 @@ class Sim(Service):
         bus.liveliness_subscribe(f"{LIVELINESS_PREFIX}/arm_driver", lambda _key, alive: core.on_driver_liveliness(alive))
         for c in consumers:     # a dead consumer releases the gate at once
             bus.liveliness_subscribe(f"{LIVELINESS_PREFIX}/{c}", lambda _key, alive, c=c: gate.on_liveliness(c, alive))
+
+    def _send_frames(self, frames) -> None:
+        send_batch = getattr(self.canbus, "send_batch", None)     # grains_loopback: one write a sample
+        if send_batch is not None:
+            send_batch(frames)
+        else:
+            for frame in frames:
+                self.canbus.send(frame)
 
     def _resume_graph_time(self, wait_s: float = RESUME_WAIT_S) -> None:
         """A restarted sim must not take the graph back to t=0: every service keeps the newest sim time
