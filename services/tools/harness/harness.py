@@ -81,6 +81,8 @@ class GraphSession:
         self.presence: list[tuple[float, float]] = []          # 7-observations (alarm points)
         self.paths: dict[int, list[tuple[float, float]]] = {}   # slide -> 0-observations along its path
         self.detector_status = None
+        # every JammingAlarm of the session, whoever commanded the rake, with the SceneTruth then in force
+        self.alarm_log: list = []
         self._rake_seq = int(time.time()) % 100_000 * 1000
         self._current: RakeRecord | None = None
         b = self.bus
@@ -89,7 +91,7 @@ class GraphSession:
         b.subscribe("rake_result", self._on_result)
         b.subscribe("probe_state", self._on_state)
         b.subscribe("wrench", self._on_wrench)
-        b.subscribe("alarm", lambda a, _k: self._to_current("alarms", a))
+        b.subscribe("alarm", self._on_alarm)
         b.subscribe("stop", lambda s, _k: self._to_current("stops", s))
         b.subscribe("truth", self._on_truth)
         b.subscribe("scene", lambda s, _k: setattr(self, "scene", s))
@@ -128,6 +130,12 @@ class GraphSession:
         rec = self.rakes.get(w.rake_id) if w.rake_id is not None else None
         if rec is not None and rec.raking_since_ns not in (None, -1) and w.sample_ns >= rec.raking_since_ns:
             rec.samples.append((w.sensor_seq, w.sample_ns, w.fx, w.fy, w.f_xy))
+
+    def _on_alarm(self, a, _key) -> None:
+        self.alarm_log.append((a, self.scene))
+        rec = self.rakes.get(a.rake_id) if a.rake_id is not None else None
+        if rec is not None:
+            rec.alarms.append(a)
 
     def _on_truth(self, t, _key) -> None:
         rec = self._current

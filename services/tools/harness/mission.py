@@ -333,8 +333,9 @@ def run_demo(opts: DemoOptions) -> DemoResult:
     write_report(mission)
     r = mission.result
     prox, expl = r.figures.get("proximity", {}), r.figures.get("exploration", {})
+    # an outline is only an accomplishment if it lies on the object (the scene's truth, report.py)
     r.ok = (not r.interrupted and bool(prox.get("stopped_before_contact")) and expl.get("state") == "done"
-            and expl.get("outlines", 0) > 0)
+            and expl.get("outlines", 0) > 0 and bool(expl.get("outline_overlaps_object")))
     verdict = f"INTERRUPTED during {r.interrupted}" if r.interrupted else \
         "mission accomplished" if r.ok else "mission INCOMPLETE"
     _say(f"report: {run_dir / 'report.html'}  ({verdict}, {timings['total']:.0f} s)")

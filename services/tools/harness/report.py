@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from services.tools.truth import NEAR_OBJECT_M, alarm_summary, alarm_truth, scene_from_truth
+
 log = logging.getLogger("grains.demo")
 
 
@@ -84,8 +86,66 @@ def detection_plot(rake_id: int | None, bag_dir: Path) -> tuple[bytes | None, di
                             "mismatches": res.mismatches}
 
 
+def mission_alarm_truth(session) -> dict:
+    """Every JammingAlarm the session saw: where it fired, the nearest object's gap, per scene."""
+    rows = []
+    for alarm, scene_msg in (session.alarm_log if session is not None else []):
+        if scene_msg is None:
+            continue
+        scene = scene_from_truth(scene_msg)
+        row = alarm_truth([(alarm.x, alarm.y)], scene)[0]
+        rows.append({"scene": scene.name.split("[")[0], "rake_id": alarm.rake_id, **row,
+                     "z": round(alarm.z_score, 2), "score": round(alarm.score, 2),
+                     "threshold": round(alarm.threshold, 2)})
+    scenes = sorted({r["scene"] for r in rows})
+    return {"rows": rows, "per_scene": {sc: alarm_summary([r for r in rows if r["scene"] == sc]) for sc in scenes},
+            "near_m": NEAR_OBJECT_M}
+
+
+def _cm(v) -> str:
+    return "-" if v is None else f"{100 * v:.1f} cm"
+
+
+def _alarm_truth_html(at: dict) -> str:
+    if "error" in at:
+        return f"<p>not available: {html.escape(at['error'])}</p>"
+    if not at["rows"]:
+        return "<p>no alarm was raised.</p>"
+    near = at["near_m"]
+    out = ["<p>Gap from the rod's surface to the nearest object footprint where each alarm fired (the "
+           f"scene's truth; an alarm more than {100 * near:.0f} cm from every object is marked "
+           "<b>far</b>: a false alarm or a wall).</p>",
+           "<table><tr><th>scene</th><th>rake</th><th>x, y (m)</th><th>nearest</th><th>gap to object</th>"
+           "<th>gap to wall</th><th>score / threshold</th><th></th></tr>"]
+    for r in at["rows"]:
+        far = r["gap_to_object_m"] is None or r["gap_to_object_m"] > near
+        out.append(f"<tr><td>{html.escape(r['scene'])}</td><td>{r['rake_id']}</td><td>{r['x']:.3f}, {r['y']:.3f}</td>"
+                   f"<td>{html.escape(str(r['nearest_object']))}</td><td>{_cm(r['gap_to_object_m'])}</td>"
+                   f"<td>{_cm(r['gap_to_wall_m'])}</td><td>{r['score']:.2f} / {r['threshold']:.2f}</td>"
+                   f"<td>{'<b>far</b>' if far else 'near'}</td></tr>")
+    out.append("</table>")
+    for sc, sm in at["per_scene"].items():
+        out.append(f"<p>{html.escape(sc)}: {sm['alarms']} alarm(s), {sm['near_object']} within {100 * near:.0f} cm "
+                   f"of an object, {sm['far_from_objects']} far; median gap {_cm(sm['gap_median_m'])}.</p>")
+    return "".join(out)
+
+
+def _outline_truth_html(ot: dict | None) -> str:
+    if not ot:
+        return ""
+    verdict = "overlaps the object" if ot["outline_overlaps_object"] else \
+        ("<b>overlaps no object</b>" if ot["outlines"] else "none drawn")
+    rows = "".join(f"<li>{o['cells']} cells, {o['overlap_cells']} on an object; centroid {o['centroid']}, "
+                   f"{_cm(o['centroid_gap_to_object_m'])} from {html.escape(str(o['centroid_nearest_object']))}</li>"
+                   for o in ot["per_outline"])
+    return (f"<p>Against the scene: IoU of the object mask {ot['iou']:.3f}, of the drawn outline(s) "
+            f"{ot['outline_iou']:.3f} ({ot['overlap_cells']} of {ot['outline_cells']} outline cells on the "
+            f"{ot['truth_cells']} object cells); the outline {verdict}.</p><ul>{rows}</ul>")
+
+
 def write_report(mission) -> Path:
     from services.tools.bench.explore import truth_shapes
+    from services.tools.truth import outline_truth
     from services.tools.plotting import plot_map
     from services.ground_station.report import write_report as ground_report
     from services.jamming_detector.calibration import format_table
@@ -126,19 +186,26 @@ def write_report(mission) -> Path:
         png = plot_map(state, truth_shapes(scene), paths, title="sandbox_square")
         (run / "map.png").write_bytes(png)
         (run / "map.json").write_text(json.dumps(state), encoding="utf-8")
-        try:
-            from services.explorer.outline import iou, object_mask, rasterize
-            from services.explorer.presence_map import GridSpec
-            g = state["grid"]
-            grid = GridSpec(g["x0"], g["y0"], g["dx"], g["nx"], g["ny"])
-            est = object_mask(np.asarray(state["mean"]))
-            expl["iou"] = round(float(iou(est, rasterize(truth_shapes(scene), grid))), 3)
+        try:        # the map against the scene: IoU of the mask and of the drawn outlines, overlap
+            ot = outline_truth(state, scene)
+            expl.update({k: ot[k] for k in ("iou", "outline_iou", "outline_overlaps_object")})
+            expl["outline_truth"] = ot
         except Exception as exc:
-            log.warning("IoU not computed: %s", exc)
+            log.warning("outline truth not computed: %s", exc)
         body = "<table>" + "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(str(v))}</td></tr>"
-                                   for k, v in (expl or {}).items()) + "</table>"
+                                   for k, v in (expl or {}).items() if k not in ("outline_truth", "alarm_truth"))
+        body += "</table>" + _outline_truth_html(expl.get("outline_truth"))
         body += f'<img src="{_b64(png)}" alt="exploration map">'
         sections.append(("Exploration of the sandbox (paper Fig. 5)", body))
+    # every alarm against the truth (the scene the sim ran when it fired)
+    try:
+        figs["alarm_truth"] = mission_alarm_truth(mission.session)
+    except Exception as exc:      # the report must still be written
+        log.exception("alarm truth failed")
+        figs["alarm_truth"] = {"error": str(exc)}
+    if expl is not None and "per_scene" in figs["alarm_truth"]:
+        expl["alarm_truth"] = figs["alarm_truth"]["per_scene"].get("sandbox_square", alarm_summary([]))
+    sections.append(("Every alarm against the ground truth", _alarm_truth_html(figs["alarm_truth"])))
     # ground
     ground_dir = run / "graph" / "ground"
     try:
