@@ -28,6 +28,7 @@ SHORT = {
     "graph": (["--quick"], {"runs", "idle_cores_max", "rake_sim_per_wall_max", "lost_during_rake_max"}),
     # one round (tests/integration/test_faults.py covers the faults' outcomes)
     "faults": (["--quick", "--faults", "kill:jamming_detector", "--no-link"], {"rounds", "summaries", "figures_vs_targets"}),
+    "falsealarm": (["--quick"], {"live", "inprocess", "comparison", "threshold"}),
 }
 
 

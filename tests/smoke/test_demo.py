@@ -1,7 +1,8 @@
 """The main job, short: `grains demo --quick` runs the whole mission in the sim and leaves a run
 folder with the bag, the calibration, the detection plot, the map, the ground digest and the report.
-It checks what the mission must achieve: the stop happened before contact, the map has an outline,
-the ground station got summaries; and that every process is gone afterwards."""
+It checks what the mission must achieve: the stop happened before contact, the map has an outline
+and it lies on the buried brick (the scene's ground truth), the ground station got summaries; and
+that every process is gone afterwards. Quick uploads the deployed calibration instead of calibrating."""
 import json
 import shutil
 import signal
@@ -46,7 +47,14 @@ def test_demo_quick_leaves_a_complete_run_folder(tmp_path):
     assert prox["outcome"] == "stopped_by_detector" and not prox["contact"], prox
     assert prox["stopped_before_contact"] and prox["gap_at_stop_m"] > 0
     assert prox["replay"]["same_as_live"], prox["replay"]
-    assert figs["exploration"]["state"] == "done" and figs["exploration"]["outlines"] >= 1, figs["exploration"]
+    expl = figs["exploration"]
+    assert expl["state"] == "done" and expl["outlines"] >= 1, expl
+    # the outline is on the brick (the scene's truth), not merely drawn: a mission that outlines
+    # nothing real fails here (issue 16: two alarms 11-14 cm from the brick once confirmed each other)
+    assert expl["outline_overlaps_object"] and expl["outline_truth"]["overlap_cells"] > 0, \
+        (expl["outline_truth"], figs["alarm_truth"])
+    # every alarm was compared with the truth (the proximity rake's stop among them)
+    assert figs["alarm_truth"]["rows"] and all(r["gap_to_object_m"] is not None for r in figs["alarm_truth"]["rows"])
     assert figs["ground_summaries"] > 0
     assert proc.returncode == 0, log
     # the live ground page: its URL printed at the start, a screenshot linked from the report

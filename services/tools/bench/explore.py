@@ -7,7 +7,9 @@ granular simulator with the calibrated GP detector in the loop) for up to max(--
 the IoU of its outline mask with the true footprints is taken after each of --slides (10,15,20).
 The raster baseline runs once per slide count (its line spacing depends on the budget). Figures
 per run: IoU at each checkpoint, collisions (ground truth: must be 0), slides to the first alarm,
-alarms, the outline's area at the end (on the empty bed: invented), wall time. Jobs run in a spawn
+alarms, every alarm's gap to the nearest object at its stop (alarm_gaps_m; None: no object) and how
+many fired more than NEAR_OBJECT_M from any, whether the outline overlaps an object, the outline's
+area at the end (on the empty bed: invented), wall time. Jobs run in a spawn
 pool (one per core); `--quick` = sandbox only, 10 slides. Planning wall per slide (the planner's
 time before each rake, BPES runs): planning_wall_s_per_slide_p50/p95/max; `--planning-only` replays
 the recorded explorations of tests/data/explorer_golden without the simulator (planning_bench.py).
@@ -18,9 +20,12 @@ not MV*); each rake's threshold keeps the calibrated per-rake false-alarm rate o
 """
 from __future__ import annotations
 
+import math
 import os
 import sys
 import time
+
+from services.tools.truth import NEAR_OBJECT_M
 
 SCENES = ("sandbox_square", "cassia_two_objects")
 EMPTY = "empty_sandbox"      # sandbox_square without its brick: false outlines (BPES only)
@@ -150,10 +155,17 @@ def run_job(job: dict) -> dict:
         with open(path, "wb") as fh:
             fh.write(png)
     gaps = [r.gap_at_stop_m for r in world.records if r.alarm and r.gap_at_stop_m < 0.06]
+    # every alarm against the truth: the rod-surface gap to the nearest object at the stop (None: no object)
+    alarm_gaps = [round(r.gap_at_stop_m, 4) if math.isfinite(r.gap_at_stop_m) else None
+                  for r in world.records if r.alarm]
+    mask = planner.object_mask()
     return {"scene": job["scene"], "planner": job["planner"], "budget": budget, "slides": planner.slides_done,
             "iou": {str(k): v for k, v in sorted(ious.items())}, "collisions": world.collisions,
             "first_alarm_slide": first_alarm, "alarms": len(planner.map.presence_points), "done": done,
             "outline_area_cm2": round(float(planner.object_mask().sum()) * (planner.map.grid.dx * 100) ** 2, 1),
+            "alarm_gaps_m": alarm_gaps,
+            "alarms_far_from_objects": sum(1 for g in alarm_gaps if g is None or g > NEAR_OBJECT_M),
+            "outline_overlaps_object": bool((mask & truth).any()),
             "median_gap_at_alarm_near_object_m": round(float(sorted(gaps)[len(gaps) // 2]), 4) if gaps else None,
             "sim_time_s": round(world.sim_time_s, 1), "wall_s": round(time.perf_counter() - t0, 1),
             "plan_wall_s": [round(x, 4) for x in summary["plan_wall_s"]],
@@ -209,7 +221,9 @@ def bench_explore(args) -> dict:
         row = table.setdefault(r["scene"], {"bpes": {}, "raster": {}})
         if r["planner"] == "bpes":
             row["bpes"] = {"iou": r["iou"], "collisions": r["collisions"], "first_alarm_slide": r["first_alarm_slide"],
-                           "alarms": r["alarms"], "outline_area_cm2": r["outline_area_cm2"]}
+                           "alarms": r["alarms"], "alarms_far_from_objects": r["alarms_far_from_objects"],
+                           "outline_overlaps_object": r["outline_overlaps_object"],
+                           "outline_area_cm2": r["outline_area_cm2"]}
         else:
             row["raster"][str(r["budget"])] = {"iou": r["iou"][str(r["budget"])], "collisions": r["collisions"]}
     from services.tools.bench.planning import percentiles

@@ -21,6 +21,7 @@ BENCHES: dict[str, str] = {
     "proximity": "services.tools.bench.proximity:bench_proximity",
     "graph": "services.tools.bench.graph:bench_graph",
     "faults": "services.tools.bench.faults:bench_faults",
+    "falsealarm": "services.tools.bench.falsealarm:bench_falsealarm",
 }
 
 
@@ -33,6 +34,7 @@ QUICK_ARGS: dict[str, list[str]] = {
     "gp": ["--windows", "500", "--n", "1"],
     "logger": ["--core-messages", "2000", "--rates", "500", "--step-s", "1"],
     "link": ["--n", "40", "--real-n", "0"],
+    "falsealarm": ["--rakes", "2", "--length", "0.12"],
 }
 
 

@@ -91,6 +91,7 @@ def run(args) -> int:
             print(f"[explore] {final.state}: {final.reason}", flush=True)
             state = s.map_state(s.map_of(final) if final.map_seq else None)   # the map the final status names
             paths = [s.paths[k] for k in sorted(s.paths)]
+            truth = _truth(s, scene, state)
     except MissionError as exc:
         raise CliError(str(exc)) from None
     finally:
@@ -102,6 +103,30 @@ def run(args) -> int:
         with open(os.path.join(args.out, "map.png"), "wb") as fh:
             fh.write(plot_map(state, truth_shapes(scene), paths, title=scene.name))
         with open(os.path.join(args.out, "map.json"), "w", encoding="utf-8") as fh:
-            json.dump({"scene": scene.name, "status": final.state, "reason": final.reason, **state}, fh)
+            json.dump({"scene": scene.name, "status": final.state, "reason": final.reason, **state, "truth": truth}, fh)
         print(f"[explore] wrote {args.out}/map.png and map.json", flush=True)
+    at, ot = truth["alarms"], truth.get("outline")
+    gaps = ", ".join("-" if r["gap_to_object_m"] is None else f"{100 * r['gap_to_object_m']:.1f}"
+                     for r in truth["alarm_rows"]) or "-"
+    line = (f"[explore] truth: {at['alarms']} alarm(s), {at['near_object']} within {100 * at['near_m']:.0f} cm of "
+            f"an object, {at['far_from_objects']} far (gaps cm: {gaps})")
+    if ot:
+        where = "on an object" if ot["outline_overlaps_object"] else "on NO object" if ot["outlines"] else "none drawn"
+        line += f"; outline IoU {ot['outline_iou']:.3f} (mask {ot['iou']:.3f}), {where}"
+    print(line, flush=True)
     return 0 if final.state == "done" else 1
+
+
+def _truth(session, scene, state) -> dict:
+    """Every alarm's gap to the nearest object of the scene the sim ran, and the outline against it."""
+    from services.tools.truth import alarm_summary, alarm_truth, outline_truth, scene_from_truth
+
+    rows = []
+    for alarm, scene_msg in session.alarm_log:
+        truth_scene = scene_from_truth(scene_msg) if scene_msg is not None else scene
+        rows.append({"rake_id": alarm.rake_id, **alarm_truth([(alarm.x, alarm.y)], truth_scene)[0],
+                     "score": round(alarm.score, 2), "threshold": round(alarm.threshold, 2)})
+    out = {"alarm_rows": rows, "alarms": alarm_summary(rows)}
+    if state is not None:
+        out["outline"] = outline_truth(state, scene)
+    return out

@@ -6,7 +6,8 @@
      world to `sample_container` (filled with the material), commands calibration rakes at
      MV 0.2 .. 0.7 (the arm accepts them without an armed detector inside its calibration area),
      collects the force samples each rake produced and runs the offline calibration (paper Fig. 3A,
-     the same code as `grains calibrate`); the result is uploaded to the detector, which arms;
+     the same code as `grains calibrate`); the result is uploaded to the detector, which arms
+     (`--quick`: the deployed calibration, deploy/calibration/<material>.json, is uploaded instead);
   3. one online proximity-sensing rake toward the four buried cylinders (paper Fig. 4) at MV*: the
      detector must stop the arm before contact (checked against the sim's ground truth);
   4. explore the sandbox with the BPES explorer (paper Fig. 5) and outline the buried brick
@@ -31,16 +32,21 @@ log = logging.getLogger("grains.demo")
 
 SENSING_MARGIN_M = 0.06     # > the longest precursor reach of the materials (cat litter ~4.7 cm)
 WALL_CLEARANCE_M = 0.05    # the failure wedge feels the container walls too
-# quick (CI): three calibration MVs, one pass each; the exploration is done at its first outline
-# (one confirmed pair of alarms), within the full slide budget. The explorer rakes at its MV 0.2
-# (services/explorer/main.py), which quick does not calibrate: its rakes are scored with MV*'s row
-# (Calibration.detector_config). Measured in-process on the sandbox with a quick calibration
-# (scripted explorations, sim seeds 0-11): the first outline came at slide 4-9 in 10 of 12, none by
-# slide 12 in 2; with 4 slides, as quick had, none had one (and a CI run of 4 slides failed).
-# Adding MV 0.2 to quick gave it a row of 9 segments whose EVT threshold (4.66) was too low: most
-# rakes alarmed, 3 of 6 explorations had no outline after 10 slides.
-QUICK_CALIBRATION_MVS = (0.3, 0.5, 0.7)
+# quick (CI): the deployed calibration (deploy/calibration/<material>.json, `grains calibrate`: six
+# MVs, ~12 000 scored samples each), uploaded to the detector through the graph; the exploration is
+# done at its first outline (one confirmed pair of alarms), within the full slide budget. Quick used
+# to calibrate three MVs (0.3, 0.5, 0.7) itself on one ~4 500-sample pass each: 8-9 scored segments per
+# MV cannot fix an extreme quantile (issue 16: in one run MV* came out 0.7 with threshold 2.93, where
+# the deployed MV 0.7 row's is 6.04; the Fig. 4 rake at MV 0.7 reached the cylinder and all 4
+# exploration alarms fired 11-14 cm from the brick, at per-rake thresholds 3.03-3.18, giving 2
+# outlines on sand only). Calibrating enough through the graph would take ~4 min of sim time per MV.
 PLANET_DELAY = {"earth": "0.05", "moon": "moon", "mars": "mars-min"}   # one-way light delay of the link
+
+
+def deployed_calibration(material: str) -> Path:
+    from shared.process_registry import REPO_ROOT
+
+    return Path(REPO_ROOT) / "deploy" / "calibration" / f"{material}.json"
 
 
 @dataclass
@@ -50,7 +56,7 @@ class DemoOptions:
     speed: float = 0.0                 # 0: as fast as the slowest consumer keeps up
     seed: int = 0
     slides: int = 20
-    quick: bool = False                # the CI version: fewer calibration MVs, fewer slides
+    quick: bool = False                # the CI version: the deployed calibration, done at the first outline
     out: Path = Path("runs")
     calibration: Path | None = None    # use this calibration instead of calibrating
     port: int | None = None
@@ -82,6 +88,8 @@ def validate(opts: DemoOptions) -> None:
             if not port_free(p):
                 raise MissionError(f"port {p} is in use (rover router {opts.port}, ground {opts.port + 1}, "
                                    f"sim CAN hub {opts.port + SIM_CAN_PORT_OFFSET}): choose another --port")
+    if opts.calibration is None and opts.quick:
+        opts.calibration = deployed_calibration(opts.material)
     if opts.calibration is not None:
         if not opts.calibration.is_file():
             raise MissionError(f"calibration file {opts.calibration} does not exist")
@@ -137,15 +145,15 @@ class Mission:
     def calibrate(self):
         """Calibration rakes in the sample container, through the graph, then Table 2."""
         from services.tools.worlds import sim_calibration as sc
-        from services.jamming_detector.calibration import CalibrationRun, calibrate, format_table
+        from services.jamming_detector.calibration import CalibrationRun, calibrate
         from services.jamming_detector.core import DEFAULT_HORIZON, DEFAULT_TRAIN_WINDOW, DetectorConfig
 
         s, o = self.session, self.opts
-        mvs = QUICK_CALIBRATION_MVS if o.quick else sc.CALIBRATION_MVS
+        mvs = sc.CALIBRATION_MVS
         skip = DetectorConfig(threshold=1.0, period_prior_s=1.0, train_window=DEFAULT_TRAIN_WINDOW,
                               horizon=DEFAULT_HORIZON).skip
         overhead = skip + DEFAULT_TRAIN_WINDOW
-        needed = (2 if o.quick else 4) * DEFAULT_HORIZON
+        needed = 4 * DEFAULT_HORIZON
         runs = []
         for i, mv in enumerate(mvs):
             passes, length = sc.plan_passes(mv, needed, overhead)
@@ -167,13 +175,19 @@ class Mission:
         _say(f"calibrating on {sum(len(r.t_s) for r in runs)} samples from {len(runs)} rakes ...")
         cal = calibrate(runs, sc.CAL_CR_M, sc.CAL_AV_M, material=o.material,
                         progress=lambda m: _say(f"  {m}"))
+        self.keep_calibration(cal)
+        return cal
+
+    def keep_calibration(self, cal) -> None:
+        """The calibration in force into the run folder: the file and its Table 2."""
+        from services.jamming_detector.calibration import format_table
+
         out = self.run_dir / "calibration"
         out.mkdir(parents=True, exist_ok=True)
-        cal.save(out / f"{o.material}.json")
+        cal.save(out / f"{self.opts.material}.json")
         table = format_table(cal)
         (out / "table.txt").write_text(table + "\n", encoding="utf-8")
         print(table, flush=True)
-        return cal
 
     def arm_detector(self, cal) -> None:
         _say(f"uploading the calibration: MV* {cal.mv_star:g}, T* {cal.t_star:.0f}, threshold {cal.threshold:.2f}")
@@ -296,10 +310,17 @@ def run_demo(opts: DemoOptions) -> DemoResult:
                     if opts.calibration is not None:
                         from services.jamming_detector.calibration import Calibration
                         mission.calibration = Calibration.load(opts.calibration)
-                        _say(f"using calibration {opts.calibration}")
+                        _say(f"using calibration {opts.calibration}"
+                             + (" (quick: the deployed one, not calibrating)" if opts.quick else ""))
+                        mission.keep_calibration(mission.calibration)
                     else:
                         mission.calibration = mission.calibrate()
                     mission.arm_detector(mission.calibration)
+                    c = mission.calibration
+                    mission.result.figures["calibration"] = {
+                        "source": str(opts.calibration) if opts.calibration is not None else "calibrated through the graph",
+                        "mv_star": c.mv_star, "threshold": round(c.threshold, 3),
+                        "scored_samples_per_mv": {f"{r.mv:g}": getattr(r, "n_scored", None) for r in c.rows}}
                 with _phase(mission, "proximity_rake"):
                     mission.result.figures["proximity"] = mission.proximity_rake()
                 with _phase(mission, "exploration"):
