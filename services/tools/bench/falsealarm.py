@@ -6,7 +6,8 @@ in-process (services.sim.physics.simulate_trace with the same Detector the servi
 Calibration.detector_config with the rake's scored span, the F/T sensor tared at the rake start, as
 services/tools/worlds/sim_world.py does). The rakes: spirals at `--mv` (default the explorer's MV
 0.2, CR 2 cm, AV 1 cm, 4 cm deep) of `--length` along the lanes of the object-free sample container
-(services/tools/worlds/sim_calibration.py: 6 lanes 7.5 cm apart per fill); every `LANES_PER_FILL`
+(services/tools/worlds/sim_calibration.py: 6 lanes 7.5 cm apart per fill; the rod pushed down at
+each start, as the arm does); every `LANES_PER_FILL`
 rakes the container is refilled with the next bed seed, and both sides use the same bed seeds (the
 same bed; only the sensor noise stream differs: the live sim keeps one sensor for its lifetime).
 
@@ -96,6 +97,8 @@ def run_inprocess(cal, rakes: list[dict], mv: float, material: str) -> list[dict
     for r in rakes:
         if r["new_fill"] or bed is None:
             bed = GranularBed(scene, seed=r["bed_seed"])     # as the sim's switch_world builds it
+        if not bed.penetrate(*r["start"], DEPTH):          # the arm pushes the rod down at the start
+            raise RuntimeError(f"cannot penetrate at {r['start']}")
         span = cal.scored_span("spiral", math.dist(r["start"], r["goal"]), CR, AV, mv)
         cfg = cal.detector_config(CR, AV, mv, scored_span=span)
         det = Detector(cfg)
