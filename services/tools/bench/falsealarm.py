@@ -15,8 +15,11 @@ Any stop by the detector on an object-free bed is a false alarm. Figures per sid
 raked (the advance along the lane, to the stop), metres scored (less the detector's blind stretch),
 false alarms, per metre raked and per metre scored with a 95 % exact Poisson CI, the per-rake rate
 with a 95 % Clopper-Pearson CI, and where each alarm fired along its rake; then the two sides
-compared (the live count given the total, binomial on the metres: a two-sided p-value). Other stop
-outcomes (detector_behind, force_limit, ...) are counted apart and are not false alarms.
+compared (the live count given the total, binomial on the metres: a two-sided p-value). Other stops
+are counted apart and are not false alarms: the detector's fail-safe stop "detector_behind" (no
+prediction covered a sample: a refit that took longer than the horizon, which happens live on a
+loaded machine; the arm reports it as stopped_by_detector too, the reason tells them apart),
+force_limit, the dead-man, ...
 `--quick` (cmd_bench.QUICK_ARGS): 2 rakes of 12 cm per side (CI size; says nothing about the rates).
 """
 from __future__ import annotations
@@ -130,8 +133,10 @@ def run_live(cal_path: Path, cal, rakes: list[dict], mv: float, material: str, s
     import shutil
     import threading
 
+    from services.jamming_detector.service_core import REASON_BEHIND
     from services.supervisor.graph import SupervisedGraph
     from services.tools.harness.harness import GraphSession
+    from shared.messages import STOP_REASON_ALARM
     from shared.procs import free_port_block
 
     blind = _blind_m(cal, mv)
@@ -165,9 +170,15 @@ def run_live(cal_path: Path, cal, rakes: list[dict], mv: float, material: str, s
                 w0 = time.monotonic()
                 rec = s.rake(start=r["start"], goal=r["goal"], mv=mv, cr=CR, av=AV, depth=DEPTH, purpose="survey")
                 res = rec.result
+                outcome = res.outcome.value
+                if outcome == "stopped_by_detector":
+                    if STOP_REASON_ALARM in res.reason:     # the JammingAlarm follows the stop: wait for it
+                        s.wait(lambda: rec.alarms, None, f"the alarm of rake {rec.cmd.rake_id}", wall_s=10.0)
+                    else:       # the detector's fail-safe (no prediction covered the sample): no alarm
+                        outcome = REASON_BEHIND if REASON_BEHIND in res.reason else "detector_stop_other"
                 alarm = rec.alarms[0] if rec.alarms else None
                 t, _f = rec.trace()
-                row = _row(r, res.outcome.value, float(t[-1]) if len(t) else 0.0, mv, blind,
+                row = _row(r, outcome, float(t[-1]) if len(t) else 0.0, mv, blind,
                            alarm.threshold if alarm else None, alarm.z_score if alarm else None)
                 row["reason"] = res.reason
                 row["samples"] = len(rec.samples)
