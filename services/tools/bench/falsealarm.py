@@ -206,7 +206,7 @@ def poisson_ci(k: int, exposure: float, level: float = 0.95) -> tuple[float | No
     a = 1 - level
     lo = 0.0 if k == 0 else chi2.ppf(a / 2, 2 * k) / 2
     hi = chi2.ppf(1 - a / 2, 2 * k + 2) / 2
-    return round(lo / exposure, 4), round(hi / exposure, 4)
+    return round(float(lo) / exposure, 4), round(float(hi) / exposure, 4)
 
 
 def binomial_ci(k: int, n: int, level: float = 0.95) -> tuple[float | None, float | None]:
