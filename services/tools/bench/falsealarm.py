@@ -19,7 +19,9 @@ compared (the live count given the total, binomial on the metres: a two-sided p-
 are counted apart and are not false alarms: the detector's fail-safe stop "detector_behind" (no
 prediction covered a sample: a refit that took longer than the horizon, which happens live on a
 loaded machine; the arm reports it as stopped_by_detector too, the reason tells them apart),
-force_limit, the dead-man, ...
+force_limit, the dead-man, ... The live side also replays its recorded rakes through a synchronous
+Detector (`live.synchronous_replay`): on the same traces, how many decisions the service's
+asynchronous refit schedule changed.
 `--quick` (cmd_bench.QUICK_ARGS): 2 rakes of 12 cm per side (CI size; says nothing about the rates).
 """
 from __future__ import annotations
@@ -193,7 +195,40 @@ def run_live(cal_path: Path, cal, rakes: list[dict], mv: float, material: str, s
     finally:
         stop.set()
         info["shutdown_s"] = round(graph.stop(), 2)
+    info["synchronous_replay"] = replay_synchronously(sorted((run_dir / "bag").glob("*.mcap")))
     return rows, info
+
+
+def replay_synchronously(bags: list[Path]) -> dict:
+    """The live recordings through a synchronous Detector (`update`: every refit installed at once, as
+    in-process): which decisions the service's asynchronous refit schedule changed on the same traces.
+    A recorded trace ends at the live stop, so "live_only" means not alarmed by then."""
+    from services.jamming_detector.core import Detector
+    from services.jamming_detector.replay import config_from_dict, load_live_rakes
+
+    same = live_only = sync_only = sync_earlier = rakes = 0
+    for bag in bags:
+        for lr in load_live_rakes(bag):
+            if not lr.samples:
+                continue
+            rakes += 1
+            det, t0, sync_i = Detector(config_from_dict(lr.start.config)), lr.samples[0].sample_ns, None
+            for i, smp in enumerate(lr.samples):
+                if det.update(smp.f_xy, (smp.sample_ns - t0) / 1e9).alarm:
+                    sync_i = i
+                    break
+            live = lr.live_alarm
+            live_i = None if live is None else next((i for i, smp in enumerate(lr.samples) if smp.seq == live[0]), None)
+            if live_i is not None and sync_i == live_i:
+                same += 1
+            elif live_i is not None and sync_i is None:
+                live_only += 1
+            elif sync_i is not None and live_i is None:
+                sync_only += 1
+            elif sync_i is not None:
+                sync_earlier += 1
+    return {"rakes": rakes, "same_sample": same, "live_only": live_only, "synchronous_only": sync_only,
+            "synchronous_earlier": sync_earlier}
 
 
 # --- statistics ------------------------------------------------------------------------------------------
