@@ -261,6 +261,9 @@ class CalibrationInfo(Message):
     # is blind for train_window + skip_cap_periods x T(rake) samples. None: a sample-count
     # calibration (skip = train_window // 4 samples).
     skip_cap_periods: float | None = None
+    # Revolutions of a rake before its first scored sample with a warm-started calibration (skip +
+    # first window, in the rake's own period: train_window no longer matters). None: as above.
+    blind_periods: float | None = None
 
 
 class DetectorStatus(Message):

@@ -98,11 +98,16 @@ class RakeWatch:
 def build_explorer(cmd: ExploreCommand, s: Settings, cal: CalibrationInfo | None) -> Explorer:
     window, fs, material = (cal.train_window, cal.fs, cal.material) if cal else (2000, 62.5, s.material)
     mv = cmd.mv or s.mv
-    # The detector scores nothing for its start skip + window: with a period-sized calibration the
+    # The detector scores nothing for its start skip + first window (a warm-started calibration:
+    # blind_periods revolutions of this rake), else skip + window: with a period-sized calibration the
     # data-driven skip may reach skip_cap_periods revolutions of this rake; otherwise the fixed
     # default skip (window // 4, the calibration's own).
     cap = getattr(cal, "skip_cap_periods", None) if cal else None
-    if cap:
+    blind_periods = getattr(cal, "blind_periods", None) if cal else None
+    if blind_periods:
+        # a warm-started calibration: skip + first window, revolutions of this rake's own period
+        unscored = int(math.ceil(blind_periods * period_prior_samples(s.cr, s.av, mv, fs)))
+    elif cap:
         unscored = window + int(math.ceil(cap * period_prior_samples(s.cr, s.av, mv, fs)))
     else:
         unscored = window + window // 4

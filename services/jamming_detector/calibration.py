@@ -23,6 +23,14 @@ bootstrap standard error of the minimum. Threshold (`threshold_rule`) on the det
 quantile of its maximum over an online rake of `rake_span` scored samples, from a
 peaks-over-threshold model of the calibration tail. Why, and the formulas: docs/detector.md.
 
+Warm start (`warm_start`, a WarmStart): the rows also keep each MV's fitted kernel (median of its
+windows' hyperparameters, the period as a ratio to the prior), and an online rake reuses it as a
+fixed kernel: it skips `skip` revolutions of its own period, fits level, trend and phase on the next
+`first` revolutions and scores from then on, the window growing to `train_window`. The calibration
+then scores its own runs again on exactly that schedule (fresh detectors restarted every
+blind + rake_span samples, so every stretch of the runs is scored as the start of a rake is), and
+the rows, MV* and the threshold come from those scores (docs/blind_stretch.md).
+
 The result is a plain dataclass saved as JSON: the calibration file the detector service loads.
 """
 from __future__ import annotations
@@ -37,7 +45,7 @@ import numpy as np
 
 from services.jamming_detector.core import (DEFAULT_HORIZON, DEFAULT_MIN_CONSECUTIVE, DEFAULT_TRAIN_WINDOW, DetectorConfig,
                                             PeriodSizing, default_refit_every, held_statistic, run_trace)
-from services.jamming_detector.engines import make_engine
+from services.jamming_detector.engines import Hyper, make_engine
 from shared import messages
 
 CALIBRATION_VERSION = 1
@@ -49,6 +57,40 @@ DEFAULT_TAIL_FRACTION = 0.02  # exceedances of the top 2 % of s (>= ~40 clusters
 BOOTSTRAP_SAMPLES = 400
 # Median of 5 z: robust to 2 impulsive samples in a row, ~3 samples (48 ms) of delay (docs/detector.md).
 CALIBRATION_SCORE_WINDOW = 5
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """Blind stretch of a warm-started rake in revolutions of its own prior period: `skip` not used
+    (the start transient), then `first` trained on before the first fit with the calibration's kernel."""
+    skip: float = 1.0
+    first: float = 1.0
+
+    def __post_init__(self):
+        for name in ("skip", "first"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"warm start {name} must be a number of revolutions >= 0, got {v!r}")
+        if not self.first > 0:
+            raise ValueError("warm start first must be > 0 revolutions")
+
+    def samples(self, period_samples: float, train_window: int) -> dict:
+        return dict(start_skip=int(round(self.skip * period_samples)),
+                    first_window=int(min(max(round(self.first * period_samples), 10), train_window)))
+
+    @property
+    def blind_periods(self) -> float:
+        return self.skip + self.first
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "WarmStart":
+        return cls(**d)
+
+
+DEFAULT_WARM_START = WarmStart()
 
 
 @dataclass
@@ -79,6 +121,9 @@ class CalibrationRow:
     horizon: int | None = None
     start_skip: int | None = None       # least samples skipped (data-driven rule: see skipped)
     skipped: list[int] | None = None    # samples each run skipped before training
+    # the MV's kernel (median over its windows; period_ratio = fitted period / prior): a warm-started
+    # rake's fixed kernel. None: files from before.
+    hyper: dict | None = None
 
 
 @dataclass
@@ -113,6 +158,9 @@ class Calibration:
     # the sample fields above are then those of MV* on the calibration spiral. None (files from
     # before): the sample fields hold for every rake, as in the paper.
     sizing: dict | None = None
+    # WarmStart (revolutions): rakes use the row's kernel, fixed, and a growing first window; the
+    # rows' scores and the threshold are on that schedule. None: windows are trained in full first.
+    warm_start: dict | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -182,6 +230,18 @@ class Calibration:
                          train_window: int | None, horizon: int | None, refit_every: int | None,
                          engine: str | None) -> DetectorConfig:
         fs = fs or self.fs
+        if self.warm_start is not None and train_window is None:
+            from shared.trajectory import period_prior_samples
+
+            own = period_prior_samples(cr, av, mv, fs)
+            window = self.train_window
+            horizon = horizon or self.horizon
+            return DetectorConfig.for_rake(
+                threshold, cr, av, mv, fs, train_window=window, horizon=horizon,
+                refit_every=refit_every or min(self.refit_every, horizon),
+                min_consecutive=self.min_consecutive, two_sided=self.two_sided, trend=self.trend,
+                engine=engine or self.engine, score_window=self.score_window, optimize=False,
+                init_hyper=self.warm_hyper(mv, own / fs), **WarmStart.from_dict(self.warm_start).samples(own, window))
         if self.sizing is not None and train_window is None:
             from shared.trajectory import period_prior_samples
 
@@ -211,6 +271,22 @@ class Calibration:
             min_consecutive=self.min_consecutive, two_sided=self.two_sided, trend=self.trend,
             engine=engine or self.engine, score_window=self.score_window)
 
+    def warm_hyper(self, mv: float, period_prior_s: float) -> Hyper:
+        """The kernel of the row nearest `mv` (the calibration's own fit), its period rescaled to
+        this rake's prior (period_prior_s): the pattern repeats once per revolution on any spiral."""
+        rows = [r for r in self.rows if r.hyper]
+        if not rows:
+            raise ValueError("warm start needs the rows' kernels (hyper): re-run the calibration")
+        row = min(rows, key=lambda r: (abs(r.mv - mv), r.mv))
+        h = dict(row.hyper)
+        ratio = float(h.pop("period_ratio"))
+        return Hyper.from_dict({**h, "period_s": ratio * period_prior_s})
+
+    @property
+    def blind_periods(self) -> float | None:
+        """Revolutions of a rake before its first scored sample (warm start); None: sample counts."""
+        return WarmStart.from_dict(self.warm_start).blind_periods if self.warm_start is not None else None
+
     @property
     def skip_cap_periods(self) -> float | None:
         """Most revolutions of a rake the data-driven skip may take; None without it."""
@@ -220,9 +296,8 @@ class Calibration:
         return z.transient_cap if z.transient else None
 
     def blind_samples(self, cr: float, av: float, mv: float) -> int:
-        """Most samples of a rake before its first scored sample (skip at its cap + window)."""
-        cfg = self.detector_config(cr, av, mv)
-        return cfg.max_skip + cfg.train_window
+        """Most samples of a rake before its first scored sample (skip at its cap + first fit)."""
+        return self.detector_config(cr, av, mv).blind_samples
 
     def threshold_for(self, mv: float, rake_span: int | None = None, alpha: float | None = None) -> float:
         """The threshold of the MV row for another rake length / false-alarm rate (same rule)."""
@@ -246,7 +321,7 @@ INFO_ROW_FIELDS = {f: _ROW_RENAMES.get(f, f) for f in messages.CalibrationRow.mo
 def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 62.5,
               train_window: int | None = None, horizon: int | None = None,
               refit_every: int | None = None, start_skip: int | None = None,
-              sizing: PeriodSizing | None = None,
+              sizing: PeriodSizing | None = None, warm_start: WarmStart | None = None,
               min_consecutive: int = DEFAULT_MIN_CONSECUTIVE, two_sided: bool = False,
               threshold_margin: float = 0.0, trend: bool = True, material: str = "unknown", engine: str = "fast",
               score_window: int = CALIBRATION_SCORE_WINDOW, threshold_rule: str = "evt",
@@ -257,7 +332,8 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
     Window, horizon, refit cadence and skip: sample counts for every MV (defaults: the paper's
     2000 / 1000, refit min(250, horizon), skip window // 4), or with `sizing` (e.g. DEFAULT_SIZING)
     in periods of each MV's prior, unless one of train_window, horizon, refit_every, start_skip is
-    given. Sizing is not the default yet: docs/blind_stretch.md has the measurements."""
+    given. Sizing is not the default yet: docs/blind_stretch.md has the measurements. `warm_start`
+    (with sample counts, not with a sizing): see the module docstring."""
     from shared.trajectory import period_prior_samples
 
     if not runs:
@@ -270,6 +346,8 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
         raise ValueError("alpha must be in (0, 1) and rake_span >= 1")
     if any(v is not None for v in (train_window, horizon, refit_every, start_skip)):
         sizing = None
+    if warm_start is not None and sizing is not None:
+        raise ValueError("warm_start works with sample-count windows, not with a period sizing")
     train_window = DEFAULT_TRAIN_WINDOW if train_window is None else train_window
     horizon = DEFAULT_HORIZON if horizon is None else horizon
     refit_every = default_refit_every(horizon) if refit_every is None else refit_every
@@ -285,6 +363,7 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
                              min_consecutive=min_consecutive, two_sided=two_sided, trend=trend, engine=engine,
                              score_window=score_window, **counts)
         zs, held, periods, skipped, n_segments = [], [], [], [], 0
+        fitted: list[Hyper] = []
         for run in by_mv[mv]:
             valid = int(np.sum(np.isfinite(run.f_xy) & np.isfinite(run.t_s)))
             if valid < cfg.min_samples:
@@ -300,7 +379,20 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
             held.append(held_statistic(res.stat, min_consecutive))
             n_segments += len(res.predictions)
             periods += [p.hyper.period_s * fs for p in res.predictions]
+            fitted += [p.hyper for p in res.predictions]
             skipped.append(res.stats["skipped"])
+        kernel = _median_kernel(fitted, t_prior / fs)
+        if warm_start is not None:
+            # score again on the warm-started schedule: the threshold must be that of the rakes' scores
+            # (through a one-row Calibration: the very code that configures an online rake)
+            one_row = Calibration(
+                material=material, rows=[CalibrationRow(mv, t_prior, 0.0, 0.0, 0.0, 0.0, 0, 0, hyper=kernel)],
+                mv_star=mv, t_star=t_prior, t_star_fit=t_prior, threshold=math.inf, cr=cr, av=av, fs=fs,
+                train_window=train_window, horizon=horizon, refit_every=refit_every, start_skip=0,
+                min_consecutive=min_consecutive, two_sided=two_sided, threshold_margin=0.0, engine=engine,
+                created="", trend=trend, score_window=score_window, warm_start=warm_start.as_dict())
+            cfg = one_row.detector_config(cr, av, mv)
+            zs, held, skipped, n_segments = _score_as_rakes(by_mv[mv], cfg, rake_span, min_consecutive, two_sided)
         z_all = np.concatenate(zs)
         s_all = np.concatenate(held)
         tail = fit_tail(held)
@@ -312,7 +404,7 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
                                    n_scored=len(z_all), rmse_se=bootstrap_rmse_se(zs, cfg.refit_every),
                                    threshold_evt=thr_evt, tail=tail, block_exceed=exceed, n_blocks=n_blocks,
                                    train_window=cfg.train_window, horizon=cfg.horizon, start_skip=cfg.skip,
-                                   skipped=skipped))
+                                   skipped=skipped, hyper=kernel))
         if progress:
             r = rows[-1]
             progress(f"MV {mv:g}: RMSE {r.rmse:.4f} +- {r.rmse_se or math.nan:.4f}  max z {r.max_z:.2f}  "
@@ -325,6 +417,8 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
         train_window=train_window, horizon=horizon, refit_every=refit_every,
         start_skip=DetectorConfig(1.0, 1.0, train_window=train_window, horizon=horizon, refit_every=refit_every,
                                   start_skip=start_skip).skip)
+    if warm_start is not None:
+        best_counts["start_skip"] = warm_start.samples(best.t_prior, train_window)["start_skip"]
     if threshold_rule == "evt" and best.threshold_evt is not None:
         threshold = best.threshold_evt + threshold_margin
     else:
@@ -337,7 +431,42 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
                        engine=engine, created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
                        sources=[r.source for r in runs], trend=trend, score_window=score_window,
                        threshold_rule=threshold_rule, mv_rule=mv_rule, alpha=alpha, rake_span=rake_span,
-                       sizing=sizing.as_dict() if sizing is not None else None)
+                       sizing=sizing.as_dict() if sizing is not None else None,
+                       warm_start=warm_start.as_dict() if warm_start is not None else None)
+
+
+def _median_kernel(fitted: list[Hyper], period_prior_s: float) -> dict | None:
+    """The MV's kernel for warm starts: per parameter the median over its windows' fits (variances
+    in log space), the period as a ratio to the prior (the rake's own prior rescales it)."""
+    if not fitted:
+        return None
+    med = {k: float(np.exp(np.median(np.log([getattr(h, k) for h in fitted]))))
+           for k in ("signal_var", "length_scale", "noise_var", "const_var")}
+    med["period_ratio"] = float(np.median([h.period_s for h in fitted])) / period_prior_s
+    return med
+
+
+def _score_as_rakes(runs: list[CalibrationRun], cfg: DetectorConfig, rake_span: int, min_consecutive: int,
+                    two_sided: bool):
+    """z and held statistic of the runs as online rakes see them: each run cut into consecutive
+    stretches of blind + rake_span samples, each scored by a fresh detector from its own start
+    (skip, growing first window); a last stretch shorter than blind + rake_span / 4 is dropped."""
+    span = cfg.blind_samples + rake_span
+    zs, held, skipped, n_segments = [], [], [], 0
+    for run in runs:
+        n = len(run.f_xy)
+        for a in range(0, n, span):
+            b = min(a + span, n)
+            if b - a < cfg.blind_samples + max(1, rake_span // 4) and a > 0:
+                break
+            res = run_trace(run.t_s[a:b], run.f_xy[a:b], cfg, make_engine(cfg.engine))
+            z = res.z[np.isfinite(res.z)]
+            zs.append(np.abs(z) if two_sided else z)
+            held.append(held_statistic(res.stat, min_consecutive))
+            n_segments += len(res.predictions)
+            if a == 0:
+                skipped.append(res.stats["skipped"])
+    return zs, held, skipped, n_segments
 
 
 def _blind_counts(counts: dict) -> dict:

@@ -15,6 +15,10 @@ reasoning and the measurements behind each: docs/detector.md):
 * Start transient: the first `start_skip` valid samples are neither trained on nor scored; with
   `transient_period` the end of the transient is found in the data (at most `transient_cap`).
   Nothing is scored before the first window is trained.
+* Growing first window (`first_window` W0 > 0): the first fit comes once W0 samples have trained,
+  refits then come every min(refit_every, W0) samples on all trained samples until the window holds
+  `train_window`; with the calibration's kernel (`init_hyper`, `optimize=False`) a short window only
+  has to fix the level, trend and phase (docs/blind_stretch.md, "Warm start").
 * Time, not index: the model uses t_s; predictions are interpolated at the real sample time.
 * NaN/inf samples and non-increasing timestamps are skipped and counted.
 * Drift: a linear trend term by default (`trend=False` is the paper's periodic + white kernel).
@@ -138,6 +142,7 @@ class DetectorConfig:
     fit_guard: bool = True                # refit from the prior when a fit explains less than a fold
     transient_period: int = 0             # P: data-driven end of the start transient (0: fixed start_skip)
     transient_cap: int | None = None      # most samples skipped with P > 0 (None: start_skip + 4 P)
+    first_window: int = 0                 # W0: first fit after W0 trained samples, window growing (0: train_window)
 
     def __post_init__(self):
         if self.train_window < 10:
@@ -160,6 +165,8 @@ class DetectorConfig:
             raise ValueError("transient_period must be in 0..train_window")
         if self.transient_cap is not None and self.transient_cap < self.skip:
             raise ValueError("transient_cap must be >= start_skip")
+        if self.first_window and not 10 <= self.first_window <= self.train_window:
+            raise ValueError(f"first_window must be 0 or in 10..train_window ({self.train_window})")
 
     @property
     def skip(self) -> int:
@@ -173,9 +180,19 @@ class DetectorConfig:
         return self.transient_cap if self.transient_cap is not None else self.skip + 4 * self.transient_period
 
     @property
+    def first_fit(self) -> int:
+        """Trained samples before the first fit (first_window, or the full window)."""
+        return self.first_window or self.train_window
+
+    @property
+    def blind_samples(self) -> int:
+        """Most valid samples of a rake before its first scored sample (skip at its cap + first fit)."""
+        return self.max_skip + self.first_fit
+
+    @property
     def min_samples(self) -> int:
         """Valid samples a trace needs for at least one scored sample."""
-        return self.skip + self.train_window + 1
+        return self.skip + self.first_fit + 1
 
     @classmethod
     def for_rake(cls, threshold: float, cr: float, av: float, mv: float, fs: float = 62.5, **kw) -> "DetectorConfig":
@@ -409,17 +426,23 @@ class Detector:
 
     # -- refit (split API) ----------------------------------------------------------------------------
     def needs_refit(self) -> bool:
-        if self._in_flight or self._filled < self.config.train_window:
+        cfg = self.config
+        if self._in_flight or self._filled < cfg.first_fit:
             return False
-        return self._taken_seq is None or self._seq - self._taken_seq >= self.config.refit_every
+        # a growing window is refitted at least every W0 samples: its early fits rest on few samples
+        every = cfg.refit_every if self._filled >= cfg.train_window else min(cfg.refit_every, cfg.first_fit)
+        return self._taken_seq is None or self._seq - self._taken_seq >= every
 
     def take_window(self) -> TrainingWindow:
         """Snapshot of the training buffer (oldest first); marks a refit in flight until install()."""
-        if self._filled < self.config.train_window:
+        if self._filled < self.config.first_fit:
             raise RuntimeError("training window not full yet")
-        p = self._pos
-        t = np.concatenate([self._buf_t[p:], self._buf_t[:p]])
-        y = np.concatenate([self._buf_y[p:], self._buf_y[:p]])
+        if self._filled < self.config.train_window:       # not wrapped yet: the buffer's head, in order
+            t, y = self._buf_t[:self._filled].copy(), self._buf_y[:self._filled].copy()
+        else:
+            p = self._pos
+            t = np.concatenate([self._buf_t[p:], self._buf_t[:p]])
+            y = np.concatenate([self._buf_y[p:], self._buf_y[:p]])
         self._taken_seq = self._seq
         self._in_flight = True
         return TrainingWindow(t, y, self._seq, self.hyper)
@@ -444,8 +467,12 @@ class Detector:
             init = initial_hyper(y, cfg.period_prior_s, bounds, window.t)
         trend_var = 0.0
         if cfg.trend:
-            # Prior slope: one window std over half a window (a drift the data can confirm or not).
-            half = max(0.5 * float(window.t[-1] - window.t[0]), 1e-6)
+            # Prior slope: one window std over half a window (a drift the data can confirm or not);
+            # a growing window keeps the full window's span, so one revolution cannot fit a steep trend.
+            span = float(window.t[-1] - window.t[0])
+            if len(window.t) < cfg.train_window:
+                span = max(span, (cfg.train_window - 1) * dt)
+            half = max(0.5 * span, 1e-6)
             trend_var = max(float(np.var(y)), 1e-12) / half ** 2
         init = replace(init, trend_var=trend_var)
         optimized = cfg.optimize

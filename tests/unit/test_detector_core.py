@@ -279,3 +279,41 @@ def test_data_driven_skip_waits_for_the_level_to_stop_falling(tau_periods):
 def test_fixed_skip_is_reported_like_the_data_driven_one():
     tr = synthetic_trace(900, PERIOD, FS, seed=22)
     assert run_trace(tr.t_s, tr.f_xy, config()).stats["skipped"] == N // 4
+
+
+def test_growing_first_window_scores_after_w0_with_a_fixed_kernel():
+    from services.jamming_detector.engines import Hyper
+
+    w0 = int(round(PERIOD))
+    tr = synthetic_trace(1800, PERIOD, FS, seed=5)
+    # the kernel a calibration fitted (here: a full-window fit of another seed of the same pattern)
+    ref = run_trace(*(lambda r: (r.t_s, r.f_xy))(synthetic_trace(1800, PERIOD, FS, seed=6)), config())
+    kernel = ref.predictions[-1].hyper
+    cfg = config(start_skip=w0, first_window=w0, optimize=False, init_hyper=kernel)
+    assert (cfg.first_fit, cfg.blind_samples, cfg.min_samples) == (w0, 2 * w0, 2 * w0 + 1)
+    det = Detector(cfg)
+    sizes, first_scored = [], None
+    for i in range(len(tr.f_xy)):
+        d = det.observe(tr.f_xy[i], tr.t_s[i])
+        if d.trained and first_scored is None:
+            first_scored = i
+        if det.needs_refit():
+            w = det.take_window()
+            sizes.append(len(w.y))
+            assert np.all(np.diff(w.t) > 0)              # oldest first, in order while growing
+            det.install(det.refit(w))
+    assert first_scored == 2 * w0                         # the third revolution
+    assert sizes[0] == w0 and sizes[-1] == N
+    grow = [s for s in sizes if s < N]
+    assert np.all(np.diff(grow) == w0)                    # refitted every W0 samples while growing
+    assert det.hyper.period_s == kernel.period_s and det.hyper.noise_var == kernel.noise_var   # kernel fixed
+    res = run_trace(tr.t_s, tr.f_xy, cfg)
+    z = res.z[np.isfinite(res.z)]
+    assert res.alarm_index is None and res.n_scored == 1800 - 2 * w0
+    assert 0.7 < math.sqrt(np.mean(z * z)) < 1.5
+    ramp = synthetic_trace(1000, PERIOD, FS, seed=5, ramp_start=300, ramp_gain=1.0)
+    assert run_trace(ramp.t_s, ramp.f_xy, cfg).alarm_index >= 300
+    with pytest.raises(ValueError, match="first_window"):
+        config(first_window=5)
+    with pytest.raises(ValueError, match="first_window"):
+        config(first_window=N + 1)

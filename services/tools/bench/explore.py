@@ -106,8 +106,8 @@ def build_job(job: dict):
     world = SimWorld(scene, cal, mv=mv, cr=CR, av=AV, seed=job["seed"])
     dc = world.detector_config
     # the most the detector may leave unscored: with the data-driven start transient it skips up
-    # to max_skip (not skip, the least) before training its window
-    safety = SafetyPolicy(blind_m=blind_advance_m(dc.max_skip + dc.train_window, "spiral", CR, AV, mv, dc.fs))
+    # to max_skip (not skip, the least) before its first fit (window, or a warm start's first window)
+    safety = SafetyPolicy(blind_m=blind_advance_m(dc.blind_samples, "spiral", CR, AV, mv, dc.fs))
     config = ExplorerConfig(bounds=bounds, x_init=(bounds[0][0] + 0.01, bounds[1][0] + 0.01), max_slides=budget,
                             cr=CR, seed=job["seed"], presence_offset_m=PRESENCE_OFFSET_M.get(scene.material.name, 0.0),
                             map=MapConfig(max_zero_obs=300),

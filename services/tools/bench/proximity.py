@@ -178,7 +178,7 @@ def run_task(task: Task) -> dict:
     from dataclasses import replace
 
     config = replace(config, threshold=task.threshold)
-    overhead = config.max_skip + config.train_window      # the longest the detector can be blind
+    overhead = config.blind_samples      # the longest the detector can be blind
     rng = np.random.default_rng(task.seed)
     scene, start, goal, cyl = _scene(task, overhead, rng)
     if task.method.startswith("grains"):
@@ -211,7 +211,7 @@ def run_task(task: Task) -> dict:
     if isinstance(method, GrainsMethod):
         skipped = method.det.skipped
         if skipped is not None:          # the blind stretch this rake had: skip + first window
-            out["blind_samples"] = skipped + config.train_window
+            out["blind_samples"] = skipped + config.first_fit
             out["blind_cm"] = 100 * _train_advance_m(task.kind, task.mv, out["blind_samples"])
         out["observe_us"] = method.observe_s / max(method.n, 1) * 1e6
         out["refit_ms"] = [s * 1e3 for s in method.refit_s]

@@ -53,6 +53,10 @@ def register(sub) -> None:
                    help="window, horizon, refit cadence in periods of each MV's prior (the paper's 2000/1000/250 at "
                         "MV 0.2) and a data-driven start skip, instead of the paper's sample counts at every MV "
                         "(shorter blind stretch; see docs/blind_stretch.md)")
+    p.add_argument("--warm-start", action="store_true",
+                   help="rakes reuse each MV's fitted kernel, skip 1 revolution, fit level and phase on the next "
+                        "and score from the third revolution on (threshold calibrated on that schedule; "
+                        "docs/blind_stretch.md)")
     p.add_argument("--out", default=None,
                    help="calibration JSON to write (simulator: default deploy/calibration/MATERIAL.json)")
     p.add_argument("--planet", default="earth", help="simulator gravity preset (without --csv)")
@@ -169,6 +173,11 @@ def _rule_kwargs(args) -> dict:
             raise CliError("--period-windows sizes the window itself: drop --train-window/--horizon/--refit-every")
         from services.jamming_detector.calibration import DEFAULT_SIZING
         kw["sizing"] = DEFAULT_SIZING
+    if getattr(args, "warm_start", False):
+        if args.period_windows:
+            raise CliError("--warm-start and --period-windows exclude each other")
+        from services.jamming_detector.calibration import DEFAULT_WARM_START
+        kw["warm_start"] = DEFAULT_WARM_START
     return kw
 
 
@@ -274,7 +283,7 @@ def run_detect(args) -> int:
     trace = _load_trace(args)
     if trace.n_valid < cfg.min_samples:
         raise CliError(f"{trace.path}: {trace.n_valid} valid samples, need at least {cfg.min_samples} "
-                       f"(start skip {cfg.skip} + train window {cfg.train_window} + 1); see --train-window")
+                       f"(start skip {cfg.skip} + first fit {cfg.first_fit} + 1); see --train-window")
     res = run_trace(trace.t_s, trace.f_xy, cfg)
     if res.n_scored == 0:
         raise CliError(f"{trace.path}: no sample could be scored (timestamps not increasing?)")

@@ -75,7 +75,7 @@ def _calibrate_group(names, traces, man, progress=None):
                     threshold_margin=0.0, trend=True, material="dem", engine="fast", progress=progress,
                     threshold_rule="evt", mv_rule="tied_slowest")
     cfg = cal.detector_config(sc0["cr"], sc0["av"], sc0["mv"])
-    first = cfg.skip + cfg.train_window
+    first = cfg.blind_samples
     held = [held_statistic(adaptive_ratio(traces[n].f_xy_N, cfg.train_window, first), cal.min_consecutive)
             for n in names]
     tail = fit_tail(held)
@@ -89,7 +89,7 @@ def _judge(tr, info, cal, ratio_thr) -> dict:
 
     sc = info["scene"]
     cfg = cal.detector_config(sc["cr"], sc["av"], sc["mv"])
-    first = cfg.skip + cfg.train_window
+    first = cfg.blind_samples
     hit = np.flatnonzero(tr.contact)
     contact = int(hit[0]) if len(hit) else None
     row = {"name": info["name"], "role": info["role"], "samples": len(tr), "contact_index": contact,
@@ -97,7 +97,7 @@ def _judge(tr, info, cal, ratio_thr) -> dict:
     n_valid = int(np.sum(np.isfinite(tr.t_s) & np.isfinite(tr.f_xy_N)))
     if n_valid < cfg.min_samples:
         row["unscorable"] = (f"{n_valid} valid samples, need at least {cfg.min_samples} "
-                             f"(start skip {cfg.skip} + train window {cfg.train_window} + 1)")
+                             f"(start skip {cfg.skip} + first fit {cfg.first_fit} + 1)")
         return row
     if contact is not None and contact <= first:
         row["unscorable"] = f"contact at sample {contact}, in the blind stretch (first scored sample {first})"

@@ -194,7 +194,8 @@ class Mission:
         # The spiral the detector was calibrated for (CR, AV at MV*), started far enough back that the
         # detector has trained (start skip + window: it scores nothing before) and a sensing range of
         # margin remains before the first cylinder, as an operator setting up Fig. 4 would.
-        blind = blind_advance_m(cal.start_skip + cal.train_window, "spiral", cal.cr, cal.av, cal.mv_star, cal.fs)
+        blind = blind_advance_m(cal.blind_samples(cal.cr, cal.av, cal.mv_star), "spiral", cal.cr, cal.av, cal.mv_star,
+                                cal.fs)
         first_face = min(ob.x - getattr(ob, "radius", 0.0) for ob in scene.objects)
         start_x = min(rake.start[0], first_face - blind - SENSING_MARGIN_M)
         wall_x = scene.bed.x_min + WALL_CLEARANCE_M

@@ -26,7 +26,7 @@ from typing import Callable
 import numpy as np
 
 from services.jamming_detector.calibration import (CALIBRATION_SCORE_WINDOW, DEFAULT_ALPHA, DEFAULT_RAKE_SPAN,
-                                                   Calibration, CalibrationRun, calibrate)
+                                                   Calibration, CalibrationRun, WarmStart, calibrate)
 from services.jamming_detector.core import DEFAULT_MIN_CONSECUTIVE, DetectorConfig, PeriodSizing
 from shared.trajectory import FS_FT_HZ, period_prior_samples, revolution_length_m, speed_m_s
 
@@ -107,7 +107,7 @@ def calibration_overhead(mv: float, *, sizing: PeriodSizing | None = None, train
 
 def calibrate_in_sim(material: str, planet: str | float = "earth", seed: int = 0, *,
                      train_window: int | None = None, horizon: int | None = None,
-                     sizing: PeriodSizing | None = None,
+                     sizing: PeriodSizing | None = None, warm_start: WarmStart | None = None,
                      mvs: tuple[float, ...] = CALIBRATION_MVS, min_scored: int | None = None,
                      refit_every: int | None = None, min_consecutive: int = DEFAULT_MIN_CONSECUTIVE,
                      two_sided: bool = False, threshold_margin: float = 0.0, trend: bool = True,
@@ -130,7 +130,7 @@ def calibrate_in_sim(material: str, planet: str | float = "earth", seed: int = 0
                      f"(~{rake_samples(length, mv, fs=fs)} samples each)")
         runs += rake_container(material, mv, passes=passes, length_m=length, planet=planet, seed=seed, fs=fs)
     return calibrate(runs, CAL_CR_M, CAL_AV_M, fs=fs, train_window=train_window, horizon=horizon,
-                     refit_every=refit_every, sizing=sizing, min_consecutive=min_consecutive, two_sided=two_sided,
+                     refit_every=refit_every, sizing=sizing, warm_start=warm_start, min_consecutive=min_consecutive, two_sided=two_sided,
                      threshold_margin=threshold_margin, trend=trend, material=material, engine=engine,
                      score_window=score_window, threshold_rule=threshold_rule, mv_rule=mv_rule, alpha=alpha,
                      rake_span=rake_span, progress=progress)
