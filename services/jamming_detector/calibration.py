@@ -241,7 +241,8 @@ class Calibration:
                 refit_every=refit_every or min(self.refit_every, horizon),
                 min_consecutive=self.min_consecutive, two_sided=self.two_sided, trend=self.trend,
                 engine=engine or self.engine, score_window=self.score_window, optimize=False,
-                init_hyper=self.warm_hyper(mv, own / fs), **WarmStart.from_dict(self.warm_start).samples(own, window))
+                init_hyper=self.warm_hyper(mv, own / fs), level_var=self._row_near(mv).hyper.get("level_var", 0.0),
+                **WarmStart.from_dict(self.warm_start).samples(own, window))
         if self.sizing is not None and train_window is None:
             from shared.trajectory import period_prior_samples
 
@@ -274,13 +275,15 @@ class Calibration:
     def warm_hyper(self, mv: float, period_prior_s: float) -> Hyper:
         """The kernel of the row nearest `mv` (the calibration's own fit), its period rescaled to
         this rake's prior (period_prior_s): the pattern repeats once per revolution on any spiral."""
+        h = dict(self._row_near(mv).hyper)
+        ratio = float(h.pop("period_ratio"))
+        return Hyper.from_dict({**h, "period_s": ratio * period_prior_s})
+
+    def _row_near(self, mv: float) -> CalibrationRow:
         rows = [r for r in self.rows if r.hyper]
         if not rows:
             raise ValueError("warm start needs the rows' kernels (hyper): re-run the calibration")
-        row = min(rows, key=lambda r: (abs(r.mv - mv), r.mv))
-        h = dict(row.hyper)
-        ratio = float(h.pop("period_ratio"))
-        return Hyper.from_dict({**h, "period_s": ratio * period_prior_s})
+        return min(rows, key=lambda r: (abs(r.mv - mv), r.mv))
 
     @property
     def blind_periods(self) -> float | None:
@@ -359,6 +362,9 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
         t_prior = period_prior_samples(cr, av, mv, fs)
         counts = sizing.samples(t_prior) if sizing is not None else dict(
             train_window=train_window, horizon=horizon, refit_every=refit_every, start_skip=start_skip)
+        if warm_start is not None:
+            # this pass only estimates the MV's kernel (scores come from the warm pass): a fit per horizon
+            counts["refit_every"] = horizon
         cfg = DetectorConfig(threshold=math.inf, period_prior_s=t_prior / fs, fs=fs,
                              min_consecutive=min_consecutive, two_sided=two_sided, trend=trend, engine=engine,
                              score_window=score_window, **counts)
@@ -382,6 +388,9 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
             fitted += [p.hyper for p in res.predictions]
             skipped.append(res.stats["skipped"])
         kernel = _median_kernel(fitted, t_prior / fs)
+        if kernel is not None and warm_start is not None:
+            skip = warm_start.samples(t_prior, train_window)["start_skip"]
+            kernel["level_var"] = _level_var(by_mv[mv], t_prior, [max(s, skip) for s in skipped], kernel["noise_var"])
         if warm_start is not None:
             # score again on the warm-started schedule: the threshold must be that of the rakes' scores
             # (through a one-row Calibration: the very code that configures an online rake)
@@ -398,6 +407,10 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
         tail = fit_tail(held)
         thr_evt = evt_threshold(tail, rake_span, alpha) if tail is not None else None
         exceed, n_blocks = block_exceedance(held, rake_span, thr_evt)
+        if warm_start is not None and thr_evt is not None:
+            # each scored stretch is one rake (rake_span scored samples at most): the rakes that alarm
+            maxima = [float(np.max(h)) for h in held if len(h)]
+            exceed, n_blocks = float(np.mean(np.array(maxima) > thr_evt)), len(maxima)
         rows.append(CalibrationRow(mv=mv, t_prior=t_prior, t_fit=float(np.median(periods)),
                                    rmse=float(np.sqrt(np.mean(z_all * z_all))), max_z=float(np.max(z_all)),
                                    max_z_sustained=float(np.max(s_all)), n_segments=n_segments,
@@ -444,6 +457,22 @@ def _median_kernel(fitted: list[Hyper], period_prior_s: float) -> dict | None:
            for k in ("signal_var", "length_scale", "noise_var", "const_var")}
     med["period_ratio"] = float(np.median([h.period_s for h in fitted])) / period_prior_s
     return med
+
+
+def _level_var(runs: list[CalibrationRun], t_prior: float, skipped: list[int], noise_var: float) -> float:
+    """Variance of the level between revolutions beyond the noise: half the mean square difference
+    of consecutive whole-revolution means (after each run's start skip), less what the white noise
+    puts there (noise_var / T); 0 when the noise explains it all."""
+    p = int(round(t_prior))
+    d2 = []
+    for run, skip in zip(runs, skipped):
+        f = run.f_xy[skip:]
+        f = f[np.isfinite(f)]
+        means = [float(np.mean(f[i:i + p])) for i in range(0, len(f) - p + 1, p)]
+        d2 += list(np.diff(means) ** 2)
+    if not d2:
+        return 0.0
+    return max(0.0, 0.5 * float(np.mean(d2)) - noise_var / p)
 
 
 def _score_as_rakes(runs: list[CalibrationRun], cfg: DetectorConfig, rake_span: int, min_consecutive: int,

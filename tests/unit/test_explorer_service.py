@@ -172,3 +172,18 @@ def test_a_known_container_gives_the_explorer_its_free_margin_and_wall_rule():
     assert boxed.config.container == ((0.0, 0.49), (0.0, 0.47))
     assert np.allclose(boxed.safety.free_frame, ((0.01, 0.48), (0.01, 0.46)))
     assert boxed.near_wall((0.05, 0.20)) and not boxed.near_wall((0.25, 0.25))
+
+
+def test_the_blind_stretch_is_the_calibrations_warm_start_revolutions():
+    from shared.trajectory import period_prior_samples
+
+    svc = service(FakeNetwork())
+    s = svc.core.settings
+    cmd = ExploreCommand(explore_id=1, bounds=BOUNDS, x_init=(0.10, 0.10))
+    base = dict(material="sand", mv_star=0.4, t_star=220, threshold=4.7, cr=0.02, av=0.01, fs=62.5,
+                train_window=2000, horizon=1000)
+    paper = runner.build_explorer(cmd, s, CalibrationInfo(**base))
+    warm = runner.build_explorer(cmd, s, CalibrationInfo(**base, blind_periods=2.0))
+    mv = cmd.mv or s.mv
+    assert paper.safety.blind_m == pytest.approx(2500 / period_prior_samples(s.cr, s.av, mv, 62.5) * s.av)
+    assert warm.safety.blind_m == pytest.approx(2 * s.av, rel=0.01)      # the third revolution: 2 cm at AV 1 cm
