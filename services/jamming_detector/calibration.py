@@ -241,8 +241,7 @@ class Calibration:
                 refit_every=refit_every or min(self.refit_every, horizon),
                 min_consecutive=self.min_consecutive, two_sided=self.two_sided, trend=self.trend,
                 engine=engine or self.engine, score_window=self.score_window, optimize=False,
-                init_hyper=self.warm_hyper(mv, own / fs), level_var=self._row_near(mv).hyper.get("level_var", 0.0),
-                **WarmStart.from_dict(self.warm_start).samples(own, window))
+                init_hyper=self.warm_hyper(mv, own / fs), **WarmStart.from_dict(self.warm_start).samples(own, window))
         if self.sizing is not None and train_window is None:
             from shared.trajectory import period_prior_samples
 
@@ -388,9 +387,6 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
             fitted += [p.hyper for p in res.predictions]
             skipped.append(res.stats["skipped"])
         kernel = _median_kernel(fitted, t_prior / fs)
-        if kernel is not None and warm_start is not None:
-            skip = warm_start.samples(t_prior, train_window)["start_skip"]
-            kernel["level_var"] = _level_var(by_mv[mv], t_prior, [max(s, skip) for s in skipped], kernel["noise_var"])
         if warm_start is not None:
             # score again on the warm-started schedule: the threshold must be that of the rakes' scores
             # (through a one-row Calibration: the very code that configures an online rake)
@@ -457,22 +453,6 @@ def _median_kernel(fitted: list[Hyper], period_prior_s: float) -> dict | None:
            for k in ("signal_var", "length_scale", "noise_var", "const_var")}
     med["period_ratio"] = float(np.median([h.period_s for h in fitted])) / period_prior_s
     return med
-
-
-def _level_var(runs: list[CalibrationRun], t_prior: float, skipped: list[int], noise_var: float) -> float:
-    """Variance of the level between revolutions beyond the noise: half the mean square difference
-    of consecutive whole-revolution means (after each run's start skip), less what the white noise
-    puts there (noise_var / T); 0 when the noise explains it all."""
-    p = int(round(t_prior))
-    d2 = []
-    for run, skip in zip(runs, skipped):
-        f = run.f_xy[skip:]
-        f = f[np.isfinite(f)]
-        means = [float(np.mean(f[i:i + p])) for i in range(0, len(f) - p + 1, p)]
-        d2 += list(np.diff(means) ** 2)
-    if not d2:
-        return 0.0
-    return max(0.0, 0.5 * float(np.mean(d2)) - noise_var / p)
 
 
 def _score_as_rakes(runs: list[CalibrationRun], cfg: DetectorConfig, rake_span: int, min_consecutive: int,

@@ -143,7 +143,6 @@ class DetectorConfig:
     transient_period: int = 0             # P: data-driven end of the start transient (0: fixed start_skip)
     transient_cap: int | None = None      # most samples skipped with P > 0 (None: start_skip + 4 P)
     first_window: int = 0                 # W0: first fit after W0 trained samples, window growing (0: train_window)
-    level_var: float = 0.0                # N^2: wander of the level between revolutions (see refit), 0: none
 
     def __post_init__(self):
         if self.train_window < 10:
@@ -501,12 +500,6 @@ class Detector:
         if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(sigma))):
             self.n_fit_failures += 1
             return None
-        if cfg.level_var > 0:
-            # The level wanders from revolution to revolution beyond the model (DEM: +-10 % on 5-7 mm
-            # grains): the next revolution's own deviation plus the window mean's error, its k revolutions
-            # averaged: level_var (1 + 1/k). One revolution of training (a warm start) doubles it.
-            k = max(len(window.t) * dt / cfg.period_prior_s, 1.0)
-            sigma = np.sqrt(sigma * sigma + cfg.level_var * (1.0 + 1.0 / k))
         sigma = np.maximum(sigma, 1e-9)
         return Prediction(float(window.t[-1]), dt, mu, sigma, hyper, window.end_seq, t1 - t0,
                           time.perf_counter() - t1, optimized, float(getattr(self.engine, "lml_", math.nan)))

@@ -224,8 +224,7 @@ def test_warm_start_scores_from_the_third_revolution_with_the_calibrated_kernel(
     warm = calibrate(runs, CR, AV, train_window=N, horizon=M, warm_start=WarmStart(), material="synthetic sand")
     assert warm.blind_periods == 2.0 and warm.skip_cap_periods is None
     for r in warm.rows:
-        assert set(r.hyper) == {"signal_var", "length_scale", "noise_var", "const_var", "period_ratio", "level_var"}
-        assert 0.0 <= r.hyper["level_var"] < r.hyper["noise_var"]   # synthetic: a steady level
+        assert set(r.hyper) == {"signal_var", "length_scale", "noise_var", "const_var", "period_ratio"}
         assert 0.95 < r.hyper["period_ratio"] < 1.02               # synthetic: 0.99 of the prior
         assert r.skipped == [int(round(r.t_prior))] * 1
         assert r.n_segments > 4                                     # growing windows: more fits
@@ -235,7 +234,6 @@ def test_warm_start_scores_from_the_third_revolution_with_the_calibrated_kernel(
     own = period_prior_samples(2 * CR, AV, 0.6)
     cfg = back.detector_config(2 * CR, AV, 0.6)                     # another spiral: its own revolutions
     assert (cfg.skip, cfg.first_window) == (round(own), round(own)) and not cfg.optimize
-    assert cfg.level_var == warm.rows[1].hyper["level_var"]
     assert cfg.init_hyper.period_s == pytest.approx(warm.rows[1].hyper["period_ratio"] * own / 62.5)
     assert back.blind_samples(2 * CR, AV, 0.6) == 2 * round(own)
     assert back.detector_config(CR, AV, 0.4).init_hyper.length_scale == warm.rows[0].hyper["length_scale"]

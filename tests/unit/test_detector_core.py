@@ -3,13 +3,11 @@ transient; robust to NaN, spikes, jitter and dropped samples; split refit API.""
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from services.jamming_detector.core import (Detector, DetectorConfig, TrainingWindow, despike, run_trace,
-                                            sustained_max)
+from services.jamming_detector.core import Detector, DetectorConfig, despike, run_trace, sustained_max
 from services.jamming_detector.engines import FourierPeriodicEngine
 from services.jamming_detector.synthetic import synthetic_trace
 
@@ -315,11 +313,6 @@ def test_growing_first_window_scores_after_w0_with_a_fixed_kernel():
     assert 0.7 < math.sqrt(np.mean(z * z)) < 1.5
     ramp = synthetic_trace(1000, PERIOD, FS, seed=5, ramp_start=300, ramp_gain=1.0)
     assert run_trace(ramp.t_s, ramp.f_xy, cfg).alarm_index >= 300
-    # the level's wander between revolutions widens the band, most after one revolution of training
-    wide = Detector(replace(cfg, level_var=0.01))
-    short = TrainingWindow(tr.t_s[w0:2 * w0], tr.f_xy[w0:2 * w0], w0, None)
-    p0, p1 = Detector(cfg).refit(short), wide.refit(short)
-    assert np.allclose(p1.sigma ** 2, p0.sigma ** 2 + 0.01 * 2.0, rtol=0.02)
     with pytest.raises(ValueError, match="first_window"):
         config(first_window=5)
     with pytest.raises(ValueError, match="first_window"):
