@@ -18,6 +18,8 @@ def register(sub) -> None:
     p.add_argument("--calibration", default=None, help="skip calibrating: use this calibration file")
     p.add_argument("--port", type=int, default=None, help="rover router port (default: a free one)")
     p.add_argument("--quick", action="store_true", help="short version (CI): 3 calibration MVs, exploration done at its first outline")
+    p.add_argument("--warm-start", action="store_true",
+                   help="calibrate for warm-started rakes: scored from the third revolution (docs/blind_stretch.md)")
     p.set_defaults(func=run)
 
 
@@ -29,7 +31,8 @@ def run(args) -> int:
         raise CliError("--slides must be >= 1")
     opts = DemoOptions(material=args.material, planet=args.planet, speed=args.speed, seed=args.seed,
                        slides=args.slides, quick=args.quick, out=Path(args.out),
-                       calibration=Path(args.calibration) if args.calibration else None, port=args.port)
+                       calibration=Path(args.calibration) if args.calibration else None, port=args.port,
+                       warm_start=args.warm_start)
     try:
         result = run_demo(opts)
     except MissionError as exc:

@@ -53,6 +53,7 @@ class DemoOptions:
     quick: bool = False                # the CI version: fewer calibration MVs, fewer slides
     out: Path = Path("runs")
     calibration: Path | None = None    # use this calibration instead of calibrating
+    warm_start: bool = False           # calibrate for warm-started rakes (blind 2 revolutions; docs/blind_stretch.md)
     port: int | None = None
 
 
@@ -165,8 +166,9 @@ class Mission:
                 runs.append(CalibrationRun(mv=mv, t_s=t, f_xy=f, source=f"graph:{sc.SCENE}[{o.material}] "
                                                                         f"mv{mv:g} rake {rec.cmd.rake_id}"))
         _say(f"calibrating on {sum(len(r.t_s) for r in runs)} samples from {len(runs)} rakes ...")
+        from services.jamming_detector.calibration import DEFAULT_WARM_START
         cal = calibrate(runs, sc.CAL_CR_M, sc.CAL_AV_M, material=o.material,
-                        progress=lambda m: _say(f"  {m}"))
+                        warm_start=DEFAULT_WARM_START if o.warm_start else None, progress=lambda m: _say(f"  {m}"))
         out = self.run_dir / "calibration"
         out.mkdir(parents=True, exist_ok=True)
         cal.save(out / f"{o.material}.json")
