@@ -361,9 +361,6 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
         t_prior = period_prior_samples(cr, av, mv, fs)
         counts = sizing.samples(t_prior) if sizing is not None else dict(
             train_window=train_window, horizon=horizon, refit_every=refit_every, start_skip=start_skip)
-        if warm_start is not None:
-            # this pass only estimates the MV's kernel (scores come from the warm pass): a fit per horizon
-            counts["refit_every"] = horizon
         cfg = DetectorConfig(threshold=math.inf, period_prior_s=t_prior / fs, fs=fs,
                              min_consecutive=min_consecutive, two_sided=two_sided, trend=trend, engine=engine,
                              score_window=score_window, **counts)
