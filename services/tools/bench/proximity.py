@@ -17,8 +17,8 @@ sample the method alarms on. Methods:
 Online rakes use CR 0.01 m, AV 0.01 m, 4 cm deep (paper Fig. 4); calibration was at CR 0.02.
 Geometry: the detector needs start skip + window samples before it scores (the blind stretch; with
 the paper's 2500 samples 11 cm at MV 0.2, 39 cm at MV 0.7 on this CR 1 cm spiral; a period-sized
-calibration, docs/blind_stretch.md, ~10-14 cm at any MV): the cylinder's
-near surface is placed the longest blind stretch (capped skip + window) + U(8, 16) cm from the start, the goal 5 cm past its far side, on a bed
+calibration, docs/blind_stretch.md, ~10-14 cm at any MV; a warm-started one 2 revolutions, 2 cm): the cylinder's
+near surface is placed the longest blind stretch (capped skip + first fit) + U(8, 16) cm from the start, the goal 5 cm past its far side, on a bed
 long enough to keep >= 12 cm from the walls (the simulator's wedge feels walls as obstacles).
 The F/T sensor is tared at the start of each rake, as ft_reader does.
 Figures: stop-before-contact rate, collisions (any contact, rod broken), stops with no jamming
@@ -178,7 +178,7 @@ def run_task(task: Task) -> dict:
     from dataclasses import replace
 
     config = replace(config, threshold=task.threshold)
-    overhead = config.max_skip + config.train_window      # the longest the detector can be blind
+    overhead = config.blind_samples      # the longest the detector can be blind
     rng = np.random.default_rng(task.seed)
     scene, start, goal, cyl = _scene(task, overhead, rng)
     if task.method.startswith("grains"):
@@ -211,7 +211,7 @@ def run_task(task: Task) -> dict:
     if isinstance(method, GrainsMethod):
         skipped = method.det.skipped
         if skipped is not None:          # the blind stretch this rake had: skip + first window
-            out["blind_samples"] = skipped + config.train_window
+            out["blind_samples"] = skipped + config.first_fit
             out["blind_cm"] = 100 * _train_advance_m(task.kind, task.mv, out["blind_samples"])
         out["observe_us"] = method.observe_s / max(method.n, 1) * 1e6
         out["refit_ms"] = [s * 1e3 for s in method.refit_s]

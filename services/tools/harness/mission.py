@@ -59,6 +59,7 @@ class DemoOptions:
     quick: bool = False                # the CI version: the deployed calibration, done at the first outline
     out: Path = Path("runs")
     calibration: Path | None = None    # use this calibration instead of calibrating
+    warm_start: bool = False           # calibrate for warm-started rakes (blind 2 revolutions; docs/blind_stretch.md)
     port: int | None = None
 
 
@@ -173,8 +174,9 @@ class Mission:
                 runs.append(CalibrationRun(mv=mv, t_s=t, f_xy=f, source=f"graph:{sc.SCENE}[{o.material}] "
                                                                         f"mv{mv:g} rake {rec.cmd.rake_id}"))
         _say(f"calibrating on {sum(len(r.t_s) for r in runs)} samples from {len(runs)} rakes ...")
+        from services.jamming_detector.calibration import DEFAULT_WARM_START
         cal = calibrate(runs, sc.CAL_CR_M, sc.CAL_AV_M, material=o.material,
-                        progress=lambda m: _say(f"  {m}"))
+                        warm_start=DEFAULT_WARM_START if o.warm_start else None, progress=lambda m: _say(f"  {m}"))
         self.keep_calibration(cal)
         return cal
 
@@ -208,7 +210,8 @@ class Mission:
         # The spiral the detector was calibrated for (CR, AV at MV*), started far enough back that the
         # detector has trained (start skip + window: it scores nothing before) and a sensing range of
         # margin remains before the first cylinder, as an operator setting up Fig. 4 would.
-        blind = blind_advance_m(cal.start_skip + cal.train_window, "spiral", cal.cr, cal.av, cal.mv_star, cal.fs)
+        blind = blind_advance_m(cal.blind_samples(cal.cr, cal.av, cal.mv_star), "spiral", cal.cr, cal.av, cal.mv_star,
+                                cal.fs)
         first_face = min(ob.x - getattr(ob, "radius", 0.0) for ob in scene.objects)
         start_x = min(rake.start[0], first_face - blind - SENSING_MARGIN_M)
         wall_x = scene.bed.x_min + WALL_CLEARANCE_M
