@@ -8,6 +8,8 @@ Pure data (dataclasses only). Every number has a source or a stated reason:
   precursor reaches about 20 % of the drag at the paper's median stop distances
   (sand ~4.2 cm, cat litter ~4.5, cassia seed ~2.7, soybean ~1.3; Fig. 4G).
 - noise amplitudes: smooth in sand, spiky in soybean (paper text S4, fig. S3).
+- near-field force-chain jam (chain_*): the steep last centimetre of the DEM precursor at 5.5-7 mm
+  glass spheres (docs/sim_vs_dem.md), on soybean, the one preset of that grain size.
 """
 from __future__ import annotations
 
@@ -32,6 +34,11 @@ class Material:
     stick_slip_rel: float          # relative size of stick-slip load fluctuations
     collision_rel: float           # relative size of discrete grain-collision spikes
     heterogeneity_phi: float       # SD of local packing fraction in a hand-prepared bed
+    # Near-field force-chain jam (abrupt, within ~1.5 cm): excess at contact over the mean drag and
+    # its exponential length; 0 = none. Fitted to the LIGGGHTS set (docs/sim_vs_dem.md), whose
+    # excess grows with grain size and, extrapolated linearly, vanishes near 3.4 mm: soybean only.
+    chain_ratio: float = 0.0
+    chain_length_m: float = 0.003
 
     @property
     def bulk_density_kg_m3(self) -> float:
@@ -54,7 +61,8 @@ MATERIALS: dict[str, Material] = {
     "soybean": Material(
         name="soybean", grain_d_m=6.5e-3, roughness=0.2, grain_density_kg_m3=1200.0, packing=0.62,
         drag_coeff_kg_m3=6200.0, jam_length_m=0.011, jam_ratio=2.0,
-        stick_slip_rel=0.14, collision_rel=0.40, heterogeneity_phi=0.008),
+        stick_slip_rel=0.14, collision_rel=0.40, heterogeneity_phi=0.008,
+        chain_ratio=12.0, chain_length_m=0.0015),
 }
 
 

@@ -18,6 +18,10 @@ Pure library (numpy, scipy; never zenoh). What it models, and why:
   Nature 2004) with a length scale ~ sqrt(g * depth), longer for denser beds, over a reach of
   (1.7-4) x depth (McKyes). The wedge is narrow: off-axis rays weigh exp(-(offset/0.6 cm)^2), so a
   straight rake barely senses an object beside it while a spiral turns its wedge through 360 deg.
+  Materials with `chain_ratio` > 0 add the abrupt near-field jam of force chains that the LIGGGHTS
+  set shows for 5.5-7 mm grains (4-7 x the drag in the last 0.5 cm, onset 1-1.5 cm: docs/sim_vs_dem.md):
+  chain_ratio * F * C(g), C exponential in g with length chain_length_m, exactly 0 beyond
+  CHAIN_REACH_LENGTHS lengths, along the same rays and lateral weights.
 - Contact: the rod (ABS, 1 cm x 14 cm cantilever) cannot pass an obstacle; the arm's overtravel
   bends it and the force rises with its bending stiffness.
 Coordinates: bed frame, metres; forces on the rod from the medium, torques about the sensor at the
@@ -55,6 +59,7 @@ PILE_FEEDBACK_M = 0.0008       # pile height at which its capture rate has doubl
 PILE_MAX_M = 0.022             # the mound spills sideways beyond this height
 PILE_TURN_RAD = 0.6            # turning by this angle sheds ~63 % of the pile
 LATERAL_WEDGE_M = 0.006        # off-axis decay of the failure wedge (Fig. 2G: ~0.5 cm lateral reach)
+CHAIN_REACH_LENGTHS = 5.0     # the near-field chain term is exactly 0 beyond this many chain lengths
 JAM_RAY_OFFSETS = (-0.018, -0.012, -0.007, -0.0035, 0.0, 0.0035, 0.007, 0.012, 0.018)
 SENSOR_FORCE_CAP_N = 300.0
 # 3D-printed ABS breaks between layers at ~18 MPa: M = F * 0.127 m, sigma = M (d/2) / I -> ~14 N
@@ -232,6 +237,8 @@ class GranularBed:
         self._last_drag = 0.0
         lam, reach = self._jam_scales()
         self._jam_length, self._jam_reach = lam, reach
+        self._chain_length = self.material.chain_length_m
+        self._chain_reach = CHAIN_REACH_LENGTHS * self._chain_length if self.material.chain_ratio > 0 else 0.0
         margin = reach + 0.03
         self._near_obstacles = self.obstacles()
         self._cull = margin
@@ -258,9 +265,22 @@ class GranularBed:
         e_r = math.exp(-reach / lam)
         return (math.exp(-g / lam) - e_r) / (1.0 - e_r)
 
+    def _chain(self, g: float) -> float:
+        """Near-field force-chain profile: 1 at contact, exactly 0 from the chain reach on."""
+        reach = self._chain_reach
+        if g >= reach:
+            return 0.0
+        if g <= 0.0:
+            return 1.0
+        lc = self._chain_length
+        e_r = math.exp(-reach / lc)
+        return (math.exp(-g / lc) - e_r) / (1.0 - e_r)
+
     def _jamming(self, px: float, py: float, mx: float, my: float):
-        """Load of the failure wedge ahead (heading mx, my): (intensity, direction to obstacle, lever)."""
+        """Load of the failure wedge ahead (heading mx, my): (intensity, direction to obstacle, lever,
+        near-field chain load)."""
         best = (0.0, 0.0, 0.0, None, 1.0)
+        chain = 0.0
         nx, ny = -my, mx
         bed = self.scene.bed
         cands = []
@@ -284,12 +304,14 @@ class GranularBed:
                     continue
                 gap = t - math.sqrt(max(ROD_RADIUS_M ** 2 - a * a, 0.0))
                 val = w * overlap * ratio_f * self._profile(gap, lam)
+                if gap < self._chain_reach:
+                    chain = max(chain, w * overlap * ratio_f * self._chain(gap))
                 if val > best[0]:
                     hx, hy = ox + t * mx - px, oy + t * my - py
                     ux, uy, _ = _unit(hx, hy)
                     top = 0.0 if o is None else min(max(o.top_depth_m, 0.0), self._depth)
                     best = (val, ux or mx, uy or my, name, top)
-        return best
+        return (*best, chain)
 
     def _sample_bed(self, px, py, mx, my):
         ahead = ROD_RADIUS_M + 0.004
@@ -372,7 +394,7 @@ class GranularBed:
             self._last_stamp = (ax, ay)
 
         e_drag, e_lat, e_jam = self._noise.window(s0, self._s)
-        jam_i, jdx, jdy, jam_name, jam_top = self._jamming(ax, ay, mx, my)
+        jam_i, jdx, jdy, jam_name, jam_top, chain_i = self._jamming(ax, ay, mx, my)
         if not moving:
             # a held rod: stresses relax toward a residual and the grains stop rearranging
             drag = self._last_drag * (0.4 + 0.6 * math.exp(-self._stopped_for / 0.5))
@@ -380,7 +402,10 @@ class GranularBed:
             self._last_drag = drag
         f_drag = max(drag * (1.0 + e_drag * (1.0 + 2.0 * jam_i)), 0.03 * drag)
         jam_size = 0.6 + 0.1 * m.grain_d_m / 1e-3
-        f_jam = drag * (m.jam_ratio - 1.0) * jam_i * max(1.0 + 0.5 * jam_size * e_jam, 0.2)
+        jam_noise = max(1.0 + 0.5 * jam_size * e_jam, 0.2)
+        f_jam = drag * (m.jam_ratio - 1.0) * jam_i * jam_noise
+        if chain_i > 0.0:          # (a separate term: materials without it keep their traces to the bit)
+            f_jam += drag * m.chain_ratio * chain_i * jam_noise
         f_lat = drag * (0.25 * side_loose + e_lat)
         gap, name = self.nearest(ax, ay)
         contact_obj = gap <= 1e-4

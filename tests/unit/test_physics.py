@@ -259,3 +259,26 @@ def test_material_presets():
     rough = {k: m.roughness for k, m in MATERIALS.items()}
     assert rough["sand"] > rough["cat_litter"] > rough["cassia_seed"] > rough["soybean"]
     assert MATERIALS["sand"].drag_coeff_kg_m3 == pytest.approx(10728)
+
+
+def test_soybean_near_field_chain_jam_leaves_object_free_traces_alone():
+    """The near-field force-chain term (docs/sim_vs_dem.md): steep in the last few millimetres, and
+    exactly nothing away from objects, so object-free traces (the calibration's) keep every bit."""
+    soy = MATERIALS["soybean"]
+    assert soy.chain_ratio > 0 and all(m.chain_ratio == 0 for k, m in MATERIALS.items() if k != "soybean")
+    plain = dataclasses.replace(soy, chain_ratio=0.0)
+    kw = dict(kind="spiral", start=(0.15, 0.2), goal=(0.25, 0.2), mv=0.5, cr=0.01, seed=4)
+    free = load_scene(EMPTY).with_material("soybean")
+    a = simulate_trace(free, **kw)
+    b = simulate_trace(dataclasses.replace(free, material=plain), **kw)
+    assert np.array_equal(a.fx_N, b.fx_N) and np.array_equal(a.fy_N, b.fy_N)
+    post = dataclasses.replace(free, objects=[Cylinder("post", 0.27, 0.21, 0.0125)])
+    c = simulate_trace(post, **kw)
+    d = simulate_trace(dataclasses.replace(post, material=plain), **kw)
+    near = (c.gap_m > 0) & (c.gap_m < 0.003) & ~c.contact
+    assert near.sum() > 5
+    assert true_fxy(c)[near].mean() > 1.8 * true_fxy(d)[near].mean()
+    # reach 5 x 1.5 mm along rays that start up to 1.8 cm beside the rod (JAM_RAY_OFFSETS)
+    first_within_reach = int(np.argmax(c.gap_m < 0.026))
+    assert first_within_reach > 100
+    assert np.array_equal(c.fx_N[:first_within_reach], d.fx_N[:first_within_reach])
