@@ -56,7 +56,8 @@ FS = 62.5
 def bench_proximity_arguments(parser) -> None:
     parser.add_argument("--trials", type=int, default=20, help="object rakes and object-free rakes per method")
     parser.add_argument("--materials", nargs="+", default=None, choices=MATERIALS)
-    parser.add_argument("--quick", action="store_true", help="CI size: sand only, 3 trials (unless given)")
+    parser.add_argument("--quick", action="store_true",
+                        help="CI size: sand only, 3 trials (unless given); the sweep at MV* and the slowest MV")
     parser.add_argument("--dem", default=None, metavar="DIR",
                         help="instead: the detector and the ratio baseline on a DEM validation set "
                              "(tests/fixtures/dem, services/tools/dem)")
@@ -64,6 +65,15 @@ def bench_proximity_arguments(parser) -> None:
     parser.add_argument("--calibration-dir", default="deploy/calibration")
     parser.add_argument("--seed", type=int, default=1000, help="base seed (calibration used 0)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--compare", action="store_true",
+                        help="paper Fig. 4 instead: every method (GRAINS, non-optimal MV, 15 N, adaptive ratio, "
+                             "linear) at MV*; default: GRAINS at every calibrated MV (services/tools/bench/proximity_sweep.py)")
+    parser.add_argument("--mvs", nargs="+", default=None, metavar="MV",
+                        help="the calibrated MVs to sweep (default: every MV row of the calibration file; "
+                             "`star`: MV* only)")
+    parser.add_argument("--rows", default=None, metavar="FILE.jsonl",
+                        help="append every rake's row here as it completes and skip rakes already in it "
+                             "(a long run survives an interruption; the figures come from all rows)")
 
 
 def _log(msg: str) -> None:
@@ -78,6 +88,10 @@ class GrainsMethod:
         self.det = Detector(config)
         self.observe_s = 0.0
         self.n = 0
+        self.scored = 0
+        self.max_held = -math.inf          # max over the rake of the statistic an alarm needs held
+        self._run: list[float] = []
+        self._hold = config.min_consecutive
         self.refit_s: list[float] = []
         self.record = record
         self.mu, self.sigma, self.z, self.score = [], [], [], []
@@ -87,6 +101,13 @@ class GrainsMethod:
         d = self.det.observe(f, t)
         self.observe_s += time.perf_counter() - t0
         self.n += 1
+        if d.trained and math.isfinite(d.score):
+            self.scored += 1
+            self._run = (self._run + [d.score])[-self._hold:]
+            if len(self._run) == self._hold:
+                self.max_held = max(self.max_held, min(self._run))
+        else:
+            self._run = []
         if self.record:
             self.mu.append(d.mu)
             self.sigma.append(d.sigma)
@@ -163,6 +184,11 @@ def _scene(task: Task, overhead: int, rng):
     bed = Bed(0.0, goal_x + ONLINE_CR + WALL_MARGIN_M, 0.0, BED_WIDTH_M, 0.15)
     scene = Scene(name=f"proximity[{task.material}]", material=get_material(task.material), bed=bed,
                   objects=[cyl] if task.with_object else [])
+    if not task.with_object:
+        # An object rake is scored until its contact at the latest, which comes before its axis reaches
+        # the cylinder's near surface (the CR 1 cm circle touches it >= 1 cm earlier at any offset
+        # within +-1.5 cm): ending the object-free rake there scores it at least as long.
+        goal_x = surface_x
     # the spiral sweeps [start_y, start_y + 2 CR]: centre it on the axis
     start_y = y_axis - (ONLINE_CR if task.kind == "spiral" else 0.0)
     return scene, (START_X_M, start_y), (goal_x, start_y), cyl
@@ -197,22 +223,26 @@ def run_task(task: Task) -> dict:
         return bool(method(t_s, f))
 
     t0 = time.perf_counter()
+    c0 = time.process_time()
     tr = simulate_trace(scene, task.kind, start, goal, task.mv, cr=ONLINE_CR, av=ONLINE_AV, depth_m=DEPTH_M,
                         seed=task.seed, fs=FS, stop_when=stop_when, sensor=sensor)
     wall_s = time.perf_counter() - t0
+    cpu_s = time.process_time() - c0
     stopped = tr.stopped_index is not None
     contact = bool(tr.contact.any())
     k = len(tr) - 1
     out = {"material": task.material, "method": task.method, "trial": task.trial, "with_object": task.with_object,
            "mv": task.mv, "threshold": task.threshold, "samples": len(tr), "stopped": stopped, "contact": contact,
            "broken": tr.broken_index is not None, "gap_at_end_m": float(tr.gap_m[k]) if task.with_object else None,
-           "jam_at_end": float(tr.jam_intensity[k]), "wall_s": wall_s, "object_distance_m": cyl.x - CYL_RADIUS_M - start[0],
+           "jam_at_end": float(tr.jam_intensity[k]), "wall_s": wall_s, "cpu_s": cpu_s, "object_distance_m": cyl.x - CYL_RADIUS_M - start[0],
            "first_scored": overhead}
     if isinstance(method, GrainsMethod):
         skipped = method.det.skipped
         if skipped is not None:          # the blind stretch this rake had: skip + first window
             out["blind_samples"] = skipped + config.train_window
             out["blind_cm"] = 100 * _train_advance_m(task.kind, task.mv, out["blind_samples"])
+        out["scored_samples"] = method.scored
+        out["max_held_score"] = method.max_held if math.isfinite(method.max_held) else None
         out["observe_us"] = method.observe_s / max(method.n, 1) * 1e6
         out["refit_ms"] = [s * 1e3 for s in method.refit_s]
         if task.record:
@@ -294,11 +324,18 @@ def _run_all(tasks: list[Task], workers: int) -> list[dict]:
 
 
 def bench_proximity(args) -> dict:
-    from pathlib import Path
-
     if getattr(args, "dem", None):      # a Namespace built by hand (tests) may not have it
         from services.tools.dem.judge import bench_dem
         return bench_dem(args.dem, progress=_log)
+    if getattr(args, "compare", True):
+        return bench_methods(args)
+    from services.tools.bench.proximity_sweep import bench_sweep
+    return bench_sweep(args)
+
+
+def bench_methods(args) -> dict:
+    """Paper Fig. 4: every method at MV* (`--compare`)."""
+    from pathlib import Path
 
     from services.jamming_detector.calibration import Calibration
 

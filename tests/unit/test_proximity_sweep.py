@@ -1,0 +1,63 @@
+"""The per-material, per-MV proximity sweep's bookkeeping: Wilson intervals, cell figures, MV choice,
+resumable rows. (tests/smoke/test_benches.py runs the sweep itself at its --quick size.)"""
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from services.jamming_detector.calibration import Calibration
+from services.tools.bench.proximity_sweep import _key, _mvs_of, _read_rows, format_table, summarise_cell, wilson
+from tests.helpers import REPO
+
+
+def test_wilson_interval_known_values():
+    lo, hi = wilson(0, 100)
+    assert lo == 0.0 and hi == pytest.approx(0.0370, abs=2e-4)
+    lo, hi = wilson(5, 100)
+    assert lo == pytest.approx(0.0215, abs=2e-4) and hi == pytest.approx(0.1118, abs=2e-4)
+    lo, hi = wilson(100, 100)
+    assert hi == 1.0 and lo == pytest.approx(0.9630, abs=2e-4)
+    assert wilson(0, 0) is None
+
+
+def _row(with_object, stopped, contact=False, gap=None, jam=0.0, trial=0, held=2.0):
+    return {"material": "sand", "mv": 0.4, "trial": trial, "with_object": with_object, "threshold": 4.5,
+            "stopped": stopped, "contact": contact, "broken": False, "gap_at_end_m": gap, "jam_at_end": jam,
+            "scored_samples": 1500, "max_held_score": held, "blind_cm": 11.0, "cpu_s": 1.0}
+
+
+def test_cell_summary_counts_and_targets():
+    rows = ([_row(True, True, gap=0.02, jam=0.3, trial=k) for k in range(8)]
+            + [_row(True, True, gap=0.09, jam=0.0, trial=8),          # an early false alarm: stopped, no precursor
+               _row(True, False, contact=True, gap=-0.001, jam=0.9, trial=9)]
+            + [_row(False, k == 0, trial=k, held=5.0 if k == 0 else 2.0) for k in range(10)])
+    c = summarise_cell(rows, "sand")
+    assert c["object_rakes"] == 10 and c["stopped_before_contact"] == 9 and c["collisions"] == 1
+    assert c["stops_without_precursor"] == 1
+    assert c["gap_cm_median"] == pytest.approx(2.0) and c["paper_gap_cm_median"] == 4.2
+    assert c["false_alarms"] == 1 and c["false_alarm_rate"] == pytest.approx(0.1)
+    assert c["false_alarm_ci95"] == pytest.approx(wilson(1, 10))
+    assert c["targets"] == {"stop_before_contact_ge_97pct": False, "false_alarms_le_5pct": False,
+                            "median_gap_ge_paper": False}
+    lines = format_table({"sand": {"0.4": c}})
+    assert len(lines) == 3 and lines[1].startswith("sand")
+
+
+def test_every_calibrated_mv_or_a_choice():
+    cal = Calibration.load(REPO / "deploy" / "calibration" / "sand.json")
+    assert _mvs_of(cal, None) == [r.mv for r in cal.rows]
+    assert _mvs_of(cal, ["star"]) == [cal.mv_star]
+    assert _mvs_of(cal, ["star", "0.2"]) == sorted({cal.mv_star, 0.2})
+    with pytest.raises(ValueError):
+        _mvs_of(cal, ["0.25"])
+
+
+def test_rows_file_round_trip(tmp_path):
+    path = tmp_path / "rows.jsonl"
+    rows = [_row(True, True, gap=0.02, jam=0.3), _row(False, False)]
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    done = _read_rows(path)
+    assert set(done) == {_key(r) for r in rows}
+    assert math.isclose(next(iter(done))[-1], 4.5)       # the threshold is part of a rake's identity
