@@ -61,3 +61,16 @@ def test_rows_file_round_trip(tmp_path):
     done = _read_rows(path)
     assert set(done) == {_key(r) for r in rows}
     assert math.isclose(next(iter(done))[-1], 4.5)       # the threshold is part of a rake's identity
+
+
+def test_open_loop_object_free_rows_and_the_evt_prediction():
+    from services.jamming_detector.calibration import evt_threshold
+    from services.tools.bench.proximity_sweep import evt_rake_alarm_probability, free_alarmed
+
+    row = dict(_row(False, False, held=4.0), threshold=math.inf)
+    assert free_alarmed(row, 3.9) and not free_alarmed(row, 4.0)
+    cal = Calibration.load(REPO / "deploy" / "calibration" / "sand.json")
+    tail = next(r.tail for r in cal.rows if r.mv == cal.mv_star)
+    thr = evt_threshold(tail, 2000, 0.05)
+    assert evt_rake_alarm_probability(tail, thr, 2000) == pytest.approx(0.05, rel=1e-6)
+    assert evt_rake_alarm_probability(tail, thr, 4000) > 0.05

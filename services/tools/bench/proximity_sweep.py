@@ -6,16 +6,21 @@ period prior: N object rakes and N object-free rakes of the proximity bench's ge
 (services/tools/bench/proximity.py: CR 1 cm, AV 1 cm, 4 cm deep, a 2.5 cm cylinder +-1.5 cm off the
 centre line, 8-16 cm of scored approach), fresh seeds per cell. An object-free rake ends where its
 axis reaches the (absent) cylinder's near surface, so it is scored at least as long as any object
-rake of the same draw (which is scored until its contact at the latest).
+rake of the same draw (which is scored until its contact at the latest). Object-free rakes run open
+loop (threshold infinite) and record the largest statistic an alarm needs held (min of
+`min_consecutive` scores in a row): the closed-loop rake alarms iff that exceeds the threshold
+(everything up to the first alarm is the same), so one set of object-free rakes serves every
+threshold, and a recalibrated file reruns only its object rakes.
 
 Figures per cell: stop before contact (k of N, rate, 95 % Wilson interval), collisions, false alarms on
 the object-free rakes (k of N, rate, Wilson interval), early stops without any precursor (an object
 rake stopped where the object did not load the wedge: a false alarm, counted as stopped before contact
 but not in the gap), the warning gap (rod surface to cylinder at the stop: median and IQR over the other
 stops before contact) next to the paper's median sensing range for the material (Fig. 4G), the scored
-samples of the object-free rakes, the largest detection statistic over each object-free rake (the
-threshold it would have needed: how close the false-alarm rate is to its target), the targets
-(stop >= 97 %, false alarms <= 5 %, median gap >= the paper's).
+samples of the object-free rakes, quantiles of their largest held statistic (the threshold a 5 %
+rate would have needed), the false-alarm rate the calibration's EVT tail model predicts for the same
+rakes (each at its own scored length), the targets (stop >= 97 %, false alarms <= 5 %, median gap >=
+the paper's).
 
 Rakes run in a spawn pool; tasks are ordered trial by trial over all cells, so an interrupted run has
 about as many rakes in every cell. `--rows FILE.jsonl` keeps every finished rake and a rerun skips them.
@@ -98,18 +103,37 @@ def _run(tasks: list[Task], workers: int, sink) -> None:
             sink(row)
 
 
-def summarise_cell(rows: list[dict], material: str) -> dict:
+def free_alarmed(row: dict, threshold: float) -> bool:
+    """Would this object-free rake have alarmed at `threshold`? (open loop: its held maximum exceeds it)"""
+    if math.isfinite(row["threshold"]):          # a closed-loop row at this very threshold
+        return bool(row["stopped"])
+    return row["max_held_score"] is not None and row["max_held_score"] > threshold
+
+
+def evt_rake_alarm_probability(tail: dict, threshold: float, scored: int) -> float:
+    """P(max of the held statistic over `scored` samples > threshold) under the row's tail model
+    (calibration.evt_threshold inverted)."""
+    u, zeta, sigma, xi, theta = tail["u"], tail["zeta"], tail["sigma"], tail["xi"], tail["theta"]
+    if threshold <= u:
+        return float("nan")
+    tail_p = zeta * (math.exp(-(threshold - u) / sigma) if xi < 1e-9 else (1 + xi * (threshold - u) / sigma) ** (-1 / xi))
+    return -math.expm1(theta * scored * math.log1p(-tail_p))
+
+
+def summarise_cell(rows: list[dict], material: str, threshold: float | None = None, tail: dict | None = None) -> dict:
     obj = [r for r in rows if r["with_object"]]
     free = [r for r in rows if not r["with_object"]]
+    if threshold is None:
+        threshold = obj[0]["threshold"] if obj else free[0]["threshold"]
     before = [r for r in obj if r["stopped"] and not r["contact"]]
     gaps = np.array([r["gap_at_end_m"] for r in before if r["jam_at_end"] > 0.0]) * 100
-    fa = sum(r["stopped"] for r in free)
+    fa = sum(free_alarmed(r, threshold) for r in free)
     paper = PAPER_RANGE_CM.get(material)
     med = float(np.median(gaps)) if len(gaps) else None
     held = [r["max_held_score"] for r in free if r.get("max_held_score") is not None]
     out = {
         "mv": obj[0]["mv"] if obj else (free[0]["mv"] if free else None),
-        "threshold": (obj or free)[0]["threshold"] if (obj or free) else None,
+        "threshold": threshold,
         "object_rakes": len(obj), "stopped_before_contact": len(before),
         "stop_before_contact": len(before) / len(obj) if obj else None,
         "stop_before_contact_ci95": wilson(len(before), len(obj)),
@@ -123,6 +147,8 @@ def summarise_cell(rows: list[dict], material: str) -> dict:
         "false_alarm_ci95": wilson(fa, len(free)),
         "free_scored_samples_median": float(np.median([r["scored_samples"] for r in free])) if free else None,
         "free_max_score_quantiles": ([float(np.percentile(held, q)) for q in (50, 90, 95)] if held else None),
+        "false_alarm_rate_evt": (float(np.mean([evt_rake_alarm_probability(tail, threshold, r["scored_samples"])
+                                                for r in free])) if tail and free else None),
         "blind_cm_median": float(np.median([r["blind_cm"] for r in rows if "blind_cm" in r]))
         if any("blind_cm" in r for r in rows) else None,
         "cpu_s_per_rake": float(np.mean([r["cpu_s"] for r in rows])) if rows and "cpu_s" in rows[0] else None,
@@ -141,9 +167,15 @@ def _pct(x, ci) -> str:
     return f"{100 * x:5.1f} [{100 * ci[0]:4.1f}, {100 * ci[1]:5.1f}]"
 
 
+def _evt(c: dict) -> str:
+    v = c.get("false_alarm_rate_evt")
+    return "-" if v is None or not math.isfinite(v) else f"{100 * v:.1f}"
+
+
 def format_table(per_material: dict) -> list[str]:
     lines = [f"{'material':12} {'MV':>4} {'thr':>6} {'stop before contact %':>22} {'n':>4} {'coll':>4} "
-             f"{'false alarms %':>20} {'n':>4} {'gap med (IQR) cm':>18} {'paper':>5} {'scored':>6} {'targets':>8}"]
+             f"{'false alarms %':>20} {'n':>4} {'EVT %':>5} {'gap med (IQR) cm':>18} {'paper':>5} {'scored':>6} "
+             f"{'targets':>8}"]
     for m, cells in per_material.items():
         for mv_key, c in cells.items():
             iqr = c["gap_cm_iqr"]
@@ -154,10 +186,11 @@ def format_table(per_material: dict) -> list[str]:
             lines.append(f"{m:12} {c['mv']:4.1f} {c['threshold']:6.2f} "
                          f"{_pct(c['stop_before_contact'], c['stop_before_contact_ci95']):>22} {c['object_rakes']:4d} "
                          f"{c['collisions']:4d} {_pct(c['false_alarm_rate'], c['false_alarm_ci95']):>20} "
-                         f"{c['object_free_rakes']:4d} {gap:>18} {c['paper_gap_cm_median'] or 0:5.1f} "
+                         f"{c['object_free_rakes']:4d} {_evt(c):>5} {gap:>18} {c['paper_gap_cm_median'] or 0:5.1f} "
                          f"{c['free_scored_samples_median'] or 0:6.0f} {marks:>8}")
     lines.append("targets: stop >= 97 % / false alarms <= 5 % / median gap >= paper's (Y met, n missed); "
-                 "[95 % Wilson interval]; scored = median scored samples of an object-free rake")
+                 "[95 % Wilson interval]; EVT = the rate the calibration's tail model predicts for these rakes; "
+                 "scored = median scored samples of an object-free rake")
     return lines
 
 
@@ -185,9 +218,10 @@ def bench_sweep(args) -> dict:
     for trial in range(trials):
         for m, mv, thr, path in cells:
             for with_object in (True, False):
+                run_thr = thr if with_object else math.inf        # object-free rakes: open loop
                 t = Task(m, "grains", trial, with_object, cell_seed(args.seed, m, mv, trial, with_object), mv,
-                         "spiral", thr, path)
-                if (m, round(mv, 6), trial, with_object, round(thr, 9)) not in done:
+                         "spiral", run_thr, path)
+                if (m, round(mv, 6), trial, with_object, round(run_thr, 9)) not in done:
                     tasks.append(t)
     _log(f"{len(cells)} cells x {trials} trials x 2: {len(tasks)} rakes to run ({len(done)} already in "
          f"{rows_path}) on {args.workers} worker(s)")
@@ -210,10 +244,12 @@ def bench_sweep(args) -> dict:
         if sink_file is not None:
             sink_file.close()
     per_material: dict = {}
-    for m, mv, thr, _p in cells:
-        cell_rows = [r for (rm, rmv, tr, _w, rthr), r in rows.items()
-                     if rm == m and abs(rmv - mv) < 1e-9 and tr < trials and abs(rthr - thr) < 1e-6]
-        per_material.setdefault(m, {})[f"{mv:g}"] = summarise_cell(cell_rows, m)
+    for m, mv, thr, p in cells:
+        cell_rows = [r for (rm, rmv, tr, w, rthr), r in rows.items()
+                     if rm == m and abs(rmv - mv) < 1e-9 and tr < trials
+                     and ((w and abs(rthr - thr) < 1e-6) or (not w and rthr == math.inf))]
+        tail = next(r.tail for r in Calibration.load(p).rows if abs(r.mv - mv) < 1e-9)
+        per_material.setdefault(m, {})[f"{mv:g}"] = summarise_cell(cell_rows, m, thr, tail)
     table = format_table(per_material)
     print("\n".join(table), file=sys.stderr, flush=True)
     targets = {m: {k: all(c["targets"][k] is not False for c in cells_.values())
