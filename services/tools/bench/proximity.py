@@ -74,6 +74,8 @@ def bench_proximity_arguments(parser) -> None:
     parser.add_argument("--rows", default=None, metavar="FILE.jsonl",
                         help="append every rake's row here as it completes and skip rakes already in it "
                              "(a long run survives an interruption; the figures come from all rows)")
+    parser.add_argument("--report-only", action="store_true",
+                        help="with --rows: no new rakes, the figures of the rows already there (up to --trials)")
 
 
 def _log(msg: str) -> None:

@@ -223,6 +223,8 @@ def bench_sweep(args) -> dict:
                          "spiral", run_thr, path)
                 if (m, round(mv, 6), trial, with_object, round(run_thr, 9)) not in done:
                     tasks.append(t)
+    if getattr(args, "report_only", False):
+        tasks = []
     _log(f"{len(cells)} cells x {trials} trials x 2: {len(tasks)} rakes to run ({len(done)} already in "
          f"{rows_path}) on {args.workers} worker(s)")
     rows = dict(done)
@@ -245,9 +247,17 @@ def bench_sweep(args) -> dict:
             sink_file.close()
     per_material: dict = {}
     for m, mv, thr, p in cells:
-        cell_rows = [r for (rm, rmv, tr, w, rthr), r in rows.items()
-                     if rm == m and abs(rmv - mv) < 1e-9 and tr < trials
-                     and ((w and abs(rthr - thr) < 1e-6) or (not w and rthr == math.inf))]
+        # one row per rake: object rakes at this threshold; object-free rakes open loop, or closed
+        # loop at this very threshold (rows of an earlier run) when no open-loop row is there
+        picked: dict[tuple, dict] = {}
+        for (rm, rmv, tr, w, rthr), r in rows.items():
+            if rm != m or abs(rmv - mv) > 1e-9 or tr >= trials:
+                continue
+            if (w or rthr != math.inf) and abs(rthr - thr) > 1e-6:
+                continue
+            if (tr, w) not in picked or rthr == math.inf:
+                picked[(tr, w)] = r
+        cell_rows = list(picked.values())
         tail = next(r.tail for r in Calibration.load(p).rows if abs(r.mv - mv) < 1e-9)
         per_material.setdefault(m, {})[f"{mv:g}"] = summarise_cell(cell_rows, m, thr, tail)
     table = format_table(per_material)
