@@ -40,10 +40,33 @@ def bench_explore_arguments(parser) -> None:
     parser.add_argument("--no-empty", action="store_true", help=f"skip {EMPTY} (the brick-free sandbox)")
     parser.add_argument("--plots", default=None, metavar="DIR")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", default=None, metavar="A-B|A,B,..",
+                        help="many seeds: sandbox_square and cassia_two_objects only (BPES and the raster at "
+                             "every checkpoint) per seed, with the per-checkpoint medians over the seeds")
+    parser.add_argument("--scenes", default=None, help="with --seeds: comma-separated scenes instead of both")
+    parser.add_argument("--no-raster", action="store_true", help="BPES runs only (development)")
+    parser.add_argument("--trace", action="store_true", help="per-rake ground-truth rows in each run (development)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--calibration-dir", default="deploy/calibration")
     parser.add_argument("--mv", type=float, default=MV,
                         help=f"rake motion velocity (default {MV}; a calibrated row of the material's file)")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """"0-7" or "0,2,5" (or a mix, "0-3,6") -> sorted distinct seeds."""
+    out: set[int] = set()
+    for part in str(text).split(","):
+        part = part.strip()
+        if not part:
+            continue
+        a, sep, b = part.partition("-")
+        lo, hi = int(a), int(b) if sep else int(a)
+        if hi < lo:
+            raise ValueError(f"empty seed range {part!r}")
+        out.update(range(lo, hi + 1))
+    if not out:
+        raise ValueError(f"no seeds in {text!r}")
+    return sorted(out)
 
 
 def random_scene(seed: int):
@@ -150,7 +173,7 @@ def run_job(job: dict) -> dict:
         with open(path, "wb") as fh:
             fh.write(png)
     gaps = [r.gap_at_stop_m for r in world.records if r.alarm and r.gap_at_stop_m < 0.06]
-    return {"scene": job["scene"], "planner": job["planner"], "budget": budget, "slides": planner.slides_done,
+    return {"scene": job["scene"], "seed": job["seed"], "planner": job["planner"], "budget": budget, "slides": planner.slides_done,
             "iou": {str(k): v for k, v in sorted(ious.items())}, "collisions": world.collisions,
             "first_alarm_slide": first_alarm, "alarms": len(planner.map.presence_points), "done": done,
             "outline_area_cm2": round(float(planner.object_mask().sum()) * (planner.map.grid.dx * 100) ** 2, 1),
@@ -184,41 +207,77 @@ def bench_explore(args) -> dict:
 
         return bench_planning(args.calibration_dir)
     checkpoints = sorted({int(s) for s in str(args.slides).split(",") if s.strip()})
+    seeds = [args.seed]
     scenes = list(SCENES) + [f"random{args.seed + k + 1}" for k in range(args.random)]
-    if args.quick:          # sandbox only; 10 slides unless --slides says otherwise
+    if args.seeds is not None:       # many seeds: the two paper scenes only
+        from services.tools.cli.errors import CliError
+
+        try:
+            seeds = parse_seeds(args.seeds)
+        except ValueError as e:
+            raise CliError(f"--seeds: {e}") from None
+        scenes = list(SCENES) if not args.scenes else [x.strip() for x in args.scenes.split(",") if x.strip()]
+    elif args.quick:          # sandbox only; 10 slides unless --slides says otherwise
         scenes = ["sandbox_square"]
         checkpoints = checkpoints if str(args.slides) != DEFAULT_SLIDES else [10]
     elif not args.no_empty:
         scenes.append(EMPTY)
-    base = {"seed": args.seed, "calibration_dir": args.calibration_dir, "plots": args.plots, "mv": args.mv}
     jobs = []
-    for sc in scenes:
-        jobs.append({**base, "scene": sc, "planner": "bpes", "checkpoints": checkpoints})
-        for n in (checkpoints if sc != EMPTY else []):
-            jobs.append({**base, "scene": sc, "planner": "raster", "checkpoints": [n]})
+    for seed in seeds:
+        base = {"seed": seed, "calibration_dir": args.calibration_dir, "plots": args.plots, "mv": args.mv,
+                "trace": args.trace}
+        for sc in scenes:
+            jobs.append({**base, "scene": sc, "planner": "bpes", "checkpoints": checkpoints})
+            for n in (checkpoints if sc != EMPTY and not args.no_raster else []):
+                jobs.append({**base, "scene": sc, "planner": "raster", "checkpoints": [n]})
     t0 = time.perf_counter()
     runs = []
     with mp.get_context("spawn").Pool(max(1, min(args.workers, len(jobs)))) as pool:
         for r in pool.imap_unordered(run_job, jobs):
-            print(f"[bench explore] {r['scene']} {r['planner']} {r['slides']} slides: IoU {r['iou']} "
+            print(f"[bench explore] seed {r['seed']} {r['scene']} {r['planner']} {r['slides']} slides: IoU {r['iou']} "
                   f"collisions {r['collisions']} ({r['wall_s']} s)", file=sys.stderr, flush=True)
             runs.append(r)
-    runs.sort(key=lambda r: (r["scene"], r["planner"], r["budget"]))
+    runs.sort(key=lambda r: (r["seed"], r["scene"], r["planner"], r["budget"]))
     table = {}
     for r in runs:
-        row = table.setdefault(r["scene"], {"bpes": {}, "raster": {}})
+        row = table.setdefault(r["scene"], {}).setdefault(str(r["seed"]), {"bpes": {}, "raster": {}})
         if r["planner"] == "bpes":
             row["bpes"] = {"iou": r["iou"], "collisions": r["collisions"], "first_alarm_slide": r["first_alarm_slide"],
                            "alarms": r["alarms"], "outline_area_cm2": r["outline_area_cm2"]}
         else:
             row["raster"][str(r["budget"])] = {"iou": r["iou"][str(r["budget"])], "collisions": r["collisions"]}
+    if args.seeds is None:       # one seed: the table as it always was, scene -> {bpes, raster}
+        table = {sc: by_seed[str(args.seed)] for sc, by_seed in table.items()}
     from services.tools.bench.planning import percentiles
 
     # the planner's wall time before each rake (BPES runs; the first plan and the last report included)
     plan = percentiles([x for r in runs if r["planner"] == "bpes" for x in r["plan_wall_s"]])
-    return {"checkpoints": checkpoints, "mv": args.mv, "cr": CR, "av": AV, "table": table,
+    out = {"checkpoints": checkpoints, "mv": args.mv, "cr": CR, "av": AV, "seeds": seeds, "table": table,
             "planning_wall_s_per_slide_p50": plan["p50"], "planning_wall_s_per_slide_p95": plan["p95"],
             "planning_wall_s_per_slide_max": plan["max"],
             "collisions_total": sum(r["collisions"] for r in runs),
             "bpes_collisions": sum(r["collisions"] for r in runs if r["planner"] == "bpes"),
             "runs": runs, "wall_s": round(time.perf_counter() - t0, 1)}
+    if args.seeds is not None:
+        out["over_seeds"] = over_seeds(runs, checkpoints)
+    return out
+
+
+def over_seeds(runs: list[dict], checkpoints: list[int]) -> dict:
+    """Per scene and checkpoint: the median IoU over the seeds of BPES and of the raster, whether
+    BPES is ahead, BPES's worst seed, and the collisions of all runs (issue 16's targets)."""
+    import statistics
+
+    out = {}
+    for sc in sorted({r["scene"] for r in runs}):
+        mine = [r for r in runs if r["scene"] == sc]
+        row = {"collisions": sum(r["collisions"] for r in mine), "checkpoints": {}}
+        for n in checkpoints:
+            b = [r["iou"][str(n)] for r in mine if r["planner"] == "bpes" and r["iou"].get(str(n)) is not None]
+            ra = [r["iou"][str(n)] for r in mine if r["planner"] == "raster" and r["budget"] == n]
+            mb = round(statistics.median(b), 3) if b else None
+            mr = round(statistics.median(ra), 3) if ra else None
+            row["checkpoints"][str(n)] = {"bpes_median": mb, "raster_median": mr, "bpes_min": min(b) if b else None,
+                                          "bpes_ahead": None if mb is None or mr is None else mb > mr}
+        out[sc] = row
+    return out
