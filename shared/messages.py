@@ -341,6 +341,10 @@ class ExplorationObservation(Message):
     y: float
     value: float                    # 0 = no jamming, 7 = jamming (paper text S8)
     slide: int
+    # a 7's confidence (0, 1]: how sure the explorer is that the alarm marks an object (the detector's
+    # margin over its threshold, a wake or wall alarm; services/explorer/planner.py alarm_confidence).
+    # None: a 0, or a sender that does not rate its alarms.
+    confidence: float | None = None
 
 
 class ExploreCommand(Message):

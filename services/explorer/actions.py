@@ -40,6 +40,8 @@ class RakeOutcome:
     alarm: jamming detected (the arm stopped at stop_xy). path_xy_samples: positions every ~1 cm
     of raking, start to stop. collided: the probe touched an object (must never happen).
     heading: unit direction of the probe's motion at the stop (the jamming wedge faces it), if known.
+    alarm_margin: the detector's statistic over its threshold at the alarm (score / threshold, >= 1),
+    if known: how far past the threshold the alarm went (planner.alarm_confidence).
     """
     penetrated: bool
     alarm: bool
@@ -47,6 +49,7 @@ class RakeOutcome:
     path_xy_samples: list[XY] = field(default_factory=list)
     collided: bool = False
     heading: XY | None = None
+    alarm_margin: float | None = None
 
 
 class RakeWorld(Protocol):

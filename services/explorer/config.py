@@ -43,11 +43,22 @@ class ExplorerConfig:
     # but never confirms another wake alarm. 0 turns it off. docs/explorer.md, "Outline evidence".
     wake_lookback_m: float = 0.03
     wake_radius_m: float = 0.01
+    # Alarm confidence (planner.alarm_confidence; docs/explorer.md, "Alarm confidence"): each alarm's
+    # 7 weighs confidence x 7 in the outline (the map's EI and safety keep 7: it may be an object).
+    # A wake alarm's confidence; the detector's margin over its threshold at which an alarm is
+    # fully trusted (confidence falls to margin_floor at the threshold); the support (own confidence
+    # plus those of alarms from other directions that meet it) the outline needs.
+    wake_confidence: float = 0.35
+    full_margin: float = 1.5
+    margin_floor: float = 0.6
+    confirm_support: float = 1.25
     explore_unconfirmed: bool = False   # rakes may explore into unconfirmed alarms (_Planner._refresh)
     confirm_radius_m: float = 0.08      # another alarm this close (m, one object's size) confirms ...
     confirm_angle_deg: float = 20.0     # ... if it approached at least this far from this one's heading
     container: tuple[tuple[float, float], tuple[float, float]] | None = None   # inner walls, m; None = unknown
-    wall_influence_m: float = 0.08      # alarms with the rod this close to a wall are the wall's (~2 depths)
+    # alarms with the rod this close to a wall may be the wall's (~2 depths): confidence falls from 1
+    # at wall_influence_m to wake_confidence at half of it and below
+    wall_influence_m: float = 0.08
     # Free margin (safety.py): with `container` known, the ground between the search area and the
     # walls moved in by wall_clearance_m (rod centre, m) is assumed object-free. docs/explorer.md.
     free_margin: bool = True

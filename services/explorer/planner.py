@@ -99,7 +99,7 @@ class _Planner:
         self.map.add_raked_path(samples)
         if outcome.alarm:
             self.wake_alarm.append(bool(wake))
-            self.map.add_presence(self.presence_point(action, outcome))
+            self.map.add_presence(self.presence_point(action, outcome), self.alarm_confidence(outcome, bool(wake)))
             u = outcome.heading if outcome.heading is not None else np.subtract(action.goal, action.start)
             n = max(float(np.hypot(*u)), 1e-12)
             self.alarm_headings.append((float(u[0] / n), float(u[1] / n)))
@@ -119,6 +119,29 @@ class _Planner:
         along = (path - np.asarray(action.start)) @ u
         recent = path[along >= along[-1] - c.wake_lookback_m]
         return bool(self.safety.near_raked(recent, c.wake_radius_m).any())
+
+    def alarm_confidence(self, outcome: RakeOutcome, wake: bool) -> float:
+        """How sure an alarm is of an object, (0, 1]: the product of
+        - the detector's margin: score / threshold from 1 (margin_floor) to full_margin (1); unknown: 1;
+        - a wake alarm (left_raked_ground): wake_confidence;
+        - the wall: from 1 with the rod wall_influence_m from the container to wake_confidence at half
+          that distance and closer (the wall's failure wedge loads the rod like an object).
+        The outline weighs each 7 by it and confirms an alarm by the summed confidence of the alarms
+        that agree with it (confirmed_presence); docs/explorer.md, "Alarm confidence"."""
+        c = self.config
+        conf = 1.0
+        m = outcome.alarm_margin
+        if m is not None and math.isfinite(m) and c.full_margin > 1.0:
+            t = min(max((m - 1.0) / (c.full_margin - 1.0), 0.0), 1.0)
+            conf *= c.margin_floor + (1.0 - c.margin_floor) * t
+        if wake:
+            conf *= c.wake_confidence
+        wall = self.wall_distance(outcome.stop_xy)
+        if wall < c.wall_influence_m:
+            half = c.wall_influence_m / 2
+            t = min(max((wall - half) / half, 0.0), 1.0)
+            conf *= c.wake_confidence + (1.0 - c.wake_confidence) * t
+        return float(min(max(conf, 0.01), 1.0))
 
     def presence_point(self, action: Rake, outcome: RakeOutcome) -> XY:
         """Where an alarm's 7 is recorded: the stop advanced by presence_offset_m along the heading
@@ -150,29 +173,41 @@ class _Planner:
         self._pending = self._after_rake(action, outcome)
 
     # -- estimate and serialisation -----------------------------------------------------------
-    def near_wall(self, xy) -> bool:
+    def wall_distance(self, xy) -> float:
+        """Distance from xy to the container's nearest inner wall (inf: container unknown)."""
         box = self.config.container
         if box is None:
-            return False
+            return math.inf
         (x0, x1), (y0, y1) = box
-        return min(xy[0] - x0, x1 - xy[0], xy[1] - y0, y1 - xy[1]) < self.config.wall_influence_m
+        return float(min(xy[0] - x0, x1 - xy[0], xy[1] - y0, y1 - xy[1]))
+
+    def near_wall(self, xy) -> bool:
+        return self.wall_distance(xy) < self.config.wall_influence_m
 
     def confirmed_presence(self, points: list[XY] | None = None) -> list[int]:
-        """Indices of the presence points the outline uses (see ExplorerConfig: confirmation).
-        Two alarms meet if their presence points (the sensed surfaces) or their outline points
-        (`points`, default outline_points(): where each puts the object) lie within the radius:
-        alarms from two sides of one object sense surfaces far apart but put it in one place."""
+        """Indices of the presence points the outline uses. Alarm j agrees with alarm k when it
+        approached at least confirm_angle_deg away from k's heading and their presence points (the
+        sensed surfaces) or their outline points (`points`, default outline_points(): where each
+        puts the object) lie within confirm_radius_m: alarms from two sides of one object sense
+        surfaces far apart but put it in one place. k is confirmed when its confidence plus those
+        of the alarms agreeing with it reach confirm_support: a false alarm (a wake exit, a grain
+        burst) is not repeated from another direction, an object is; two unsure alarms (two wake
+        exits, a wake exit and a wall) do not make one sure one."""
         c = self.config
         surface = self.map.presence_points
+        conf = self.map.presence_confidence
         inner = self.outline_points() if points is None else points
-        ok = [not self.near_wall(s) for s in self.alarm_stops]
         cos_min = math.cos(math.radians(c.confirm_angle_deg))
 
         def meet(k: int, j: int) -> bool:
-            return (ok[j] and j != k and not (self.wake_alarm[k] and self.wake_alarm[j])
-                    and min(_dist(surface[k], surface[j]), _dist(inner[k], inner[j])) <= c.confirm_radius_m
+            return (j != k and min(_dist(surface[k], surface[j]), _dist(inner[k], inner[j])) <= c.confirm_radius_m
                     and float(np.dot(self.alarm_headings[k], self.alarm_headings[j])) <= cos_min)
-        return [k for k in range(len(surface)) if ok[k] and any(meet(k, j) for j in range(len(surface)))]
+        out = []
+        for k in range(len(surface)):
+            agree = [j for j in range(len(surface)) if meet(k, j)]
+            if agree and conf[k] + sum(conf[j] for j in agree) >= c.confirm_support - 1e-9:
+                out.append(k)
+        return out
 
     def outline_points(self) -> list[XY]:
         """Each presence point moved further along its alarm's heading (inside the search area):
@@ -237,6 +272,7 @@ class _Planner:
             "outline_threshold": OUTLINE_FRACTION * PRESENCE,
             "observations": int(len(y)),
             "presence_points": [list(p) for p in self.map.presence_points],
+            "presence_confidence": [round(c, 3) for c in self.map.presence_confidence],
             "confirmed_presence": confirmed,
             "collisions": self.collisions,
         }

@@ -105,6 +105,7 @@ class PresenceMap:
         self._grid_points = self.grid.points()
         self._zeros: dict[tuple[int, int], tuple[float, float]] = {}   # 1 cm cell -> first point
         self._presence: list[tuple[float, float]] = []
+        self._confidence: list[float] = []    # per presence point, (0, 1]: how sure the alarm is of an object
         self._raked: list[np.ndarray] = []   # raked paths, densified: where the rod has been
         self.updates = 0
         self.mean = np.zeros((self.grid.ny, self.grid.nx))
@@ -120,8 +121,17 @@ class PresenceMap:
             key = (int(np.floor(x / ZERO_CELLS_M[0])), int(np.floor(y / ZERO_CELLS_M[0])))
             self._zeros.setdefault(key, (float(x), float(y)))
 
-    def add_presence(self, xy) -> None:
+    def add_presence(self, xy, confidence: float = 1.0) -> None:
+        """A 7 at xy. `confidence` (0, 1] weighs it in estimate_mean (the outline); the map's own
+        GP (EI, safety) takes every 7 at full value: an unsure alarm may still be an object."""
+        if not 0.0 < confidence <= 1.0:
+            raise ValueError(f"confidence {confidence} outside (0, 1]")
         self._presence.append((float(xy[0]), float(xy[1])))
+        self._confidence.append(float(confidence))
+
+    @property
+    def presence_confidence(self) -> list[float]:
+        return list(self._confidence)
 
     def add_raked_path(self, samples, step_m: float = RAKED_PATH_STEP_M) -> None:
         """Record where the rod went: one rake's samples in order, densified to step_m along the
@@ -208,7 +218,9 @@ class PresenceMap:
     def estimate_mean(self, keep_presence, points=None) -> np.ndarray:
         """[ny, nx] posterior mean fitted on the thinned zeros and the presence points whose
         index (in `presence_points`) is in keep_presence; the kernel and noise of the map.
-        `points` (one (x, y) per presence point, same order) places the 7s there instead."""
+        `points` (one (x, y) per presence point, same order) places the 7s there instead. Each
+        kept 7 enters as 7 x its confidence (add_presence): an unsure alarm draws a weaker blob,
+        one that reaches the outline level only where other evidence adds to it."""
         pts, y = self.observations()
         n_zero = int((y == ABSENCE).sum())
         if points is not None:
@@ -218,7 +230,8 @@ class PresenceMap:
             pts = np.vstack([pts[:n_zero], moved])
         keep = set(int(k) for k in keep_presence)
         rows = np.r_[np.arange(n_zero), [n_zero + k for k in range(len(self._presence)) if k in keep]].astype(int)
-        pts, y = pts[rows], y[rows]
+        pts, y = pts[rows], y[rows] * np.r_[np.ones(n_zero), [self._confidence[k] for k in range(len(self._presence))
+                                                              if k in keep]]
         if len(y) == 0 or not (y > 0).any():
             return np.zeros((self.grid.ny, self.grid.nx))
         c = self.config

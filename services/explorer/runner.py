@@ -181,8 +181,10 @@ class ArmWorld:
         alarm = res.outcome == ArmOutcome.STOPPED_BY_DETECTOR
         stop = res.stop_xy or watch.last_xy or goal
         r.counters["alarms"] += int(alarm)
+        a = watch.alarm            # the detector's alarm of this rake, if it came before the result
+        margin = a.score / a.threshold if alarm and a is not None and a.threshold > 0 else None
         return RakeOutcome(penetrated=True, alarm=alarm, stop_xy=(float(stop[0]), float(stop[1])),
-                           path_xy_samples=list(watch.samples), heading=watch.heading)
+                           path_xy_samples=list(watch.samples), heading=watch.heading, alarm_margin=margin)
 
     def _wait_result(self, watch: RakeWatch, action: Rake) -> None:
         r, s = self.runner, self.runner.settings
@@ -288,5 +290,6 @@ class ExplorerRunner:
             self.out.observation(ExplorationObservation(x=x, y=y, value=0.0, slide=slide))
         if outcome.alarm:
             x, y = ex.map.presence_points[-1]
-            self.out.observation(ExplorationObservation(x=x, y=y, value=PRESENCE, slide=slide))
+            self.out.observation(ExplorationObservation(x=x, y=y, value=PRESENCE, slide=slide,
+                                                        confidence=round(ex.map.presence_confidence[-1], 3)))
         self.last_map = self.out.map(map_summary(ex))

@@ -147,6 +147,21 @@ def test_estimate_mean_can_place_the_presence_points_elsewhere():
         pm.estimate_mean([0], points=[(0.2, 0.1), (0.1, 0.1)])
 
 
+def test_a_presence_points_confidence_weighs_it_in_the_estimate_only():
+    pm = PresenceMap(((0.0, 0.3), (0.0, 0.3)), MapConfig())
+    pm.add_presence((0.10, 0.15))
+    pm.add_presence((0.20, 0.15), confidence=0.5)
+    assert pm.presence_confidence == [1.0, 0.5]
+    est = pm.estimate_mean([0, 1])
+    (j1, j2), (i1, i2) = pm.grid.index_of([(0.10, 0.15), (0.20, 0.15)])
+    assert est[j2, i2] == pytest.approx(0.5 * est[j1, i1], rel=0.02)
+    pm.update()          # the map's own GP (EI, safety) takes both at 7
+    assert pm.mean[j2, i2] == pytest.approx(pm.mean[j1, i1], rel=0.02)
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError):
+            pm.add_presence((0.1, 0.1), confidence=bad)
+
+
 def test_the_bench_empty_sandbox_is_the_sandbox_without_its_brick():
     from services.tools.bench.explore import EMPTY, _scene, truth_shapes
 

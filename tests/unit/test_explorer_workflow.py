@@ -184,14 +184,44 @@ def test_an_alarm_just_past_raked_ground_is_a_wake_alarm_and_two_never_confirm_e
     fresh = Rake((0.40, 0.40), (0.40, 0.30))
     assert not ex.left_raked_ground(fresh, RakeOutcome(True, True, (0.40, 0.32), samples((0.40, 0.40), (0.40, 0.32))))
     # confirmation: two alarms 90 degrees apart and 3 cm apart confirm, unless both are wake alarms
-    ex.map.add_presence((0.30, 0.30))
-    ex.map.add_presence((0.33, 0.30))
+    # (their confidences do not add up to the support the outline needs)
+    w = ex.config.wake_confidence
+    assert ex.alarm_confidence(RakeOutcome(True, True, (0.25, 0.25)), wake=True) == pytest.approx(w)
+    ex.map.add_presence((0.30, 0.30), confidence=w)
+    ex.map.add_presence((0.33, 0.30), confidence=w)
     ex.alarm_stops += [(0.27, 0.30), (0.33, 0.27)]
     ex.alarm_headings += [(1.0, 0.0), (0.0, 1.0)]
     ex.wake_alarm += [True, True]
     assert 1 not in ex.confirmed_presence() and 2 not in ex.confirmed_presence()
-    ex.wake_alarm[2] = False
+    ex.map._confidence[2] = 1.0      # the second one on fresh ground
     assert {1, 2} <= set(ex.confirmed_presence())
+
+
+def test_alarm_confidence_from_the_detector_margin_the_wake_and_the_wall():
+    ex = make(container=((0.0, 0.49), (0.0, 0.47)))
+    c = ex.config
+    mid = (0.25, 0.25)
+    conf = lambda xy, margin=None, wake=False: ex.alarm_confidence(RakeOutcome(True, True, xy, alarm_margin=margin), wake)
+    assert conf(mid) == 1.0 and conf(mid, margin=c.full_margin) == 1.0 and conf(mid, margin=3.0) == 1.0
+    assert conf(mid, margin=1.0) == pytest.approx(c.margin_floor)
+    assert c.margin_floor < conf(mid, margin=(1 + c.full_margin) / 2) < 1.0
+    # the wall: full beyond wall_influence_m, the wake's confidence within half of it
+    assert conf((0.25, c.wall_influence_m + 0.001)) == 1.0
+    assert conf((0.25, c.wall_influence_m / 2)) == pytest.approx(c.wake_confidence)
+    assert c.wake_confidence < conf((0.25, 0.75 * c.wall_influence_m)) < 1.0
+    assert conf((0.25, 0.01), margin=1.0, wake=True) == pytest.approx(c.margin_floor * c.wake_confidence ** 2)
+    # the outline weighs each 7 by its confidence: a confirmed pair of unsure alarms draws less
+    for k, (stop, u) in enumerate((((0.19, 0.25), (1.0, 0.0)), ((0.25, 0.19), (0.0, 1.0)))):
+        ex.map.add_presence(tuple(np.add(stop, np.multiply(u, 0.03))), confidence=1.0 if k == 0 else 0.5)
+        ex.alarm_stops.append(stop)
+        ex.alarm_headings.append(u)
+        ex.wake_alarm.append(False)
+    assert ex.confirmed_presence() == [0, 1]
+    strong = ex.estimate_mean().max()
+    ex.map._confidence[0] = 0.8
+    assert ex.confirmed_presence() == [0, 1] and ex.estimate_mean().max() < strong
+    ex.map._confidence[0] = 0.7          # 0.7 + 0.5 < confirm_support
+    assert ex.confirmed_presence() == []
 
 
 def test_the_outline_moves_confirmed_7s_past_the_sensed_surface_and_the_map_keeps_them_there():

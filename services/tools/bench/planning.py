@@ -33,7 +33,7 @@ def _pt(p) -> list[float] | None:
 def _outcome_dict(o) -> dict:
     return {"penetrated": o.penetrated, "alarm": o.alarm, "stop_xy": _pt(o.stop_xy),
             "path_xy_samples": [_pt(p) for p in o.path_xy_samples], "collided": o.collided,
-            "heading": _pt(o.heading)}
+            "heading": _pt(o.heading), "alarm_margin": o.alarm_margin}
 
 
 def _outcome(d: dict):
@@ -41,7 +41,8 @@ def _outcome(d: dict):
 
     return RakeOutcome(penetrated=d["penetrated"], alarm=d["alarm"], stop_xy=tuple(d["stop_xy"]),
                        path_xy_samples=[tuple(p) for p in d["path_xy_samples"]], collided=d["collided"],
-                       heading=None if d["heading"] is None else tuple(d["heading"]))
+                       heading=None if d["heading"] is None else tuple(d["heading"]),
+                       alarm_margin=d.get("alarm_margin"))
 
 
 def _action_dict(a) -> dict:

@@ -104,11 +104,15 @@ class SimWorld:
         sensor = FTSensorModel(rate_hz=self.detector_config.fs, seed=self.seed * 100_003 + 7919 + self.rakes)
         tare = sensor.offset.copy()       # the held rod's reading before the rake
         first_scored: list[int] = []
+        margin: list[float] = []
+
 
         def stop_when(i: int, t_s: float, w: np.ndarray) -> bool:
             d = det.update(math.hypot(w[0] - tare[0], w[1] - tare[1]), t_s)
             if d.trained and not first_scored:
                 first_scored.append(i)
+            if d.alarm:
+                margin.append(d.score / d.threshold if d.threshold > 0 else math.nan)
             return d.alarm
 
         tr = simulate_trace(self.scene, kind, start, goal, self.mv, cr=self.cr, av=self.av, depth_m=self.depth_m,
@@ -134,4 +138,4 @@ class SimWorld:
                                        float(s[np.argmax(touching)]) if touching.any() else None, xy))
         return RakeOutcome(penetrated=True, alarm=alarm, stop_xy=(float(xy[-1, 0]), float(xy[-1, 1])),
                            path_xy_samples=[(float(a), float(b)) for a, b in xy[idx]], collided=collided,
-                           heading=heading)
+                           heading=heading, alarm_margin=margin[0] if alarm and margin else None)
