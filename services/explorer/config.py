@@ -43,15 +43,15 @@ class ExplorerConfig:
     # but never confirms another wake alarm. 0 turns it off. docs/explorer.md, "Outline evidence".
     wake_lookback_m: float = 0.03
     wake_radius_m: float = 0.01
-    # Alarm confidence (planner.alarm_confidence; docs/explorer.md, "Alarm confidence"): each alarm's
-    # 7 weighs confidence x 7 in the outline (the map's EI and safety keep 7: it may be an object).
-    # A wake alarm's confidence; the detector's margin over its threshold at which an alarm is
-    # fully trusted (confidence falls to margin_floor at the threshold); the support (own confidence
-    # plus those of alarms from other directions that meet it) the outline needs.
-    wake_confidence: float = 0.35
+    # Alarm confidence (planner.alarm_confidence, outline_support; docs/explorer.md, "Alarm
+    # confidence"): a wake alarm's confidence; the detector's margin (score / threshold) at which an
+    # alarm is fully trusted, confidence falling to margin_floor at the threshold; the combined
+    # confidence, 1 - prod(1 - c), of agreeing alarms that the outline needs. The outline weighs
+    # each confirmed 7 by it; the map's EI and safety keep every 7 at full value (it may be an object).
+    wake_confidence: float = 0.5
     full_margin: float = 1.5
     margin_floor: float = 0.6
-    confirm_support: float = 1.25
+    confirm_support: float = 0.7
     explore_unconfirmed: bool = False   # rakes may explore into unconfirmed alarms (_Planner._refresh)
     confirm_radius_m: float = 0.08      # another alarm this close (m, one object's size) confirms ...
     confirm_angle_deg: float = 20.0     # ... if it approached at least this far from this one's heading

@@ -126,8 +126,8 @@ class _Planner:
         - a wake alarm (left_raked_ground): wake_confidence;
         - the wall: from 1 with the rod wall_influence_m from the container to wake_confidence at half
           that distance and closer (the wall's failure wedge loads the rod like an object).
-        The outline weighs each 7 by it and confirms an alarm by the summed confidence of the alarms
-        that agree with it (confirmed_presence); docs/explorer.md, "Alarm confidence"."""
+        The outline confirms an alarm and weighs its 7 by the combined confidence of the alarms that
+        agree with it (outline_support); docs/explorer.md, "Alarm confidence"."""
         c = self.config
         conf = 1.0
         m = outcome.alarm_margin
@@ -185,14 +185,19 @@ class _Planner:
         return self.wall_distance(xy) < self.config.wall_influence_m
 
     def confirmed_presence(self, points: list[XY] | None = None) -> list[int]:
-        """Indices of the presence points the outline uses. Alarm j agrees with alarm k when it
-        approached at least confirm_angle_deg away from k's heading and their presence points (the
-        sensed surfaces) or their outline points (`points`, default outline_points(): where each
-        puts the object) lie within confirm_radius_m: alarms from two sides of one object sense
-        surfaces far apart but put it in one place. k is confirmed when its confidence plus those
-        of the alarms agreeing with it reach confirm_support: a false alarm (a wake exit, a grain
-        burst) is not repeated from another direction, an object is; two unsure alarms (two wake
-        exits, a wake exit and a wall) do not make one sure one."""
+        """Indices of the presence points the outline uses (outline_support)."""
+        return sorted(self.outline_support(points))
+
+    def outline_support(self, points: list[XY] | None = None) -> dict[int, float]:
+        """Confirmed presence index -> the confidence the outline gives its 7. Alarm j agrees with
+        alarm k when it approached at least confirm_angle_deg away from k's heading and their
+        presence points (the sensed surfaces) or their outline points (`points`, default
+        outline_points(): where each puts the object) lie within confirm_radius_m: alarms from two
+        sides of one object sense surfaces far apart but put it in one place. k's support is the
+        chance that k or an alarm agreeing with it is an object, 1 - prod(1 - confidence), the
+        confidences taken as independent; k is confirmed if at least one alarm agrees and its support
+        reaches confirm_support. A false alarm (a wake exit, a grain burst) is not repeated from another
+        direction, an object is; unsure alarms that agree draw a weaker blob than sure ones."""
         c = self.config
         surface = self.map.presence_points
         conf = self.map.presence_confidence
@@ -202,11 +207,12 @@ class _Planner:
         def meet(k: int, j: int) -> bool:
             return (j != k and min(_dist(surface[k], surface[j]), _dist(inner[k], inner[j])) <= c.confirm_radius_m
                     and float(np.dot(self.alarm_headings[k], self.alarm_headings[j])) <= cos_min)
-        out = []
+        out = {}
         for k in range(len(surface)):
             agree = [j for j in range(len(surface)) if meet(k, j)]
-            if agree and conf[k] + sum(conf[j] for j in agree) >= c.confirm_support - 1e-9:
-                out.append(k)
+            support = 1.0 - (1.0 - conf[k]) * math.prod(1.0 - conf[j] for j in agree)
+            if agree and support >= c.confirm_support - 1e-9:
+                out[k] = support
         return out
 
     def outline_points(self) -> list[XY]:
@@ -238,10 +244,12 @@ class _Planner:
         return self._estimate()[1]
 
     def _estimate(self) -> tuple[list[int], np.ndarray]:
-        """(confirmed presence indices, outline mean), the outline points searched once."""
+        """(confirmed presence indices, outline mean), the outline points searched once; each
+        confirmed 7 weighs its support (outline_support)."""
         points = self.outline_points()
-        confirmed = self.confirmed_presence(points)
-        return confirmed, self.map.estimate_mean(confirmed, points)
+        support = self.outline_support(points)
+        weights = [support.get(k, 1.0) for k in range(len(points))]
+        return sorted(support), self.map.estimate_mean(sorted(support), points, weights)
 
     def outlines(self) -> list[np.ndarray]:
         return outlines(self.estimate_mean(), self.map.grid)

@@ -215,12 +215,13 @@ class PresenceMap:
         self.mean = np.asarray(mean).reshape(shape)
         self.var = (np.asarray(std) ** 2).reshape(shape)
 
-    def estimate_mean(self, keep_presence, points=None) -> np.ndarray:
+    def estimate_mean(self, keep_presence, points=None, weights=None) -> np.ndarray:
         """[ny, nx] posterior mean fitted on the thinned zeros and the presence points whose
         index (in `presence_points`) is in keep_presence; the kernel and noise of the map.
         `points` (one (x, y) per presence point, same order) places the 7s there instead. Each
         kept 7 enters as 7 x its confidence (add_presence): an unsure alarm draws a weaker blob,
-        one that reaches the outline level only where other evidence adds to it."""
+        one that reaches the outline level only where other evidence adds to it. `weights` (one
+        per presence point) replaces the confidences."""
         pts, y = self.observations()
         n_zero = int((y == ABSENCE).sum())
         if points is not None:
@@ -230,8 +231,10 @@ class PresenceMap:
             pts = np.vstack([pts[:n_zero], moved])
         keep = set(int(k) for k in keep_presence)
         rows = np.r_[np.arange(n_zero), [n_zero + k for k in range(len(self._presence)) if k in keep]].astype(int)
-        pts, y = pts[rows], y[rows] * np.r_[np.ones(n_zero), [self._confidence[k] for k in range(len(self._presence))
-                                                              if k in keep]]
+        w = self._confidence if weights is None else [float(v) for v in weights]
+        if len(w) != len(self._presence):
+            raise ValueError(f"{len(w)} weights for {len(self._presence)} presence points")
+        pts, y = pts[rows], y[rows] * np.r_[np.ones(n_zero), [w[k] for k in range(len(self._presence)) if k in keep]]
         if len(y) == 0 or not (y > 0).any():
             return np.zeros((self.grid.ny, self.grid.nx))
         c = self.config

@@ -171,30 +171,52 @@ def test_report_without_pending_rake_is_an_error():
         ex.report(RakeOutcome(True, False, (0.1, 0.1)))
 
 
-def test_an_alarm_just_past_raked_ground_is_a_wake_alarm_and_two_never_confirm_each_other():
+def test_an_alarm_just_past_raked_ground_is_a_wake_alarm_with_less_confidence():
     ex = make()
     first = ex.next_action()
     out, _ = alarm_at(first, 0.5)
     ex.report(out)
-    assert ex.wake_alarm == [False]
+    assert ex.wake_alarm == [False] and ex.map.presence_confidence == [1.0]
     # a rake whose rod ran along the first band in its last 3 cm: wake; one on fresh ground: not
     along_band = Rake(first.start, first.goal)
     stop = tuple(np.add(first.start, 0.3 * np.subtract(first.goal, first.start)))
     assert ex.left_raked_ground(along_band, RakeOutcome(True, True, stop, samples(first.start, stop)))
     fresh = Rake((0.40, 0.40), (0.40, 0.30))
     assert not ex.left_raked_ground(fresh, RakeOutcome(True, True, (0.40, 0.32), samples((0.40, 0.40), (0.40, 0.32))))
-    # confirmation: two alarms 90 degrees apart and 3 cm apart confirm, unless both are wake alarms
-    # (their confidences do not add up to the support the outline needs)
     w = ex.config.wake_confidence
     assert ex.alarm_confidence(RakeOutcome(True, True, (0.25, 0.25)), wake=True) == pytest.approx(w)
-    ex.map.add_presence((0.30, 0.30), confidence=w)
-    ex.map.add_presence((0.33, 0.30), confidence=w)
-    ex.alarm_stops += [(0.27, 0.30), (0.33, 0.27)]
-    ex.alarm_headings += [(1.0, 0.0), (0.0, 1.0)]
-    ex.wake_alarm += [True, True]
-    assert 1 not in ex.confirmed_presence() and 2 not in ex.confirmed_presence()
-    ex.map._confidence[2] = 1.0      # the second one on fresh ground
-    assert {1, 2} <= set(ex.confirmed_presence())
+
+
+def test_agreeing_alarms_confirm_by_their_combined_confidence_and_weigh_it_in_the_outline():
+    ex = make(container=((0.0, 0.49), (0.0, 0.47)))
+    c = ex.config
+    # two alarms 90 degrees apart, 3 cm apart: sure ones confirm at full weight
+    for k, (stop, u) in enumerate((((0.19, 0.25), (1.0, 0.0)), ((0.25, 0.19), (0.0, 1.0)))):
+        ex.map.add_presence(tuple(np.add(stop, np.multiply(u, 0.03))))
+        ex.alarm_stops.append(stop)
+        ex.alarm_headings.append(u)
+        ex.wake_alarm.append(False)
+    assert ex.outline_support() == {0: 1.0, 1: 1.0}
+    strong = ex.estimate_mean().max()
+    # two wake alarms: 1 - (1 - w)^2, a weaker blob
+    w = c.wake_confidence
+    ex.map._confidence[:] = [w, w]
+    both = 1 - (1 - w) ** 2
+    assert both >= c.confirm_support
+    assert ex.outline_support() == {0: pytest.approx(both), 1: pytest.approx(both)}
+    assert ex.estimate_mean().max() == pytest.approx(both * strong, rel=1e-6)
+    # a wake alarm and a sure one: full weight; two barely-above-threshold wall alarms: nothing
+    ex.map._confidence[:] = [w, 1.0]
+    assert ex.outline_support() == {0: 1.0, 1: 1.0}
+    ex.map._confidence[:] = [0.4, 0.4]
+    assert ex.confirmed_presence() == []
+    # one alarm alone is never confirmed, however sure
+    one = make()
+    one.map.add_presence((0.22, 0.25))
+    one.alarm_stops.append((0.19, 0.25))
+    one.alarm_headings.append((1.0, 0.0))
+    one.wake_alarm.append(False)
+    assert one.confirmed_presence() == []
 
 
 def test_alarm_confidence_from_the_detector_margin_the_wake_and_the_wall():
@@ -210,18 +232,6 @@ def test_alarm_confidence_from_the_detector_margin_the_wake_and_the_wall():
     assert conf((0.25, c.wall_influence_m / 2)) == pytest.approx(c.wake_confidence)
     assert c.wake_confidence < conf((0.25, 0.75 * c.wall_influence_m)) < 1.0
     assert conf((0.25, 0.01), margin=1.0, wake=True) == pytest.approx(c.margin_floor * c.wake_confidence ** 2)
-    # the outline weighs each 7 by its confidence: a confirmed pair of unsure alarms draws less
-    for k, (stop, u) in enumerate((((0.19, 0.25), (1.0, 0.0)), ((0.25, 0.19), (0.0, 1.0)))):
-        ex.map.add_presence(tuple(np.add(stop, np.multiply(u, 0.03))), confidence=1.0 if k == 0 else 0.5)
-        ex.alarm_stops.append(stop)
-        ex.alarm_headings.append(u)
-        ex.wake_alarm.append(False)
-    assert ex.confirmed_presence() == [0, 1]
-    strong = ex.estimate_mean().max()
-    ex.map._confidence[0] = 0.8
-    assert ex.confirmed_presence() == [0, 1] and ex.estimate_mean().max() < strong
-    ex.map._confidence[0] = 0.7          # 0.7 + 0.5 < confirm_support
-    assert ex.confirmed_presence() == []
 
 
 def test_the_outline_moves_confirmed_7s_past_the_sensed_surface_and_the_map_keeps_them_there():
