@@ -45,12 +45,14 @@ class ExplorerConfig:
     wake_radius_m: float = 0.01
     # Alarm confidence (planner.alarm_confidence, outline_support; docs/explorer.md, "Alarm
     # confidence"): a wake alarm's confidence; the detector's margin (score / threshold) at which an
-    # alarm is fully trusted, confidence falling to margin_floor at the threshold; the combined
-    # confidence, 1 - prod(1 - c), of agreeing alarms that the outline needs. The outline weighs
-    # each confirmed 7 by it; the map's EI and safety keep every 7 at full value (it may be an object).
+    # alarm is fully trusted, confidence falling to margin_floor at the threshold (1 = the margin is
+    # not used: at the stop it measured 1.01-1.31 on alarms 0-3 mm from the brick, so it says more
+    # about the stop rule than the object); the combined confidence, 1 - prod(1 - c), of agreeing
+    # alarms that the outline needs. The outline weighs each confirmed 7 by it; the map's EI and
+    # safety keep every 7 at full value (it may be an object).
     wake_confidence: float = 0.5
     full_margin: float = 1.5
-    margin_floor: float = 0.6
+    margin_floor: float = 1.0
     confirm_support: float = 0.7
     explore_unconfirmed: bool = False   # rakes may explore into unconfirmed alarms (_Planner._refresh)
     confirm_radius_m: float = 0.08      # another alarm this close (m, one object's size) confirms ...

@@ -220,8 +220,9 @@ def test_agreeing_alarms_confirm_by_their_combined_confidence_and_weigh_it_in_th
 
 
 def test_alarm_confidence_from_the_detector_margin_the_wake_and_the_wall():
-    ex = make(container=((0.0, 0.49), (0.0, 0.47)))
+    ex = make(container=((0.0, 0.49), (0.0, 0.47)), margin_floor=0.6)
     c = ex.config
+    assert make().alarm_confidence(RakeOutcome(True, True, (0.25, 0.25), alarm_margin=1.0), False) == 1.0
     mid = (0.25, 0.25)
     conf = lambda xy, margin=None, wake=False: ex.alarm_confidence(RakeOutcome(True, True, xy, alarm_margin=margin), wake)
     assert conf(mid) == 1.0 and conf(mid, margin=c.full_margin) == 1.0 and conf(mid, margin=3.0) == 1.0
