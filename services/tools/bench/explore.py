@@ -15,6 +15,9 @@ Rake settings: MV 0.2 (`--mv`), CR 2 cm, AV 1 cm, 4 cm deep (see services/explor
 not MV*); each rake's threshold keeps the calibrated per-rake false-alarm rate over its planned length
 (Calibration.detector_config(scored_span=...), as the detector service sets it).
 `--plots DIR` writes one Fig. 5-like PNG per run (final map, true outline dashed, paths dotted).
+`--seeds 0-7` (issue 16): sandbox_square and cassia_two_objects per seed (no random or empty beds),
+table scene -> seed -> {bpes, raster}, and `over_seeds`: per scene and checkpoint the median IoU of
+BPES and of the raster, BPES's worst seed, whether BPES is ahead, the collisions (docs/explorer.md).
 """
 from __future__ import annotations
 
