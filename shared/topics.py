@@ -120,7 +120,8 @@ _TOPICS: list[Topic] = [
           "simulator clock; every service follows it in the sim profile",
           publishers=("sim",)),
     Topic("flow_ack", "rover/flow/{consumer}", m.FlowAck, STREAM, 20.0, False, False,
-          "consumer progress on a stream, for back-pressure when faster than real time",
+          "consumer progress on a stream: back-pressure for a faster-than-real-time sim; the arm "
+          "driver's dead-man reads the detector's (samples it has not scored)",
           publishers=("ft_reader", "arm_driver", "jamming_detector", "logger")),
     # sensing and the arm
     Topic("wrench", "rover/ft/wrench", m.WrenchSample, STREAM, 62.5, True, True,

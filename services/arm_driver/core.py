@@ -36,7 +36,7 @@ from typing import Callable
 
 from services.arm_driver.backend import ArmBackend, ArmStatus
 from shared.clock import Clock, Rate
-from shared.messages import (Heartbeat, ProbeState, RakeCommand, RakeOutcome, RakeResult, RakeState,
+from shared.messages import (FlowAck, Heartbeat, ProbeState, RakeCommand, RakeOutcome, RakeResult, RakeState,
                              StopCommand, WrenchSample)
 from shared.trajectory import TrajectorySpec, waypoints
 
@@ -73,6 +73,10 @@ class DriverConfig:
     require_detector: bool = True
     force_deadline_s: float = 0.25
     detector_deadline_s: float = 1.5      # 3 periods of the registry's 2 Hz heartbeat
+    # The detector has scored nothing of the last this many force samples the driver has seen
+    # (its FlowAcks on the wrench stream): 1.5 s at 62.5 Hz. Once acks come, this (not the
+    # heartbeat's age) is the sim-time dead-man: it measures what matters, a detector keeping up.
+    detector_max_lag_samples: int = 94
     # The same two deadlines in wall time (None: as above). They matter only while sim time is held,
     # when the arm does not move either, so the sim profile sets them looser than its sim-time ones.
     force_deadline_wall_s: float | None = None
@@ -134,6 +138,8 @@ class ArmDriverCore:
         self.detector_seen_ns: int | None = None
         self.last_wrench_wall_ns: int | None = None
         self.detector_seen_wall_ns: int | None = None
+        self.last_wrench_seq: int | None = None
+        self.detector_acked_seq: int | None = None   # the last wrench sample the detector scored
         self.peers_gone: set[str] = set()      # liveliness: sources known dead until they return
         self.detector_ready = False
         self.calibration_rake = False   # the running rake is a calibration rake (no detector needed)
@@ -192,6 +198,7 @@ class ArmDriverCore:
     def on_wrench(self, w: WrenchSample) -> None:
         # A sample its reader marks invalid (frozen sensor, overload) is no evidence of a working
         # sensor: it does not refresh the stale-force deadline; the cap still applies to it.
+        self.last_wrench_seq = w.sensor_seq
         if w.header.valid:
             self.last_wrench_ns = _fresher(self.clock.now_ns(), w.sample_ns)
             self.last_wrench_wall_ns = self.wall_ns()
@@ -211,6 +218,18 @@ class ArmDriverCore:
             self.detector_seen_wall_ns = self.wall_ns()
             self.detector_ready = hb.ready
 
+    def on_detector_ack(self, ack: FlowAck) -> None:
+        if ack.consumer == DETECTOR_SERVICE and ack.stream == "wrench":
+            self.detector_acked_seq = ack.last_seq
+
+    def detector_lag(self) -> int | None:
+        """Force samples seen here that the detector has not scored (None: no acks, or the sensor's
+        numbering restarted and the detector has not acked the new one yet)."""
+        if self.detector_acked_seq is None or self.last_wrench_seq is None:
+            return None
+        lag = self.last_wrench_seq - self.detector_acked_seq
+        return lag if lag >= 0 else None
+
     def on_peer_liveliness(self, service: str, alive: bool) -> None:
         """A liveliness token of a source came or went: a dead source halts the rake at once."""
         if alive:
@@ -228,9 +247,20 @@ class ArmDriverCore:
 
     def _detector_missing(self) -> bool:
         c = self.config
-        return DETECTOR_SERVICE in self.peers_gone or self._expired(
+        if DETECTOR_SERVICE in self.peers_gone or self._detector_behind():
+            return True
+        if self.clock.is_sim and self.detector_acked_seq is not None:
+            # Sim time is gated on the detector's acks, so its progress is the sim-time check; the
+            # heartbeat's age counts in wall time only (a loaded machine delays heartbeats and ticks).
+            wall = c.detector_deadline_s if c.detector_deadline_wall_s is None else c.detector_deadline_wall_s
+            return self.detector_seen_wall_ns is None or self.wall_ns() - self.detector_seen_wall_ns > wall * 1e9
+        return self._expired(
             self.detector_seen_ns, self.detector_seen_wall_ns, c.detector_deadline_s, c.detector_deadline_wall_s,
             SIM_HEARTBEAT_WALL_GRACE_NS)
+
+    def _detector_behind(self) -> bool:
+        lag = self.detector_lag()
+        return lag is not None and lag > self.config.detector_max_lag_samples
 
     def _expired(self, seen_ns: int | None, seen_wall_ns: int | None, deadline_s: float,
                  wall_deadline_s: float | None, sim_grace_ns: int = SIM_STALE_WALL_GRACE_NS) -> bool:
@@ -245,6 +275,8 @@ class ArmDriverCore:
     def _detector_why(self) -> str:
         if self.detector_seen_ns is None:
             return "no heartbeat from jamming_detector"
+        if self._detector_behind():
+            return f"jamming_detector has not scored the last {self.detector_lag()} force samples"
         if DETECTOR_SERVICE in self.peers_gone:
             return "jamming_detector is gone (liveliness lost)"
         if self._detector_missing():
@@ -280,8 +312,13 @@ class ArmDriverCore:
             self._halt(RakeOutcome.STALE_FORCE, f"no force sample for > {c.force_deadline_s:g} s "
                        f"({self._ages(self.last_wrench_ns, self.last_wrench_wall_ns)})")
         elif c.require_detector and not self.calibration_rake and self._detector_missing():
-            self._halt(RakeOutcome.DETECTOR_DEADMAN, f"jamming_detector heartbeat missing for > "
-                       f"{c.detector_deadline_s:g} s ({self._ages(self.detector_seen_ns, self.detector_seen_wall_ns)})")
+            if self._detector_behind():
+                why = (f"jamming_detector has not scored the last {self.detector_lag()} force samples "
+                       f"(> {c.detector_max_lag_samples})")
+            else:
+                why = (f"jamming_detector heartbeat missing for > {c.detector_deadline_s:g} s "
+                       f"({self._ages(self.detector_seen_ns, self.detector_seen_wall_ns)})")
+            self._halt(RakeOutcome.DETECTOR_DEADMAN, why)
 
     # --- probe state ------------------------------------------------------------------------------------
     def _on_arm_status(self, st: ArmStatus) -> None:

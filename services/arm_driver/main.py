@@ -98,6 +98,8 @@ class ArmDriver(Service):
         self.bus.subscribe("wrench", on_wrench)
         self.bus.subscribe("heartbeat", lambda msg, _k: self.core.on_detector_heartbeat(msg),
                            service=DETECTOR_SERVICE)
+        # the detector's progress on the force stream: the dead-man that counts samples, not seconds
+        self.bus.subscribe("flow_ack", lambda msg, _k: self.core.on_detector_ack(msg), consumer=DETECTOR_SERVICE)
         self.bus.subscribe("rake_cmd", lambda msg, _k: self.core.on_rake_cmd(msg))
         for peer in (FORCE_SERVICE, DETECTOR_SERVICE):   # a dead source halts the rake at once
             key = f"{LIVELINESS_PREFIX}/{peer}"

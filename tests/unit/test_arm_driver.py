@@ -17,7 +17,7 @@ from services.sim.hardware import SimArmController
 from services.arm_driver.backend import SimArmBackend
 from shared.bus import FakeNetwork
 from shared.clock import ManualClock
-from shared.messages import (ArmHwState, Heartbeat, RakeCommand, RakeOutcome, RakeState, StopCommand,
+from shared.messages import (ArmHwState, FlowAck, Heartbeat, RakeCommand, RakeOutcome, RakeState, StopCommand,
                              WrenchSample)
 
 DEADLINE_S = 20.0
@@ -352,3 +352,49 @@ def test_a_restarted_driver_retracts_a_probe_left_in_the_bed(rig):
     _wait(lambda: not rig.world.arm.buried and rig.world.arm.mode == "idle" and rig.world.arm.z >= 0,
           "the probe out of the bed")
     assert not fresh.clear_the_bed()     # nothing left to recover
+
+
+def _detector_core(wall):
+    clock = ManualClock(10_000_000_000)
+    core = ArmDriverCore(_QuietBackend(), clock, lambda _s: None, lambda _r: None,
+                         config=DriverConfig(detector_deadline_s=1.5, detector_deadline_wall_s=2.0),
+                         wall_ns=lambda: wall[0])
+    sample = dict(fx=0.5, fy=0, fz=0, tx=0, ty=0, tz=0, f_xy=0.5, tared=True)
+
+    def wrench(seq):
+        core.on_wrench(WrenchSample(sample_ns=clock.now_ns(), sensor_seq=seq, **sample))
+
+    def ack(seq):
+        core.on_detector_ack(FlowAck(consumer="jamming_detector", stream="wrench", last_seq=seq))
+    core.on_detector_heartbeat(Heartbeat(service="jamming_detector", pid=1, uptime_s=1.0, ready=True))
+    return core, clock, wrench, ack
+
+
+def test_a_detector_that_beats_but_scores_nothing_is_missing():
+    # Its heartbeat thread alive, its scoring stuck: the force stream runs on without it.
+    wall = [0]
+    core, clock, wrench, ack = _detector_core(wall)
+    wrench(10)
+    ack(10)
+    assert not core._detector_missing()
+    for seq in range(11, 200):
+        wrench(seq)
+    assert core._detector_missing() and "has not scored the last 189" in core._detector_why()
+    ack(196)                                        # caught up: alive again
+    assert not core._detector_missing()
+
+
+def test_on_a_sim_clock_a_detector_keeping_up_is_alive_though_its_heartbeat_is_late():
+    # Sim time is gated on the detector's acks; a loaded machine delays its heartbeat, which then
+    # counts in wall time only.
+    wall = [0]
+    core, clock, wrench, ack = _detector_core(wall)
+    for seq in range(1, 200):
+        clock.tick(1 / 62.5)
+        wrench(seq)
+        ack(seq)
+    assert clock.now_ns() - core.detector_seen_ns > 1.5e9       # 3.2 s of sim time since the heartbeat ...
+    wall[0] += 500_000_000
+    assert not core._detector_missing()                         # ... but half a wall second
+    wall[0] += 2_000_000_000
+    assert core._detector_missing()                             # 2.5 wall seconds: gone
