@@ -161,9 +161,7 @@ def run_live(cal_path: Path, cal, rakes: list[dict], mv: float, material: str, s
     try:
         with GraphSession(connect=graph.sup.endpoint_for("rover"), credentials=graph.credentials_for("rover"),
                           name="bench_falsealarm") as s:
-            rover = [p.name for p in graph.registry.for_profile("sim") if p.segment == "rover"]
-            s.wait_ready(rover, wall_s=180.0)
-            s.wait(s.detector_armed, None, "the detector to arm", wall_s=60.0)
+            s.wait_graph_armed(graph)
             info["startup_wall_s"] = round(time.monotonic() - t0, 1)
             sim0, wall0 = s.clock.now_ns(), time.monotonic()
             for r in rakes:

@@ -106,9 +106,7 @@ class FaultRig:
         self.pub_stop = s.bus.publisher("stop")
         self.pub_fault = s.bus.publisher("sim_fault")
         self.pub_clock = s.bus.publisher("clock")
-        rover = [p.name for p in self.graph.registry.for_profile("sim") if p.segment == "rover"]
-        s.wait_ready(rover, wall_s=wall_s)
-        s.wait(s.detector_armed, None, "the detector to arm", wall_s=wall_s)
+        s.wait_graph_armed(self.graph, wall_s=wall_s, armed_wall_s=wall_s)
         s.wait(lambda: "ground_station" in self.ground_hb, None, "the ground station", wall_s=wall_s)
         return time.monotonic() - t0
 

@@ -99,9 +99,7 @@ def _run_graph(speed: float, idle_s: float, rake_s: float) -> dict:
     try:
         with GraphSession(connect=graph.sup.endpoint_for("rover"), credentials=graph.credentials_for("rover"),
                           name="bench_graph") as s:
-            rover = [p.name for p in graph.registry.for_profile("sim") if p.segment == "rover"]
-            s.wait_ready(rover, wall_s=180.0)
-            s.wait(s.detector_armed, None, "the detector to arm", wall_s=60.0)
+            s.wait_graph_armed(graph)
             out["startup_wall_s"] = round(time.monotonic() - t_start, 1)
             out["idle"] = _measure(graph, s, idle_s, wall_limit_s=idle_s * 3 + 30)
             before = _losses(s)

@@ -61,6 +61,11 @@ class RakeRecord:
         return min((t[3] for t in self.truth), default=None)
 
 
+def rover_services(graph, profile: str = "sim") -> list[str]:
+    """The rover-segment services of a SupervisedGraph's profile: what a session waits for at start."""
+    return [p.name for p in graph.registry.for_profile(profile) if p.segment == "rover"]
+
+
 class GraphSession:
     """A client of a sim graph. Use as a context manager; `close()` never stops a graph it did not start."""
 
@@ -196,6 +201,11 @@ class GraphSession:
         def ready():
             return all(s in self.heartbeats for s in services) and self.clock.now_ns() > 0
         self.wait(ready, None, f"services {services}", wall_s=wall_s)
+
+    def wait_graph_armed(self, graph, wall_s: float = 180.0, armed_wall_s: float = 60.0) -> None:
+        """Every rover service of `graph` (a SupervisedGraph) heartbeating, then the detector armed."""
+        self.wait_ready(rover_services(graph), wall_s=wall_s)
+        self.wait(self.detector_armed, None, "the detector to arm", wall_s=armed_wall_s)
 
     def detector_armed(self) -> bool:
         hb = self.heartbeats.get("jamming_detector")

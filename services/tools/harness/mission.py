@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.tools.harness.harness import GraphSession, MissionError
+from services.tools.harness.harness import GraphSession, MissionError, rover_services
 from shared.procs import free_port, free_port_block, port_free
 from shared.messages import RakeOutcome
 
@@ -305,10 +305,10 @@ def run_demo(opts: DemoOptions) -> DemoResult:
             mission.session = session
             session.on_wait_tick = mission.progress_tick
             try:
-                rover_services = [p.name for p in graph.registry.for_profile("sim") if p.segment == "rover"]
+                rover = rover_services(graph)
                 with _phase(mission, "startup", t0=t_start):
-                    session.wait_ready(rover_services)
-                _say(f"all {len(rover_services)} rover services are up ({timings['startup']:.1f} s)")
+                    session.wait_ready(rover)
+                _say(f"all {len(rover)} rover services are up ({timings['startup']:.1f} s)")
                 with _phase(mission, "calibration"):
                     if opts.calibration is not None:
                         from services.jamming_detector.calibration import Calibration
