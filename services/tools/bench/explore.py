@@ -23,6 +23,7 @@ BPES and of the raster, BPES's worst seed, whether BPES is ahead, the collisions
 """
 from __future__ import annotations
 
+import json
 import math
 import os
 import sys
@@ -58,6 +59,9 @@ def bench_explore_arguments(parser) -> None:
     parser.add_argument("--calibration-dir", default="deploy/calibration")
     parser.add_argument("--mv", type=float, default=MV,
                         help=f"rake motion velocity (default {MV}; a calibrated row of the material's file)")
+    parser.add_argument("--rows", default=None, metavar="FILE.jsonl",
+                        help="append every finished run here and skip runs already in it (a long many-seed run "
+                             "survives an interruption; the figures come from all rows)")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -246,12 +250,25 @@ def bench_explore(args) -> dict:
             for n in (checkpoints if sc != EMPTY and not args.no_raster else []):
                 jobs.append({**base, "scene": sc, "planner": "raster", "checkpoints": [n]})
     t0 = time.perf_counter()
-    runs = []
-    with mp.get_context("spawn").Pool(max(1, min(args.workers, len(jobs)))) as pool:
-        for r in pool.imap_unordered(run_job, jobs):
-            print(f"[bench explore] seed {r['seed']} {r['scene']} {r['planner']} {r['slides']} slides: IoU {r['iou']} "
-                  f"collisions {r['collisions']} ({r['wall_s']} s)", file=sys.stderr, flush=True)
-            runs.append(r)
+    rows_path = getattr(args, "rows", None)
+    done = _read_runs(rows_path, jobs)
+    runs = list(done.values())
+    todo = [j for j in jobs if json.dumps(_job_key(j)) not in done]
+    key_of = {(j["seed"], j["scene"], j["planner"], _job_key(j)[3]): _job_key(j) for j in todo}
+    sink = open(rows_path, "a") if rows_path else None
+    try:
+        with mp.get_context("spawn").Pool(max(1, min(args.workers, len(todo) or 1))) as pool:
+            for r in pool.imap_unordered(run_job, todo):
+                print(f"[bench explore] seed {r['seed']} {r['scene']} {r['planner']} {r['slides']} slides: "
+                      f"IoU {r['iou']} collisions {r['collisions']} ({r['wall_s']} s)", file=sys.stderr, flush=True)
+                runs.append(r)
+                if sink is not None:
+                    key = key_of[(r["seed"], r["scene"], r["planner"], int(r["budget"]))]
+                    sink.write(json.dumps({"job": key, "run": r}) + "\n")
+                    sink.flush()
+    finally:
+        if sink is not None:
+            sink.close()
     runs.sort(key=lambda r: (r["seed"], r["scene"], r["planner"], r["budget"]))
     table = {}
     for r in runs:
@@ -277,6 +294,27 @@ def bench_explore(args) -> dict:
             "runs": runs, "wall_s": round(time.perf_counter() - t0, 1)}
     if args.seeds is not None:
         out["over_seeds"] = over_seeds(runs, checkpoints)
+    return out
+
+
+def _job_key(job: dict) -> list:
+    """What makes a run the same run: seed, scene, planner, slide budget, calibration folder and MV."""
+    budget = max(job["checkpoints"]) if "checkpoints" in job else job["budget"]
+    return [job["seed"], job["scene"], job["planner"], int(budget), str(job["calibration_dir"]), round(job["mv"], 6)]
+
+
+def _read_runs(path: str | None, jobs: list[dict]) -> dict[str, dict]:
+    """The finished runs of `--rows` that belong to this invocation's jobs (keyed by _job_key)."""
+    if not path or not os.path.isfile(path):
+        return {}
+    wanted = {json.dumps(_job_key(j)) for j in jobs}
+    out = {}
+    with open(path) as f:
+        for line in f:
+            if line.strip():
+                rec = json.loads(line)
+                if json.dumps(rec["job"]) in wanted:
+                    out[json.dumps(rec["job"])] = rec["run"]
     return out
 
 
