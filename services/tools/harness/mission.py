@@ -40,6 +40,11 @@ WALL_CLEARANCE_M = 0.05    # the failure wedge feels the container walls too
 # the deployed MV 0.7 row's is 6.04; the Fig. 4 rake at MV 0.7 reached the cylinder and all 4
 # exploration alarms fired 11-14 cm from the brick, at per-rake thresholds 3.03-3.18, giving 2
 # outlines on sand only). Calibrating enough through the graph would take ~4 min of sim time per MV.
+# quick: the "find it" mission surveys a 20 x 20 cm patch of the sandbox's search area (as an operator
+# would send the rover to a spot flagged by an earlier survey) instead of the whole 31 x 29 cm: the
+# full area took 3-13 slides (100-340 s wall), the critical path of the test suite. The whole area
+# stays the default mission and `grains bench explore` judges the planner on it.
+QUICK_PATCH = (0.17, 0.37, 0.15, 0.35)
 PLANET_DELAY = {"earth": "0.05", "moon": "moon", "mars": "mars-min"}   # one-way light delay of the link
 
 
@@ -251,6 +256,8 @@ class Mission:
         scene = load_scene(scene_name)
         sa, bed = scene.search_area, scene.bed
         bounds = (sa["x_min"], sa["x_max"], sa["y_min"], sa["y_max"])
+        if o.quick:
+            bounds = QUICK_PATCH
         slides = o.slides
         until = 1 if o.quick else 0      # quick: done at the first outline (a "find it" mission)
         _say(f"exploring {scene_name}: {'up to ' if until else ''}{slides} slides in x {bounds[0]:g}..{bounds[1]:g}, "
