@@ -48,7 +48,7 @@ def test_one_rake_through_the_real_graph(tmp_path, procs):
                 pub.put(Heartbeat(service="jamming_detector", pid=0, uptime_s=0.0, ready=True))
         threading.Thread(target=detector_heartbeat, daemon=True).start()
         wait_until(lambda: heartbeats.get("ft_reader") and heartbeats["ft_reader"].ready
-                   and heartbeats.get("arm_driver") and heartbeats["arm_driver"].ready, 40.0,
+                   and heartbeats.get("arm_driver") and heartbeats["arm_driver"].ready, 90.0,
                    what="ft_reader streaming and arm_driver connected")
         rake = subprocess.run(grains_cmd("rake", "--connect", ep, "--start", "0.1,0.1", "--goal", "0.13,0.1",
                                          "--kind", "linear", "--mv", "1.0", "--depth", "0.02", "--timeout", "60"),

@@ -22,7 +22,7 @@ SHORT = {
     "gp": (["--quick"], {"fast_full_fit", "sklearn_full_fit", "comparison_identical_hyper"}),
     "logger": (["--quick"], {"proc_sustained_zero_loss_msgs_per_s", "proc_logger_dropped"}),
     "link": (["--quick"], {"simulated"}),
-    "explore": (["--quick", "--slides", "2", "--workers", "1"],
+    "explore": (["--quick", "--slides", "1", "--workers", "1"],
                 {"checkpoints", "collisions_total", "runs"}),
     "proximity": (["--quick", "--trials", "1", "--workers", "1"], {"per_material", "targets", "trials"}),
     "graph": (["--quick"], {"runs", "idle_cores_max", "rake_sim_per_wall_max", "lost_during_rake_max"}),

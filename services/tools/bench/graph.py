@@ -19,6 +19,7 @@ from pathlib import Path
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 RAKE_START, RAKE_GOAL = (0.12, 0.32), (0.48, 0.32)     # an object-free lane of the sample container
+QUICK_RAKE_GOAL = (0.26, 0.32)     # --quick: 14 cm, enough for 5 s of raking (the rake runs to its end)
 # counters the services keep that say a sample was lost on the way (ft_reader, logger, sim)
 LOSS_COUNTERS = {"ft_reader": ("lost", "gaps", "incomplete", "out_of_order"), "logger": ("dropped",),
                  "sim": ("can_errors",), "jamming_detector": ("behind_stops",)}
@@ -75,7 +76,7 @@ def _losses(session) -> dict[str, float]:
     return out
 
 
-def _run_graph(speed: float, idle_s: float, rake_s: float) -> dict:
+def _run_graph(speed: float, idle_s: float, rake_s: float, goal=RAKE_GOAL) -> dict:
     from services.jamming_detector.calibration import Calibration
     from services.tools.harness.harness import GraphSession
     from services.supervisor.graph import SupervisedGraph
@@ -104,7 +105,7 @@ def _run_graph(speed: float, idle_s: float, rake_s: float) -> dict:
             out["idle"] = _measure(graph, s, idle_s, wall_limit_s=idle_s * 3 + 30)
             before = _losses(s)
             s._rake_seq += 1
-            cmd = RakeCommand(rake_id=s._rake_seq, start=RAKE_START, goal=RAKE_GOAL, kind="spiral", cr=cal.cr,
+            cmd = RakeCommand(rake_id=s._rake_seq, start=RAKE_START, goal=goal, kind="spiral", cr=cal.cr,
                               av=cal.av, mv=cal.mv_star, depth=0.04, purpose="survey", requester=s.bus.source)
             from services.tools.harness.harness import RakeRecord
             rec = RakeRecord(cmd)
@@ -133,9 +134,10 @@ def _run_graph(speed: float, idle_s: float, rake_s: float) -> dict:
 
 
 def bench_graph(args) -> dict:
+    goal = RAKE_GOAL
     if args.quick:
-        args.idle_s, args.rake_s, args.speeds = 5.0, 5.0, "0"
-    runs = [_run_graph(float(v), args.idle_s, args.rake_s) for v in args.speeds.split(",") if v.strip()]
+        args.idle_s, args.rake_s, args.speeds, goal = 5.0, 5.0, "0", QUICK_RAKE_GOAL
+    runs = [_run_graph(float(v), args.idle_s, args.rake_s, goal) for v in args.speeds.split(",") if v.strip()]
     res: dict = {"runs": runs}
     for r in runs:
         tag = "max" if r["speed"] == 0 else f"{r['speed']:g}x"

@@ -31,10 +31,10 @@ QUICK_ARGS: dict[str, list[str]] = {
     "sensor": ["--rate", "100", "--seconds", "1"],
     "stop": ["--stops", "20"],
     "bus": ["--trips", "200", "--stream-hz", "200", "--stream-s", "1"],
-    "gp": ["--windows", "500", "--n", "1"],
+    "gp": ["--windows", "300", "--n", "1", "--horizon", "200", "--fast-window", "500", "--sklearn-window", "300"],
     "logger": ["--core-messages", "2000", "--rates", "500", "--step-s", "1"],
     "link": ["--n", "40", "--real-n", "0"],
-    "falsealarm": ["--rakes", "2", "--length", "0.12"],
+    "falsealarm": ["--rakes", "1", "--length", "0.12"],
 }
 
 
