@@ -18,6 +18,7 @@ import argparse
 import logging
 import os
 import signal
+import sys
 import threading
 import time
 
@@ -28,6 +29,7 @@ from shared.messages import Heartbeat
 from shared.zenoh_config import Credentials, client_config, endpoint, DEFAULT_ROVER_PORT
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+SWITCH_INTERVAL_S = 0.0005     # the GIL hand-over interval of every service process (Python's default: 5 ms)
 log = logging.getLogger("grains")
 
 
@@ -152,6 +154,9 @@ def watch_parent(stop: threading.Event, period_s: float = 0.5) -> None:
 def run_service(service_cls: type[Service], argv: list[str] | None = None) -> int:
     args = common_parser(service_cls).parse_args(argv)
     name = args.instance
+    # A zenoh callback thread waits for the GIL while the service's own thread runs Python: at the
+    # default 5 ms that wait is most of a hop's latency on the flow-control round trip (docs/graph.md).
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     logging.basicConfig(level=args.log_level.upper(),
                         format=f"%(asctime)s {name} %(levelname)s %(message)s")
     stop = threading.Event()
