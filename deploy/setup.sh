@@ -9,6 +9,13 @@ if [[ ! -x .venv/bin/python ]]; then
 fi
 stamp=.venv/.grains-installed
 if [[ ! -f $stamp || pyproject.toml -nt $stamp ]]; then
-  .venv/bin/python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
+  # uv (Astral's installer) puts the same wheels in place in ~10 s where pip takes ~50 s, most of the
+  # suite's set-up on a fresh clone (issue 12); pip does it alone when uv cannot be had.
+  if .venv/bin/python -m pip install --quiet --disable-pip-version-check 'uv>=0.5' >/dev/null 2>&1 \
+      && .venv/bin/uv pip install --quiet --native-tls --python .venv/bin/python -e '.[dev]'; then
+    :
+  else
+    .venv/bin/python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
+  fi
   touch "$stamp"
 fi
