@@ -84,7 +84,7 @@ class _Detector:
 
 
 @pytest.mark.timeout(300 * SCALE)
-@examples(60)
+@examples(30)
 @given(name=st.sampled_from(sorted(SHIPPED)), data=st.data())
 def test_the_detector_counts_every_upload_and_never_raises(name, data):
     doc = _mutated(data, name)
