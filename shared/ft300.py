@@ -4,6 +4,8 @@ the decoder of ft_reader. One codec, so the two ends can never disagree about th
   FtCanEncoder   one F/T reading -> FT_FORCE, FT_TORQUE, FT_STAMP frames
   FrameDecoder   frames -> one RawSample per complete triple; unwraps the 16-bit counter and the
                  32-bit sensor clock, counts gaps, reordering and bad frames
+  FtConfigCodec  FT_CONFIG, the one frame the other way (ft_reader -> sensor): the output-rate
+                 divisor (1 = full rate), encoded by ft_reader and decoded by the sensor (the sim)
 """
 from __future__ import annotations
 
@@ -20,6 +22,7 @@ TORQUE_FULL_SCALE_NM = 32.767
 SEQ_MODULO = 1 << 16
 SENSOR_TIME_MODULO_US = 1 << 32
 TIME_MODULO_US = SENSOR_TIME_MODULO_US
+MAX_RATE_DIVISOR = 255          # FT_CONFIG RateDivisor is 8 bits
 REORDER_WINDOW = 64             # a sample at most this far behind the newest is late (dropped), not a reset
 
 
@@ -44,6 +47,32 @@ class FtCanEncoder:
                                 "Overload": int(overload), "Reserved": 0})
         return [can.Message(arbitration_id=m.frame_id, data=d, is_extended_id=False)
                 for m, d in ((self.force, f), (self.torque, t), (self.stamp, st))]
+
+
+class FtConfigCodec:
+    """FT_CONFIG (shared/ft300.dbc): one sample every `divisor` sensor periods, 1 = full rate."""
+
+    def __init__(self, dbc_path: Path = DBC_PATH):
+        db = cantools.database.load_file(str(dbc_path))
+        self.config = db.get_message_by_name("FT_CONFIG")
+        self.frame_id = self.config.frame_id
+
+    def encode(self, divisor: int) -> can.Message:
+        d = int(divisor)
+        if not 1 <= d <= MAX_RATE_DIVISOR:
+            raise ValueError(f"rate divisor must be in [1, {MAX_RATE_DIVISOR}], got {divisor!r}")
+        data = self.config.encode({"RateDivisor": d, "CfgReserved": 0})
+        return can.Message(arbitration_id=self.frame_id, data=data, is_extended_id=False)
+
+    def decode(self, arbitration_id: int, data: bytes) -> int | None:
+        """The divisor of an FT_CONFIG frame; None for any other or a malformed frame (0 reads as 1)."""
+        if arbitration_id != self.frame_id:
+            return None
+        try:
+            sig = self.config.decode(bytes(data), decode_choices=False, scaling=False)
+        except Exception:  # cantools raises several types on a malformed payload
+            return None
+        return max(1, int(sig["RateDivisor"]))
 
 
 @dataclass(frozen=True)
@@ -76,6 +105,7 @@ class DecoderStats:
     bad_frames: int = 0         # undecodable or unknown frames
     incomplete: int = 0         # samples dropped because a frame of them went missing
     resets: int = 0             # the counter jumped far back: a sensor restart, decoding starts over
+    config_frames: int = 0      # FT_CONFIG frames (another reader's, to the sensor): not samples, not bad
 
 
 class FrameDecoder:
@@ -85,6 +115,7 @@ class FrameDecoder:
         self._torque = db.get_message_by_name("FT_TORQUE")
         self._stamp = db.get_message_by_name("FT_STAMP")
         self._by_id = {m.frame_id: m for m in (self._force, self._torque, self._stamp)}
+        self._config_id = db.get_message_by_name("FT_CONFIG").frame_id
         self.stats = DecoderStats()
         self._parts: dict[int, dict] = {}         # raw seq -> decoded signals so far
         self._last_seq: int | None = None
@@ -94,6 +125,9 @@ class FrameDecoder:
         """One CAN frame in; a complete sample out when its FT_STAMP frame arrives."""
         msg = self._by_id.get(arbitration_id)
         if msg is None:
+            if arbitration_id == self._config_id:
+                self.stats.config_frames += 1
+                return None
             self.stats.bad_frames += 1
             return None
         try:

@@ -15,14 +15,19 @@ service clock. Pieces:
                  stuck sensor or a stuck bus driver: a live FT300 always shows noise in some channel).
   Tare           the bias is the mean of the last N samples taken before the rake's motion began
                  (the arm driver holds the probe still at depth before raking for that purpose).
+  RatePolicy     the sensor's output rate (FT_CONFIG's divisor): full rate at once whenever the
+                 probe is not at rest, the rest divisor once it has rested for `hold_s`; and the
+                 staleness threshold that goes with the rate in effect.
 """
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from shared.messages import RakeState
 from shared.ft300 import (DBC_PATH, SEQ_MODULO, TIME_MODULO_US, DecoderStats, FrameDecoder,  # noqa: F401 (re-exported)
                           RawSample, unwrap)
 
@@ -113,3 +118,79 @@ class Tare:
     @property
     def tared(self) -> bool:
         return self.bias is not None
+
+
+REST_STATES = (RakeState.IDLE, RakeState.STOPPED, RakeState.FAULT)
+
+
+@dataclass
+class RatePolicy:
+    """Which output-rate divisor to ask of the sensor, when to send it, and the stale threshold.
+
+    At rest = the last ProbeState is idle, stopped or fault with |v_xy| <= `speed_eps_m_s`, and it
+    came no more than `probe_timeout_s` ago (no news of the probe: assume it moves). Not at rest ->
+    divisor 1 at once; at rest for `hold_s` on the service clock -> `rest_divisor`, so a rake's
+    penetration, the tare dwell before RAKING and the whole rake stream at full rate.
+    `due(now)` says what to send: the divisor on each change (and at the first call: the sensor may
+    still run a previous reader's divisor) and again every `repeat_s` (the sensor may have restarted).
+
+    The stale threshold follows the rate in effect: `stale_after_s` x divisor as soon as a slower
+    rate is asked for; after asking for full rate it stays loose until a sample actually comes
+    within 1.5 full periods (sensor clock) of the previous one. A sensor that ignores FT_CONFIG
+    streams at full rate throughout, so the threshold tightens at the first such pair."""
+    rest_divisor: int = 10
+    hold_s: float = 1.0
+    repeat_s: float = 2.0
+    speed_eps_m_s: float = 1e-4
+    probe_timeout_s: float = 2.0
+    full_period_s: float = 1 / 62.5
+    stale_after_s: float = 0.1
+    divisor: int = 1                 # what we ask of the sensor now
+    sent_ns: int | None = None       # when we last sent it
+    rest_since_ns: int | None = None
+    probe_ns: int | None = None      # when the last ProbeState came
+    loose: bool = True               # full rate asked for, not yet seen (or a slower rate asked)
+    changes: int = 0
+    _last_sensor_ns: int | None = None
+
+    def __post_init__(self):
+        if self.rest_divisor < 1:
+            raise ValueError("rest divisor must be >= 1")
+
+    def on_probe(self, state: RakeState, vx: float, vy: float, now_ns: int) -> None:
+        self.probe_ns = now_ns
+        still = state in REST_STATES and math.hypot(vx, vy) <= self.speed_eps_m_s
+        if not still:
+            self.rest_since_ns = None
+        elif self.rest_since_ns is None:
+            self.rest_since_ns = now_ns
+
+    def wanted(self, now_ns: int) -> int:
+        if self.rest_divisor == 1 or self.rest_since_ns is None or self.probe_ns is None:
+            return 1
+        if now_ns - self.probe_ns > self.probe_timeout_s * 1e9:
+            return 1
+        return self.rest_divisor if now_ns - self.rest_since_ns >= self.hold_s * 1e9 else 1
+
+    def due(self, now_ns: int) -> int | None:
+        """The divisor to send now, or None. Call it after every input and now and then."""
+        want = self.wanted(now_ns)
+        if want != self.divisor:
+            self.loose = True            # slower: loose at once; faster: loose until it shows
+            self.divisor = want
+            self.changes += 1
+        elif self.sent_ns is not None and now_ns - self.sent_ns < self.repeat_s * 1e9:
+            return None
+        self.sent_ns = now_ns
+        return self.divisor
+
+    def on_sample(self, sensor_ns: int) -> None:
+        prev, self._last_sensor_ns = self._last_sensor_ns, sensor_ns
+        if self.divisor == 1 and self.loose and prev is not None and \
+                0 < sensor_ns - prev <= 1.5 * self.full_period_s * 1e9:
+            self.loose = False
+
+    @property
+    def stale_s(self) -> float:
+        """The stale threshold in effect: never stale only because the sensor runs slow."""
+        return self.stale_after_s * max(self.divisor, self.rest_divisor if self.loose else 1)

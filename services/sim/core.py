@@ -49,6 +49,7 @@ MAX_SUBSTEP_M = 0.001               # physics substeps of <= 1 mm between sensor
 # At --speed 0 sim time races only while the arm moves; at rest it follows wall time, so a planner
 # that thinks for 2 s sees 2 s pass (not minutes), and an idle graph costs what it costs at 1x.
 REST_SPEED = 1.0
+MAX_RATE_DIVISOR = 255              # FT_CONFIG's 8-bit field
 MOVING_MODES = ("penetrating", "moving", "retracting")
 
 
@@ -63,6 +64,43 @@ class Settings:
     sensor_rate: float = 62.5         # F/T sample rate, Hz (<= 500)
     penetrate_speed: float = 0.02     # m/s
     retract_speed: float = 0.05       # m/s
+
+
+class SampleSchedule:
+    """When the F/T stand-in samples: every sensor period it steps the physics, and every
+    `divisor`-th period (FT_CONFIG from ft_reader; 1 = full rate) a sample goes out. Pure: sim time in.
+
+    A slower divisor lets the sample already due go out, then one every N periods; a faster one
+    makes the next sample due one full period after the change (the period grid restarts there),
+    never what is left of a rest period."""
+
+    def __init__(self, period_ns: int, t0_ns: int):
+        self.period_ns = period_ns
+        self.next_period_ns = t0_ns + period_ns     # the next sensor period (physics)
+        self.next_emit_ns = self.next_period_ns     # the next period whose sample goes out
+        self.divisor = 1
+
+    def period_due(self, t_ns: int) -> bool:
+        return t_ns >= self.next_period_ns
+
+    def emit_due(self, t_ns: int) -> bool:
+        return t_ns >= self.next_period_ns and t_ns >= self.next_emit_ns
+
+    def period_done(self, emitted: bool) -> None:
+        if emitted:
+            self.next_emit_ns = self.next_period_ns + self.divisor * self.period_ns
+        self.next_period_ns += self.period_ns
+
+    def set_divisor(self, divisor: int, t_ns: int) -> bool:
+        """Apply a divisor at sim time t_ns; True if it changed."""
+        if divisor == self.divisor:
+            return False
+        if divisor < self.divisor:
+            due = t_ns + self.period_ns
+            if due < self.next_emit_ns:
+                self.next_period_ns = self.next_emit_ns = due
+        self.divisor = divisor
+        return True
 
 
 @dataclass(frozen=True)
@@ -100,8 +138,12 @@ class SimCore:
         self._phys_xy: tuple[float, float] | None = None
         self._frozen_until = 0.0                 # wall monotonic: the sensor repeats itself until then
         self._last_measured = None
+        # The sensor's output-rate divisor from ft_reader's FT_CONFIG frame (on_rate_divisor, called by
+        # main.py's CAN reader thread); the loop hands it to its SampleSchedule.
+        self._requested_divisor = 1
+        self.schedule: SampleSchedule | None = None     # made by run()
         self.counters.update(sensor_samples=0, can_errors=0, flow_waits=0, flow_releases=0, halts=0, slips=0,
-                             frozen_sensor=0, driver_lost_halts=0)
+                             frozen_sensor=0, driver_lost_halts=0, rate_divisor=1, rate_changes=0)
 
     def on_world(self, cmd: SimWorldCommand) -> None:
         self.world_requests.append(cmd)
@@ -110,6 +152,16 @@ class SimCore:
         if cmd.kind == "freeze_sensor":
             log.warning("fault injected: the F/T sensor freezes for %.1f s", cmd.duration_s)
             self._frozen_until = time.monotonic() + cmd.duration_s
+
+    def on_rate_divisor(self, divisor: int) -> None:
+        """FT_CONFIG from the CAN bus (any thread): stream one sample every `divisor` periods."""
+        d = min(max(1, int(divisor)), MAX_RATE_DIVISOR)
+        if d == self._requested_divisor:
+            return                          # ft_reader repeats its frame now and then
+        self._requested_divisor = d
+        sched = self.schedule
+        if sched is None or d < sched.divisor:
+            self._wake.set()                # a faster rate takes effect now, not a rest period later
 
     def on_driver_liveliness(self, alive: bool) -> None:
         if alive or self.arm.mode not in MOVING_MODES:
@@ -160,7 +212,9 @@ class SimCore:
             self._last_state_wall = time.monotonic()
 
     # --- sensor and truth -----------------------------------------------------------------------------
-    def _sensor_sample(self, t_ns: int) -> None:
+    def _physics(self) -> tuple[np.ndarray, object]:
+        """One sensor period of the bed under the probe: (true wrench, truth or None). Runs every
+        sensor period whatever the output rate, so the physics does not depend on it."""
         x, y, vx, vy, buried = self.arm.motion()
         truth = None
         if buried:
@@ -178,6 +232,10 @@ class SimCore:
         else:
             self._phys_xy = None
             wrench = np.zeros(6)
+        return wrench, truth
+
+    def _sensor_sample(self, t_ns: int, physics: tuple[np.ndarray, object] | None = None) -> None:
+        wrench, truth = self._physics() if physics is None else physics
         self.sensor_seq += 1
         measured = self.sensor.measure(wrench, t_ns / 1e9)
         if self._last_measured is not None and time.monotonic() < self._frozen_until:
@@ -205,7 +263,8 @@ class SimCore:
         sensor_period_ns = int(round(1e9 / self.settings.sensor_rate))
         t = self.clock.now_ns()
         t_anchor, wall_anchor = t, time.monotonic()
-        next_sensor, last_tick_t, last_state_t = t + sensor_period_ns, t, t
+        self.schedule = sched = SampleSchedule(sensor_period_ns, t)
+        last_tick_t, last_state_t = t, t
         last_tick_wall = 0.0
         self._last_state_wall = 0.0
         self._publish_scene()
@@ -215,7 +274,7 @@ class SimCore:
             resting = self.arm.mode not in MOVING_MODES
             # At rest nothing moves between sensor samples: step straight to the next one (a command
             # wakes the wait early and the controller is back to 2 ms ticks on its next step).
-            t += max(CONTROL_DT_NS, next_sensor - t) if resting else CONTROL_DT_NS
+            t += max(CONTROL_DT_NS, sched.next_period_ns - t) if resting else CONTROL_DT_NS
             if speed == 0 and (REST_SPEED if resting else 0.0) != pace:
                 pace = REST_SPEED if resting else 0.0
                 t_anchor, wall_anchor = t, time.monotonic()
@@ -229,7 +288,13 @@ class SimCore:
                 elif lag < -0.1:            # overloaded: slip, never burst to catch up
                     t_anchor, wall_anchor = t, time.monotonic()
                     self.counters["slips"] += 1
-            if t >= next_sensor:
+            if self._requested_divisor != sched.divisor and sched.set_divisor(self._requested_divisor, t):
+                self.counters["rate_divisor"] = sched.divisor
+                self.counters["rate_changes"] += 1
+                log.info("F/T output: one sample every %d period(s), %.2f Hz", sched.divisor,
+                         self.settings.sensor_rate / sched.divisor)
+            emit = sched.emit_due(t)
+            if emit:
                 if not self.gate.wait_for(self.sensor_seq + 1, stop):
                     break
                 self.counters["flow_waits"] = self.gate.waits
@@ -238,9 +303,12 @@ class SimCore:
                 self.switch_world()
             self.clock.advance_to(t, pace)
             self.arm.tick(t)
-            if t >= next_sensor:
-                self._sensor_sample(t)
-                next_sensor += sensor_period_ns
+            if sched.period_due(t):
+                if emit:
+                    self._sensor_sample(t)
+                else:
+                    self._physics()             # a period whose sample the divisor skips
+                sched.period_done(emit)
             now = time.monotonic()
             state_period = STATE_REST_NS if resting else STATE_MOVING_NS
             if self.arm.changed.is_set() or (t - last_state_t >= state_period

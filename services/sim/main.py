@@ -8,7 +8,9 @@ It stands in for hardware and speaks as the hardware does:
                   (rover/alive/arm_driver: a dead driver, or the router between them gone)
   F/T sensor      three CAN frames per sample (shared/ft300.dbc) on a python-can bus, by default
                   the grains_loopback TCP hub; the sensor model and the physics run at the sensor
-                  rate (at most one sample per control tick, so <= 500 Hz)
+                  rate (at most one sample per control tick, so <= 500 Hz); a reader thread takes
+                  FT_CONFIG from that bus (ft_reader's output-rate divisor: at rest it asks for one
+                  sample in 10) and hands it to the core, as a real sensor would take it
   clock           owns the sim clock and publishes rover/clock (ClockTick) every 50 ms of sim time,
                   at most every 2 ms of wall time
   ground truth    sim/truth/probe (TruthSample) per sensor sample while the probe is in the bed,
@@ -32,6 +34,7 @@ import threading
 import can
 
 from shared.clock import ManualClock, SimClock
+from shared.ft300 import FtConfigCodec
 from shared.flow import FlowGate
 from shared.lifecycle import Service, run_service
 from shared.topics import LIVELINESS_PREFIX
@@ -41,6 +44,7 @@ log = logging.getLogger("grains.sim")
 
 RESUME_WAIT_S = 1.5                 # services heartbeat at least once a wall second
 RESUME_MARGIN_NS = 100_000_000      # start a little after the newest time any service saw
+CAN_RECV_TIMEOUT_S = 1.0            # the config reader's recv: wakes once a second when nothing comes
 
 
 class Sim(Service):
@@ -85,6 +89,8 @@ class Sim(Service):
                       send_frames=self._send_frames)
         self.core = core = SimCore(settings, self.clock, out, gate, self.counters)   # validates the settings
         self.canbus = can.Bus(interface=a.can_interface, channel=a.can_channel)
+        self._config_codec = FtConfigCodec()
+        self._can_reader = threading.Thread(target=self._read_config, name="can-config", daemon=True)
         bus.subscribe("arm_hw_cmd", lambda cmd, _k: core.on_cmd(cmd))
         bus.subscribe("sim_world", lambda cmd, _k: core.on_world(cmd))
         bus.subscribe("sim_fault", lambda cmd, _k: core.on_fault(cmd))
@@ -94,6 +100,24 @@ class Sim(Service):
         bus.liveliness_subscribe(f"{LIVELINESS_PREFIX}/arm_driver", lambda _key, alive: core.on_driver_liveliness(alive))
         for c in consumers:     # a dead consumer releases the gate at once
             bus.liveliness_subscribe(f"{LIVELINESS_PREFIX}/{c}", lambda _key, alive, c=c: gate.on_liveliness(c, alive))
+
+    def _read_config(self) -> None:
+        """The sensor's receive side: FT_CONFIG frames in (anything else on the bus is not for the
+        sensor). Blocks on recv, so it costs nothing between frames; close() unblocks it."""
+        while not self.stop.is_set():
+            try:
+                frame = self.canbus.recv(timeout=CAN_RECV_TIMEOUT_S)
+            except Exception as exc:     # python-can raises CanError; a bus shut down under us, OSError
+                if self.stop.is_set():
+                    return
+                log.error("CAN receive failed: %s", exc)
+                self.stop.wait(0.1)     # pacing a retry on a broken bus
+                continue
+            if frame is None or frame.is_error_frame:
+                continue
+            divisor = self._config_codec.decode(frame.arbitration_id, frame.data)
+            if divisor is not None:
+                self.core.on_rate_divisor(divisor)
 
     def _send_frames(self, frames) -> None:
         send_batch = getattr(self.canbus, "send_batch", None)     # grains_loopback: one write a sample
@@ -129,11 +153,15 @@ class Sim(Service):
             self.counters["resumed_at_s"] = round(newest[0] / 1e9, 3)
 
     def run(self) -> None:
+        self._can_reader.start()
         self._resume_graph_time()
         self.core.run(self.stop)
 
     def close(self) -> None:
-        self.canbus.shutdown()
+        self.stop.set()
+        self.canbus.shutdown()          # wakes the reader's recv
+        if self._can_reader.is_alive():
+            self._can_reader.join(timeout=CAN_RECV_TIMEOUT_S + 1.0)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -102,7 +102,8 @@ def reader():
     bus = net.bus("ft_reader", clock)
     stop = threading.Event()
     args = argparse.Namespace(can_interface="virtual", can_channel=f"ft{id(net)}", stale_after_s=0.1, frozen_after=16,
-                              tare_samples=4, flow_ack=True, ack_every=2)
+                              tare_samples=4, flow_ack=True, ack_every=2, rest_divisor=10, rest_hold_s=1.0,
+                              sensor_rate=62.5)
     svc = FtReader(bus, stop, args)
     svc.setup()
     sensor = can.Bus(interface="virtual", channel=args.can_channel)

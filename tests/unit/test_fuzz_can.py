@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from services.ft_reader.core import DecoderStats, FrameDecoder, SensorTimeMap, Tare
 from tests.fuzzing import examples
 
-FORCE, TORQUE, STAMP = 416, 417, 418
+FORCE, TORQUE, STAMP, CONFIG = 416, 417, 418, 419
 DECODER = FrameDecoder()
 
 ANY_FRAME = st.tuples(st.sampled_from([FORCE, TORQUE, STAMP]) | st.integers(0, 2**29 - 1), st.binary(max_size=64))
@@ -72,6 +72,7 @@ def _clone() -> FrameDecoder:
     """A fresh decoder sharing the parsed DBC (parsing it per example would dominate the run)."""
     d = object.__new__(FrameDecoder)
     d._force, d._torque, d._stamp, d._by_id = DECODER._force, DECODER._torque, DECODER._stamp, DECODER._by_id
+    d._config_id = DECODER._config_id
     d.stats, d._parts, d._last_seq, d._last_time_us = DecoderStats(), {}, None, None
     return d
 
@@ -80,7 +81,7 @@ def _clone() -> FrameDecoder:
 @given(frames=st.lists(ANY_FRAME, max_size=40))
 def test_arbitrary_frames_never_raise_and_are_counted(frames):
     dec, out = _feed_all(frames)
-    unknown = sum(1 for fid, _ in frames if fid not in (FORCE, TORQUE, STAMP))
+    unknown = sum(1 for fid, _ in frames if fid not in (FORCE, TORQUE, STAMP, CONFIG))
     assert dec.stats.bad_frames >= unknown
 
 
