@@ -2,8 +2,10 @@
 
 The sim (FlowGate below) never emits sample n while a declared consumer has
 acknowledged less than n - lag. A consumer calls `processed(seq)` after handling each sample and
-`tick()` now and then: it acks every `every` samples and, when idle, at least every `idle_s` wall
-seconds (so the sim learns that it is there, and where it is).
+`tick()` now and then: it acks every `every` samples, what it processed since its last ack once
+`idle_s` wall seconds have passed, and with nothing new every `keepalive_s` (so the sim learns that
+it is there, and where it is). An unchanged ack tells the gate nothing new (only progress refreshes
+a consumer there), so at the F/T rest rate (6.25 Hz) the 0.1 s repeats were more acks than samples.
 """
 from __future__ import annotations
 
@@ -17,9 +19,11 @@ log = logging.getLogger("grains.sim")
 
 
 class FlowAcker:
-    def __init__(self, bus, consumer: str, stream: str = "wrench", every: int = 4, idle_s: float = 0.1):
+    def __init__(self, bus, consumer: str, stream: str = "wrench", every: int = 4, idle_s: float = 0.1,
+                 keepalive_s: float = 1.0):
         self._pub = bus.publisher("flow_ack", consumer=consumer)
         self.consumer, self.stream, self.every, self.idle_s = consumer, stream, every, idle_s
+        self.keepalive_s = keepalive_s
         self.last_seq = 0
         self._acked = 0
         self._last_wall = 0.0
@@ -42,7 +46,9 @@ class FlowAcker:
             self._pub.put(FlowAck(consumer=self.consumer, stream=self.stream, last_seq=self.last_seq))
 
     def tick(self) -> None:
-        if time.monotonic() - self._last_wall >= self.idle_s:
+        with self._lock:
+            pending = self.last_seq != self._acked
+        if time.monotonic() - self._last_wall >= (self.idle_s if pending else self.keepalive_s):
             self.ack()
 
 

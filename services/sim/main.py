@@ -19,7 +19,8 @@ It stands in for hardware and speaks as the hardware does:
                   repeats the sensor's last reading for a while (a stuck sensor, counted frozen_sensor)
 Flow control: subscribes rover/flow/* (FlowAck). With `--flow-consumers a,b` the sim never emits
 sensor sample n while some listed consumer has acknowledged less than n - `--flow-lag` (a consumer
-that joins or restarts counts as caught up at that moment; consumers ack at least every 0.1 s); so
+that joins or restarts counts as caught up at that moment; consumers ack new progress within 0.1 s,
+and at least once a second); so
 `--speed 0` (as fast as possible) runs exactly as fast as the slowest consumer while the arm moves,
 and no sample is dropped for being too fast; while the arm is at rest it runs at 1x (REST_SPEED).
 `--speed N` paces sim time at N x wall time (it never bursts to catch up after an overload: it

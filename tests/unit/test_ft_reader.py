@@ -156,3 +156,35 @@ def test_service_gap_and_stale(reader):
     clock.tick(0.5)
     _wait(lambda: not svc.ready, "stale")
     assert svc.counters["stale_events"] == 1 and "no sample" in svc.detail
+
+
+def _configs(sensor, n, what):
+    """The next n FT_CONFIG divisors the reader sent to the sensor (bounded by the deadline)."""
+    from shared.ft300 import FtConfigCodec
+    codec, out = FtConfigCodec(), []
+    deadline = time.monotonic() + DEADLINE_S
+    while len(out) < n:
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        frame = sensor.recv(timeout=0.05)
+        d = codec.decode(frame.arbitration_id, frame.data) if frame is not None else None
+        if d is not None:
+            out.append(d)
+    return out
+
+
+def test_service_asks_for_the_rest_rate_after_the_hold_and_full_rate_at_once(reader):
+    net, clock, svc, sensor = reader
+    assert _configs(sensor, 1, "the first config") == [1]     # at start: full rate
+    arm = net.bus("arm_driver", clock).publisher("probe_state")
+    arm.put(ProbeState(x=0, y=0, z=0.01, state=RakeState.IDLE))
+    clock.tick(1.1)
+    arm.put(ProbeState(x=0, y=0, z=0.01, state=RakeState.IDLE))
+    assert _configs(sensor, 1, "the rest config") == [10]
+    _wait(lambda: svc.counters.get("rate_divisor") == 10, "the counters")
+    assert svc.stale.stale_after_s == pytest.approx(1.0)
+    arm.put(ProbeState(x=0, y=0, z=0.0, state=RakeState.PENETRATING, rake_id=1))
+    assert _configs(sensor, 1, "full rate again") == [1]
+    assert svc.stale.stale_after_s == pytest.approx(1.0)      # until full-rate samples show
+    _send(sensor, clock, 1, [0] * 6)
+    _send(sensor, clock, 2, [0] * 6)
+    _wait(lambda: svc.stale.stale_after_s == pytest.approx(0.1), "the tight threshold")
