@@ -125,7 +125,8 @@ _TOPICS: list[Topic] = [
           publishers=("ft_reader", "arm_driver", "jamming_detector", "logger")),
     # sensing and the arm
     Topic("wrench", "rover/ft/wrench", m.WrenchSample, STREAM, 62.5, True, True,
-          "tared 6-axis F/T samples from ft_reader",
+          "tared 6-axis F/T samples from ft_reader: 62.5 Hz while the probe moves (a rake, its tare "
+          "dwell, 1 s after it), 6.25 Hz at rest (ft_reader's FT_CONFIG rest divisor, docs/graph.md)",
           publishers=("ft_reader",)),
     Topic("probe_state", "rover/arm/state", m.ProbeState, STREAM, 100.0, True, False,
           "tool pose and raking state: the controller state at most every 10 ms, plus every transition",

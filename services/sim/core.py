@@ -2,7 +2,9 @@
 ground truth) over a granular bed, with the pacing and flow-control rules of services/sim/main.py.
 
 No bus, no zenoh, no CAN bus: main.py hands the core one publish function per output (`Outputs`,
-`send_frames` for the sensor's CAN frames) and the FlowGate; one thread runs `run(stop)`.
+`send_frames` for the sensor's CAN frames) and the FlowGate, and calls `on_rate_divisor` for each
+FT_CONFIG frame the sensor receives (SampleSchedule: one sample out every N sensor periods, the
+physics every period); one thread runs `run(stop)`.
 """
 from __future__ import annotations
 
@@ -234,8 +236,8 @@ class SimCore:
             wrench = np.zeros(6)
         return wrench, truth
 
-    def _sensor_sample(self, t_ns: int, physics: tuple[np.ndarray, object] | None = None) -> None:
-        wrench, truth = self._physics() if physics is None else physics
+    def _sensor_sample(self, t_ns: int) -> None:
+        wrench, truth = self._physics()
         self.sensor_seq += 1
         measured = self.sensor.measure(wrench, t_ns / 1e9)
         if self._last_measured is not None and time.monotonic() < self._frozen_until:
