@@ -9,8 +9,9 @@ Writes:     FT_CONFIG to the sensor (shared/ft300.dbc) on each rate change and e
             whenever the probe is not at rest, one sample in `--rest-divisor` (10: 6.25 Hz) after it
             has rested `--rest-hold-s`; a sensor that ignores the frame streams on at full rate
 Publishes:  rover/ft/wrench (WrenchSample) per sensor sample, in the sensor's rate;
-            rover/flow/ft_reader (FlowAck, with `--flow-ack`) every `--ack-every` samples and at
-            least every 0.1 s, so a faster-than-real-time simulator waits for it;
+            rover/flow/ft_reader (FlowAck, with `--flow-ack`) every `--ack-every` samples, newer
+            progress within 0.1 s and at least once a second, so a faster-than-real-time simulator
+            waits for it;
             heartbeat counters: samples, lost (counter gaps), gaps, bad_frames, incomplete,
             stale_events, tares, time_resyncs, frozen_samples, frozen_events; ready=False while no
             sample came for `--stale-after-s` on the service clock or while the sensor is frozen
@@ -25,9 +26,9 @@ import logging
 import math
 import sys
 
-import can
-
 import threading
+
+import can
 
 from services.ft_reader.core import FrameDecoder, FrozenMonitor, RatePolicy, SensorTimeMap, StaleMonitor, Tare
 from shared.ft300 import MAX_RATE_DIVISOR, FtConfigCodec
@@ -97,16 +98,18 @@ class FtReader(Service):
         self._rate_tick()       # a speed-up goes out now, from this thread
 
     def _rate_tick(self) -> None:
+        # Decide and send under one lock: a rest divisor decided by the loop must never go out
+        # after the speed-up the probe-state callback decided a moment later.
         with self._rate_lock:
             divisor = self.rate.due(self.clock.now_ns())
             self.stale.stale_after_s = self.rate.stale_s
-        if divisor is None:
-            return
-        try:
-            self.canbus.send(self._config_codec.encode(divisor))
-            self.config_sent += 1
-        except can.CanError as exc:         # the next repeat tries again
-            log.warning("cannot send FT_CONFIG (divisor %d): %s", divisor, exc)
+            if divisor is None:
+                return
+            try:
+                self.canbus.send(self._config_codec.encode(divisor))
+                self.config_sent += 1
+            except can.CanError as exc:         # the next repeat tries again
+                log.warning("cannot send FT_CONFIG (divisor %d): %s", divisor, exc)
 
     def _publish(self, raw) -> None:
         now = self.clock.now_ns()
