@@ -191,3 +191,36 @@ def scene_core():
         return None
     return SimCore(Settings(), ManualClock(0), Outputs(state=nop, clock=nop, truth=nop, scene=nop, send_frames=nop),
                    FlowGate([], 8, 3.0))
+
+
+def test_the_sim_takes_ft_config_from_its_can_bus_and_its_reader_stops_on_close():
+    import argparse
+    import threading
+    import time
+
+    import can
+
+    from services.sim.main import Sim
+    from shared.bus import FakeNetwork
+    from shared.clock import ManualClock
+
+    parser = argparse.ArgumentParser()
+    Sim.add_arguments(parser)
+    args = parser.parse_args(["--scene", "sample_container", "--can-interface", "virtual",
+                              "--can-channel", "ft-config-test"])
+    args.instance = "sim"
+    sim = Sim(FakeNetwork().bus("sim", ManualClock()), threading.Event(), args)
+    sim.setup()
+    reader = can.Bus(interface="virtual", channel="ft-config-test")
+    try:
+        sim._can_reader.start()
+        reader.send(can.Message(arbitration_id=0x7F0, data=bytes(8), is_extended_id=False))   # not for the sensor
+        reader.send(FtConfigCodec().encode(10))
+        deadline = time.monotonic() + 10.0
+        while sim.core._requested_divisor != 10:
+            assert time.monotonic() < deadline, "the sim never took the FT_CONFIG frame"
+            time.sleep(0.002)   # polling a condition against a deadline
+    finally:
+        sim.close()
+        reader.shutdown()
+    assert not sim._can_reader.is_alive()
