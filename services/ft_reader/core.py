@@ -37,15 +37,25 @@ class SensorTimeMap:
     resync_s: float = 0.5
     offset_ns: int | None = None
     resyncs: int = 0
+    last_bus_ns: int | None = None
 
     def to_bus_ns(self, sensor_ns: int, bus_now_ns: int) -> int:
         observed = bus_now_ns - sensor_ns           # true offset + this sample's transport latency
-        if self.offset_ns is None or abs(observed - self.offset_ns) > self.resync_s * 1e9:
-            if self.offset_ns is not None:
-                self.resyncs += 1
+        # Our clock stood still while the sensor's ran: a sim clock whose ClockTicks are late (they can
+        # come in a burst after the samples). Lowering the offset then would stamp every sample "now"
+        # (a fresh-clone suite under a CPU hog: 26 samples with one stamp, 1.26 s behind, and the arm
+        # driver halted on stale force); the sensor's own clock keeps them apart instead.
+        stood_still = self.last_bus_ns is not None and bus_now_ns <= self.last_bus_ns
+        self.last_bus_ns = bus_now_ns
+        if self.offset_ns is None:
             self.offset_ns = observed
-        else:
-            self.offset_ns = min(self.offset_ns, observed)   # the least delayed sample is the best estimate
+        elif observed > self.offset_ns + self.resync_s * 1e9:     # the sensor restarted (or we jumped ahead)
+            self.resyncs += 1
+            self.offset_ns = observed
+        elif observed < self.offset_ns and not stood_still:
+            if self.offset_ns - observed > self.resync_s * 1e9:
+                self.resyncs += 1
+            self.offset_ns = observed       # the least delayed sample is the best estimate
         return sensor_ns + self.offset_ns
 
 

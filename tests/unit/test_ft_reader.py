@@ -95,6 +95,23 @@ def test_time_map_resyncs_on_a_jump():
     assert tm.resyncs == 1
 
 
+
+def test_time_map_keeps_samples_apart_while_the_service_clock_stands_still():
+    # ClockTicks late (a sim clock under load): the reader's clock stays at 76.3 s while the sensor's
+    # samples, 16 ms apart, keep coming; they keep their own spacing instead of all being stamped 76.3 s
+    tm = SensorTimeMap(resync_s=0.5)
+    period = 16_000_000
+    assert tm.to_bus_ns(76_300_000_000, 76_301_000_000) == 76_301_000_000
+    stamps = [tm.to_bus_ns(76_300_000_000 + k * period, 76_301_000_000) for k in range(1, 80)]
+    assert all(b - a == period for a, b in zip(stamps, stamps[1:]))
+    assert stamps[0] == 76_301_000_000 + period and tm.resyncs == 0
+    # the late ticks arrive (3 ms of latency): the offset stays the least delay seen, 1 ms
+    assert tm.to_bus_ns(76_300_000_000 + 80 * period, 76_300_000_000 + 80 * period + 3_000_000) \
+        == 76_301_000_000 + 80 * period
+    # with a running clock a less delayed sample still lowers the offset (0.5 ms of latency now)
+    assert tm.to_bus_ns(76_300_000_000 + 81 * period, 76_300_000_000 + 81 * period + 500_000) \
+        == 76_300_500_000 + 81 * period
+
 @pytest.fixture
 def reader():
     net = FakeNetwork()
