@@ -98,10 +98,13 @@ class Bus:
         raise NotImplementedError
 
     # --- typed API ----------------------------------------------------------------------------
-    def publisher(self, topic: T.Topic | str, **parts: str) -> Publisher:
+    def publisher(self, topic: T.Topic | str, *, block: bool = False, **parts: str) -> Publisher:
+        """`block`: this publisher waits rather than drops under congestion, whatever the topic's QoS
+        says (a bag replay must deliver every message; the live rover may drop a stale status)."""
         t = _as_topic(topic)
         key = t.key(**parts)
-        sink, _handle = self._declare_publisher(key, t.qos)
+        qos = T.QoS(t.qos.priority, "block", t.qos.express) if block else t.qos
+        sink, _handle = self._declare_publisher(key, qos)
         return Publisher(self, t, key, sink)
 
     def subscribe(self, topic: T.Topic | str, callback: MessageCallback, **parts: str) -> object:

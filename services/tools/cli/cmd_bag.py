@@ -116,7 +116,9 @@ def run_replay(args) -> int:
             topic = T.topic_for_key(key)
             if topic is None:
                 raise CliError(f"recorded key {key!r} is not in the topic registry")
-            pub = publishers[key] = bus.publisher(topic, **bag.key_parts(topic, key))
+            # block: a replay delivers every recorded message, also of keys the rover lets drop
+            # (a CPU-hog suite run lost 4 of 115 at --rate 10)
+            pub = publishers[key] = bus.publisher(topic, block=True, **bag.key_parts(topic, key))
         pub.put_raw(payload)
 
     try:
