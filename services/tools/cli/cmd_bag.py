@@ -86,6 +86,9 @@ def parse_rate(text: str) -> float:
     return rate
 
 
+REPLAY_LINGER_S = 1.0
+
+
 def run_replay(args) -> int:
     import signal
     import threading
@@ -124,6 +127,9 @@ def run_replay(args) -> int:
     try:
         n = bag.replay(path, sink, rate=rate, topics=args.keys, stop=stop.is_set,
                        sleep=lambda dt: stop.wait(dt))
+        # zenoh has no flush: closing the session at once can drop what is still queued to send (a
+        # CPU-hog suite run received 111 and 113 of 115 at --rate 10); linger as a socket would
+        stop.wait(REPLAY_LINGER_S)
     finally:
         bus.close()
     print(f"replayed {n} messages from {path} at rate {args.rate}")
