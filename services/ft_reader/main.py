@@ -115,9 +115,8 @@ class FtReader(Service):
         now = self.clock.now_ns()
         sample_ns = self.timemap.to_bus_ns(raw.sensor_ns, now)
         self.stale.sample(now)
-        with self._rate_lock:
+        with self._rate_lock:       # the threshold follows in _rate_tick, right after this sample
             self.rate.on_sample(raw.sensor_ns)
-            self.stale.stale_after_s = self.rate.stale_s
         self._is_frozen = self.frozen.feed(raw.wrench)
         if not self._is_frozen:     # a stuck value must not become the bias either
             self.tare.record(sample_ns, raw.wrench)

@@ -22,6 +22,7 @@ from services.sim.ft_model import FTSensorModel
 from services.sim.hardware import FtCanEncoder, SimArmController
 from shared.clock import Clock
 from shared.flow import FlowGate
+from shared.ft300 import MAX_RATE_DIVISOR
 from services.sim.physics import GranularBed
 from services.sim.scene import load_scene
 from shared.messages import ArmHwCommand, ArmHwState, ClockTick, SceneTruth, SimWorldCommand, TruthSample
@@ -51,7 +52,6 @@ MAX_SUBSTEP_M = 0.001               # physics substeps of <= 1 mm between sensor
 # At --speed 0 sim time races only while the arm moves; at rest it follows wall time, so a planner
 # that thinks for 2 s sees 2 s pass (not minutes), and an idle graph costs what it costs at 1x.
 REST_SPEED = 1.0
-MAX_RATE_DIVISOR = 255              # FT_CONFIG's 8-bit field
 MOVING_MODES = ("penetrating", "moving", "retracting")
 
 
