@@ -49,9 +49,11 @@ def _as_topic(t: T.Topic | str) -> T.Topic:
 class Publisher:
     """Typed publisher for one key. `put` stamps the header; thread-safe."""
 
-    def __init__(self, bus: "Bus", topic: T.Topic, key: str, sink: Callable[[bytes], None]):
+    def __init__(self, bus: "Bus", topic: T.Topic, key: str, sink: Callable[[bytes], None],
+                 handle: object = None):
         self.bus, self.topic, self.key = bus, topic, key
         self._sink = sink
+        self._handle = handle
         self._seq = 0
         self._lock = threading.Lock()
 
@@ -72,6 +74,10 @@ class Publisher:
         """Forward an already-encoded message unchanged (relays: space link, bag replay)."""
         self._sink(payload)
         self.bus.stats.published[self.topic.name] += 1
+
+    def matched(self) -> bool | None:
+        """Whether the network knows a subscriber for this key now (None: the bus cannot tell)."""
+        return self.bus._matching(self._handle)
 
     def close(self) -> None:
         pass
@@ -97,6 +103,9 @@ class Bus:
     def _declare_subscriber(self, pattern: str, cb: RawCallback) -> object:
         raise NotImplementedError
 
+    def _matching(self, handle: object) -> bool | None:
+        return None
+
     # --- typed API ----------------------------------------------------------------------------
     def publisher(self, topic: T.Topic | str, *, block: bool = False, **parts: str) -> Publisher:
         """`block`: this publisher waits rather than drops under congestion, whatever the topic's QoS
@@ -104,8 +113,8 @@ class Bus:
         t = _as_topic(topic)
         key = t.key(**parts)
         qos = T.QoS(t.qos.priority, "block", t.qos.express) if block else t.qos
-        sink, _handle = self._declare_publisher(key, qos)
-        return Publisher(self, t, key, sink)
+        sink, handle = self._declare_publisher(key, qos)
+        return Publisher(self, t, key, sink, handle)
 
     def subscribe(self, topic: T.Topic | str, callback: MessageCallback, **parts: str) -> object:
         """Subscribe to a topic (all instances of a templated key unless `parts` pin them)."""
@@ -239,6 +248,9 @@ class ZenohBus(Bus):
     def _declare_publisher(self, key: str, qos: T.QoS):
         pub = self._keep(self.session.declare_publisher(key, **_zenoh_qos(qos)))
         return pub.put, pub
+
+    def _matching(self, handle: object) -> bool | None:
+        return handle.matching_status.matching if handle is not None else None
 
     def _declare_subscriber(self, pattern: str, cb: RawCallback):
         def on_sample(sample):

@@ -117,9 +117,16 @@ def test_replay_republishes_unchanged_payloads_in_order(procs, router, tmp_path)
             bus.subscribe_raw(t.pattern, on)
         rp = procs.start(grains_cmd("bag", "replay", str(rec.paths[0]), "--rate", "10", "--connect", router))
         assert rp.wait(30) == 0
-        assert done.wait(10), f"received {len(received)} of {len(records)}"
+        assert done.wait(10), f"received {len(received)} of {len(records)}; missing: {_missing(records, received)}"
     # byte-identical payloads, in order per key (zenoh may reorder across priorities, not within a key)
     assert _per_key(received) == _per_key(records)
+
+
+def _missing(records, received) -> list[str]:
+    """Which recorded messages never arrived, as key#index (index in that key's recorded order)."""
+    got = _per_key(received)
+    return [f"{key}#{i}" for key, payloads in _per_key(records).items()
+            for i, p in enumerate(payloads) if p not in got.get(key, [])]
 
 
 def _per_key(records):

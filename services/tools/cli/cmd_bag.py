@@ -87,6 +87,39 @@ def parse_rate(text: str) -> float:
 
 
 REPLAY_LINGER_S = 1.0
+REPLAY_MATCH_S = 2.0     # longest wait for the network to report the subscribers it knows of
+
+
+def _declare_replay_publishers(bus, path: str, keys) -> dict:
+    """One publisher per recorded key, all declared before the first message is sent: a publisher
+    declared at its key's first message can lose that message while its declaration travels."""
+    from shared import bag
+    from shared import topics as T
+
+    wanted = bag.key_filter(keys)
+    publishers = {}
+    for ch in bag.info(path).channels:
+        if not wanted(ch.key):
+            continue
+        topic = T.topic_for_key(ch.key)
+        if topic is None:
+            raise CliError(f"recorded key {ch.key!r} is not in the topic registry")
+        # block: a replay delivers every recorded message, also of keys the rover lets drop
+        # (a CPU-hog suite run lost 4 of 115 at --rate 10)
+        publishers[ch.key] = bus.publisher(topic, block=True, **bag.key_parts(topic, ch.key))
+    return publishers
+
+
+def _await_matching(publishers, stop, timeout_s: float = REPLAY_MATCH_S) -> None:
+    """Wait until every publisher has a matching subscriber, or `timeout_s`: keys nobody listens
+    to are replayed anyway (zenoh drops them at the source), so the wait is only bounded."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while not stop.is_set() and time.monotonic() < deadline:
+        if all(p.matched() is not False for p in publishers):
+            return
+        stop.wait(0.02)
 
 
 def run_replay(args) -> int:
@@ -94,7 +127,6 @@ def run_replay(args) -> int:
     import threading
 
     from shared import bag
-    from shared import topics as T
     from shared.bus import ZenohBus
     from shared.zenoh_config import DEFAULT_ROVER_PORT, client_config, endpoint
 
@@ -111,18 +143,15 @@ def run_replay(args) -> int:
         bus = ZenohBus(args.source, client_config(args.connect or endpoint(DEFAULT_ROVER_PORT)), retry_s=3.0)
     except ConnectionError as exc:
         raise CliError(str(exc)) from None
-    publishers = {}
+    try:
+        publishers = _declare_replay_publishers(bus, path, args.keys)
+        _await_matching(publishers.values(), stop)
+    except CliError:
+        bus.close()
+        raise
 
     def sink(key: str, payload: bytes) -> None:
-        pub = publishers.get(key)
-        if pub is None:
-            topic = T.topic_for_key(key)
-            if topic is None:
-                raise CliError(f"recorded key {key!r} is not in the topic registry")
-            # block: a replay delivers every recorded message, also of keys the rover lets drop
-            # (a CPU-hog suite run lost 4 of 115 at --rate 10)
-            pub = publishers[key] = bus.publisher(topic, block=True, **bag.key_parts(topic, key))
-        pub.put_raw(payload)
+        publishers[key].put_raw(payload)
 
     try:
         n = bag.replay(path, sink, rate=rate, topics=args.keys, stop=stop.is_set,
