@@ -128,8 +128,8 @@ _TOPICS: list[Topic] = [
           "tared 6-axis F/T samples from ft_reader: 62.5 Hz while the probe moves (a rake, its tare "
           "dwell, 1 s after it), 6.25 Hz at rest (ft_reader's FT_CONFIG rest divisor, docs/graph.md)",
           publishers=("ft_reader",)),
-    Topic("probe_state", "rover/arm/state", m.ProbeState, STREAM, 100.0, True, False,
-          "tool pose and raking state: the controller state at most every 10 ms, plus every transition",
+    Topic("probe_state", "rover/arm/state", m.ProbeState, STREAM, 50.0, True, False,
+          "tool pose and raking state: the controller state at most every 20 ms, plus every transition",
           publishers=("arm_driver",)),
     Topic("rake_cmd", "rover/arm/cmd/rake", m.RakeCommand, COMMAND, None, True, True,
           "rake commands to the arm driver",
@@ -144,8 +144,8 @@ _TOPICS: list[Topic] = [
     Topic("arm_hw_cmd", "rover/hw/arm/cmd", m.ArmHwCommand, CRITICAL, None, False, False,
           "motion commands and halts to the arm controller (only arm_driver sends them)",
           publishers=("arm_driver",)),
-    Topic("arm_hw_state", "rover/hw/arm/state", m.ArmHwState, QoS("data_high", "block", False), 100.0,
-          False, False, "tool pose and controller mode every 5th 500 Hz control tick while moving, 10 Hz at "
+    Topic("arm_hw_state", "rover/hw/arm/state", m.ArmHwState, QoS("data_high", "block", False), 50.0,
+          False, False, "tool pose and controller mode every 10th 500 Hz control tick while moving, 10 Hz at "
           "rest, at once on a halt or mode change (only arm_driver reads it)",
           publishers=("sim",)),
     # detection

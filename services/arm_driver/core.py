@@ -18,9 +18,9 @@ RakeResult. Any abort halts the backend at once, in the thread that detected it:
 Both clocks, because in the sim profile sim time can be held (flow control waits for a consumer):
 a dead or hung source must halt the arm in wall time whatever sim time does.
 The watchdogs run at `watchdog_hz` (100 Hz) on the service clock; the stop key and the force cap
-do not wait for them. ProbeState goes out at most every 10 ms of controller time while the arm
-moves (the sim's controller reports every 10 ms while moving: one probe state per report; a 500 Hz
-controller is decimated 5:1), every 100 ms at rest, and at once on every state transition.
+do not wait for them. ProbeState goes out at most every 20 ms of controller time while the arm
+moves (the sim's controller reports every 20 ms while moving: one probe state per report; a 500 Hz
+controller is decimated 10:1), every 100 ms at rest, and at once on every state transition.
 Halt latency (RakeResult.halt_latency_ns) is wall time from the abort to the controller's report
 that the halt took effect.
 """
@@ -44,7 +44,7 @@ log = logging.getLogger("grains.arm_driver")
 
 DETECTOR_SERVICE = "jamming_detector"
 FORCE_SERVICE = "ft_reader"
-PROBE_STATE_PERIOD_NS = 10_000_000     # 100 Hz on the public key while the arm moves ...
+PROBE_STATE_PERIOD_NS = 20_000_000     # 50 Hz on the public key while the arm moves ...
 PROBE_STATE_REST_NS = 100_000_000      # ... 10 Hz at rest (an idle graph must cost next to nothing)
 MOVING_MODES = ("penetrating", "moving", "retracting")
 # On a sim clock an input is stale only if nothing came for this long in wall time too: ClockTicks

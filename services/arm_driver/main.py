@@ -4,7 +4,7 @@ Subscribes: rover/arm/cmd/rake (RakeCommand), rover/arm/cmd/stop (StopCommand: t
             in the subscriber's own thread, before anything else), rover/ft/wrench (WrenchSample:
             force freshness and the hard force cap), rover/health/jamming_detector (Heartbeat:
             armed? alive? -> refuse / dead-man halt)
-Publishes:  rover/arm/state (ProbeState, at most 100 Hz of the controller's state reports, and
+Publishes:  rover/arm/state (ProbeState, at most 50 Hz of the controller's state reports, and
             every transition), rover/arm/result (RakeResult, one per command)
 Arm link:   `--backend sim` talks to the simulator's controller over rover/hw/arm/{cmd,state}
             (services.arm_driver.backend.SimArmBackend); `--backend ur` drives a UR e-Series arm through
