@@ -60,10 +60,13 @@ class FlowGate:
     it (hung, restarted and not acking, or acking on but waiting for samples that were lost on the
     way, e.g. while the CAN hub was down) is released then; a released consumer rejoins, caught up,
     with its first ack that differs from where it stood (it moved on, or restarted from 0).
+    A consumer that says it is busy (FlowAck.busy: alive, holding its acks for work that needs no
+    more samples) is not released for standing still while it keeps saying so, for at most
+    `busy_max_s` since its ack last moved on: a first GP fit under a CPU hog took more than 3 s.
     """
 
     def __init__(self, consumers: list[str], lag: int, release_s: float = 3.0, monotonic=time.monotonic,
-                 upstream: str | None = None):
+                 upstream: str | None = None, busy_max_s: float = 60.0):
         """`upstream`: the consumer the others see the stream through (ft_reader: the rest read its
         wrench samples). When it is released they are too: without it their acks cannot move on."""
         self._now = monotonic
@@ -71,6 +74,8 @@ class FlowGate:
         self.consumers = consumers
         self.lag = lag
         self.release_s = release_s
+        self.busy_max_s = busy_max_s
+        self._busy_wall: dict[str, float] = {}      # when it last said it is busy
         self.acks = {c: 0 for c in consumers}
         self._joined: set[str] = set()
         self._released: set[str] = set()
@@ -97,10 +102,14 @@ class FlowGate:
                     if other != consumer:
                         self._release(other, f"{consumer}, whose stream it reads, is released")
 
-    def on_ack(self, consumer: str, last_seq: int) -> None:
+    def on_ack(self, consumer: str, last_seq: int, busy: bool = False) -> None:
         if consumer not in self.acks:
             return
         with self._cond:
+            if busy:
+                self._busy_wall[consumer] = self._now()
+            else:
+                self._busy_wall.pop(consumer, None)
             before = self.acks[consumer]
             if consumer in self._released:
                 if last_seq == self._last_raw[consumer] and last_seq != 0:
@@ -121,6 +130,11 @@ class FlowGate:
                 self._last_ack_wall[consumer] = self._now()
             self._cond.notify_all()
 
+    def _busy(self, consumer: str, now: float) -> bool:
+        said = self._busy_wall.get(consumer)
+        return (said is not None and now - said <= self.release_s
+                and now - self._last_ack_wall[consumer] <= self.busy_max_s)
+
     def wait_for(self, seq: int, stop: threading.Event) -> bool:
         if not self.consumers:
             return True
@@ -137,6 +151,8 @@ class FlowGate:
                 if waited_since is None:
                     waited_since, self.waits = now, self.waits + 1
                 for c in slow:
+                    if self._busy(c, now):
+                        continue
                     if now - max(waited_since, self._last_ack_wall[c]) > self.release_s:
                         self._release(c, f"its ack has not moved on for {self.release_s:g} s of wall time "
                                          f"(hung, or waiting for lost samples?)")

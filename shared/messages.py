@@ -73,6 +73,9 @@ class FlowAck(Message):
     consumer: str
     stream: str                     # registry topic name, e.g. "wrench"
     last_seq: int
+    # Holding its acks on purpose and alive (the detector while the fit it needs is in flight): it
+    # moves on without more samples, so a flow gate must not release it for standing still.
+    busy: bool = False
 
 
 # --- sensing ------------------------------------------------------------------------------------

@@ -66,6 +66,7 @@ class JammingDetector(Service):
         self.beat_if_due()          # alive = keeping up with the force stream, whatever the CPU load
 
     def heartbeat(self):
+        self.core.keepalive()       # at least once a wall second, also while sim time is held
         self.ready, self.detail = self.core.armed, self.core.detail   # ready = armed
         return super().heartbeat()
 

@@ -374,6 +374,13 @@ class DetectorServiceCore:
         self._acked_seq = self._last_seq
         self.out.ack(FlowAck(consumer=CONSUMER, stream="wrench", last_seq=self._last_seq))
 
+    def keepalive(self) -> None:
+        """While acks are held for a fit in flight, say so (FlowAck.busy, at the acked seq): a held
+        sim sends no samples, and a gate that hears nothing for seconds takes us for hung."""
+        with self._lock:
+            if self._acks_held:
+                self.out.ack(FlowAck(consumer=CONSUMER, stream="wrench", last_seq=self._acked_seq, busy=True))
+
     # --- refit worker ------------------------------------------------------------------------------------------
     def run_refits(self, stop: threading.Event) -> None:
         while not stop.is_set():

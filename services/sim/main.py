@@ -95,7 +95,7 @@ class Sim(Service):
         bus.subscribe("arm_hw_cmd", lambda cmd, _k: core.on_cmd(cmd))
         bus.subscribe("sim_world", lambda cmd, _k: core.on_world(cmd))
         bus.subscribe("sim_fault", lambda cmd, _k: core.on_fault(cmd))
-        bus.subscribe("flow_ack", lambda ack, _k: gate.on_ack(ack.consumer, ack.last_seq))
+        bus.subscribe("flow_ack", lambda ack, _k: gate.on_ack(ack.consumer, ack.last_seq, ack.busy))
         # The controller's own watchdog (a UR stops when its RTDE control client goes away): the arm
         # driver's liveliness token gone (a dead driver, or our router gone) halts any motion.
         bus.liveliness_subscribe(f"{LIVELINESS_PREFIX}/arm_driver", lambda _key, alive: core.on_driver_liveliness(alive))

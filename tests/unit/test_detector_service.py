@@ -229,6 +229,38 @@ def test_fail_safe_stop_when_the_horizon_runs_out(harness):
         release.set()
 
 
+def test_held_acks_are_kept_alive_as_busy_at_the_acked_seq(harness):
+    """A held sim sends no samples: the heartbeat tells the flow gate the detector is busy, not hung."""
+    harness.start_rake(6)
+    x = trace(SKIP + WINDOW + 3 * HORIZON)
+    i = 0
+    while harness.svc.core.rake.detector.prediction is None:
+        harness.sample(float(x[i]), 6)
+        i += 1
+    det = harness.svc.core.rake.detector
+    release = threading.Event()
+    real_refit = det.refit
+
+    def stuck_refit(window):
+        release.wait(10.0)
+        return real_refit(window)
+
+    det.refit = stuck_refit
+    core = harness.svc.core
+    try:
+        harness.svc.heartbeat()
+        assert not any(a.busy for a in harness.net.messages("flow_ack"))     # nothing held yet
+        while not core._acks_held and not harness.net.messages("stop") and i < len(x):
+            harness.sample(float(x[i]), 6, wait_refit=False)
+            i += 1
+        assert core._acks_held
+        harness.svc.heartbeat()
+        ack = harness.net.messages("flow_ack")[-1]
+        assert ack.busy and ack.last_seq == core._acked_seq < core._last_seq
+    finally:
+        release.set()
+
+
 # --- calibration upload ------------------------------------------------------------------------------------
 def _upload(h: Harness, data: dict, material: str = "sand", upload_id: int = 1) -> None:
     h.net.bus("ground").publisher("calibration_cmd").put(

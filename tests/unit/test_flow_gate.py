@@ -105,3 +105,50 @@ def test_releasing_the_upstream_consumer_releases_those_that_read_its_stream():
     gate.on_liveliness("ft_reader", False)              # no more wrench samples for the detector either
     assert done.wait(5.0) and gate.releases == 2
     th.join(5.0)
+
+
+def test_a_busy_consumer_holds_the_sim_while_it_says_so_and_is_released_when_it_stops():
+    """The detector holds its acks while the first fit of a rake is in flight (nothing is scored
+    before it lands); under a CPU hog that took more than the 3 s release, and the released sim
+    raced the detector into the arm driver's dead-man."""
+    gate, wall = _gate(release_s=3.0)
+    gate.on_ack("detector", 0)
+    gate.on_ack("logger", 0)
+    gate.on_ack("logger", 100)
+    gate.on_ack("detector", 20)
+    done, stop, th = _waits_in_thread(gate, 50)
+    for _ in range(8):                                  # 8 s of wall time, busy every second
+        wall.t += 1.0
+        gate.on_ack("detector", 20, busy=True)
+    assert not done.wait(0.3) and gate.releases == 0
+    wall.t += 3.5                                       # silence: no longer busy, taken for hung
+    assert done.wait(5.0) and gate.releases == 1
+    th.join(5.0)
+
+
+def test_busy_is_honoured_for_at_most_busy_max_s():
+    wall = FakeWall()
+    gate = FlowGate(["detector", "logger"], lag=2, release_s=3.0, monotonic=wall, busy_max_s=10.0)
+    gate.on_ack("detector", 0)
+    gate.on_ack("logger", 0)
+    gate.on_ack("logger", 100)
+    gate.on_ack("detector", 20)
+    done, stop, th = _waits_in_thread(gate, 50)
+    for _ in range(12):
+        wall.t += 1.0
+        gate.on_ack("detector", 20, busy=True)          # busy for ever: a hung fit
+    assert done.wait(5.0) and gate.releases == 1
+    th.join(5.0)
+
+
+def test_a_busy_consumer_that_moves_on_is_an_ordinary_one_again():
+    gate, wall = _gate(release_s=3.0)
+    gate.on_ack("detector", 0)
+    gate.on_ack("logger", 0)
+    gate.on_ack("logger", 100)
+    gate.on_ack("detector", 20, busy=True)
+    gate.on_ack("detector", 30)                         # the fit landed: acks move on, not busy
+    done, stop, th = _waits_in_thread(gate, 50)
+    wall.t += 3.5
+    assert done.wait(5.0) and gate.releases == 1
+    th.join(5.0)
