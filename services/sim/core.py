@@ -37,6 +37,10 @@ CONTROL_DT_NS = 2_000_000           # 500 Hz controller
 # heartbeats 0.5 s) and stamp their data with it, which at rest (the tare dwell included) was already
 # at this resolution. The sim's own stamps (arm state, CAN frames) keep the 2 ms control tick.
 CLOCK_TICK_NS = 50_000_000
+# At rest every 100 ms: the tick was then the idle graph's biggest stream (15.6 per sim s to ten
+# subscribers); nothing at rest waits on less than 0.5 s, and a command moves the arm, which brings
+# the 50 ms tick back within one tick.
+CLOCK_TICK_REST_NS = 100_000_000
 CLOCK_TICK_MIN_WALL_S = 0.002
 STATE_MIN_WALL_S = 0.001            # arm state at most 1 kHz wall when faster than real time
 # The arm state goes out every 10th control tick while the arm moves (50 Hz, the arm driver's public
@@ -318,7 +322,8 @@ class SimCore:
                 self.arm.changed.clear()
                 self._publish_state()
                 last_state_t = t
-            if t - last_tick_t >= CLOCK_TICK_NS and now - last_tick_wall >= CLOCK_TICK_MIN_WALL_S:
+            tick_period = CLOCK_TICK_REST_NS if resting else CLOCK_TICK_NS
+            if t - last_tick_t >= tick_period and now - last_tick_wall >= CLOCK_TICK_MIN_WALL_S:
                 self.out.clock(ClockTick(sim_time_ns=t, speed=pace))
                 last_tick_t, last_tick_wall = t, now
             if now - last_scene_wall >= SCENE_REPEAT_WALL_S:
