@@ -221,6 +221,9 @@ class DetectorServiceCore:
                 self._start_rake(st)
             elif rake is not None and st.state in END_STATES and st.rake_id in (None, rake.rake_id):
                 self.rake = None
+                if self._acks_held:         # the sim may be held for a fit nobody needs now
+                    self._acks_held = False
+                    self._ack()
                 self._publish_rake_end(rake)
                 self._publish_status(rake)
 
@@ -378,8 +381,12 @@ class DetectorServiceCore:
         """While acks are held for a fit in flight, say so (FlowAck.busy, at the acked seq): a held
         sim sends no samples, and a gate that hears nothing for seconds takes us for hung."""
         with self._lock:
-            if self._acks_held:
+            if not self._acks_held:
+                return
+            if self._hold_acks(self.rake):
                 self.out.ack(FlowAck(consumer=CONSUMER, stream="wrench", last_seq=self._acked_seq, busy=True))
+            else:
+                self._ack()         # the rake ended or stopped meanwhile: nothing to hold the sim for
 
     # --- refit worker ------------------------------------------------------------------------------------------
     def run_refits(self, stop: threading.Event) -> None:

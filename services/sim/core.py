@@ -45,9 +45,9 @@ CLOCK_TICK_MIN_WALL_S = 0.002
 STATE_MIN_WALL_S = 0.001            # arm state at most 1 kHz wall when faster than real time
 # The arm state goes out every 10th control tick while the arm moves (50 Hz, the arm driver's public
 # probe state; at 500 Hz the state was the graph's biggest stream, and at 100 Hz the two arm states
-# were still half the messages of a rake: docs/graph.md), and at 10 Hz at rest (nothing changes then; the driver's probe state is 10 Hz at rest too):
-# an idle graph must cost next to nothing. A halt, a command or a mode change is reported at once
-# all the same.
+# were still half the messages of a rake: docs/graph.md), and at 10 Hz at rest (nothing changes
+# then; the driver's probe state is 10 Hz at rest too): an idle graph must cost next to nothing.
+# A halt, a command or a mode change is reported at once all the same.
 STATE_MOVING_NS = 20_000_000
 STATE_REST_NS = 100_000_000
 SCENE_REPEAT_WALL_S = 5.0

@@ -257,6 +257,13 @@ def test_held_acks_are_kept_alive_as_busy_at_the_acked_seq(harness):
         harness.svc.heartbeat()
         ack = harness.net.messages("flow_ack")[-1]
         assert ack.busy and ack.last_seq == core._acked_seq < core._last_seq
+        # the rake ends (an operator's stop, say) while the fit is in flight: the sim goes at once
+        harness.end_rake(6)
+        ack = harness.net.messages("flow_ack")[-1]
+        assert not ack.busy and ack.last_seq == core._last_seq and not core._acks_held
+        n = len(harness.net.messages("flow_ack"))
+        harness.svc.heartbeat()
+        assert len(harness.net.messages("flow_ack")) == n       # nothing held, nothing to say
     finally:
         release.set()
 
