@@ -15,6 +15,7 @@ like a dead service); run; then close the service, undeclare everything, close t
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import os
 import signal
@@ -154,6 +155,9 @@ def watch_parent(stop: threading.Event, period_s: float = 0.5) -> None:
 def run_service(service_cls: type[Service], argv: list[str] | None = None) -> int:
     args = common_parser(service_cls).parse_args(argv)
     name = args.instance
+    # SIGUSR1 writes every thread's stack to stderr (the service's log under `grains up`), also
+    # while the main thread is blocked in native code: how a test names where a graph got stuck.
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     # A zenoh callback thread waits for the GIL while the service's own thread runs Python: at the
     # default 5 ms that wait is most of a hop's latency on the flow-control round trip (docs/graph.md).
     sys.setswitchinterval(SWITCH_INTERVAL_S)

@@ -94,6 +94,30 @@ def pid_alive(pid: int) -> bool:
         return False
 
 
+def stacks_and_logs(pids: list[int], log_dir, wait_s: float = 5.0, tail_chars: int = 3000) -> str:
+    """For a failure message: SIGUSR1 to each pid (services dump every thread's stack to their log,
+    shared/lifecycle.py), then the tail of every log in `log_dir` once the dumps are written."""
+    import signal
+    from pathlib import Path
+
+    logs = sorted(Path(log_dir).glob("*.log"))
+    sizes = {p: p.stat().st_size for p in logs}
+    services = {"arm_driver", "explorer", "ft_reader", "ground_station", "jamming_detector", "logger", "sim",
+                "space_link", "summariser"}      # run_service registers the dump; to others SIGUSR1 is fatal
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                argv = f.read().decode(errors="replace").split("\0")
+            if any(a.startswith("services.") and a.split(".")[1] in services for a in argv):
+                os.kill(pid, signal.SIGUSR1)
+        except (FileNotFoundError, ProcessLookupError, IndexError):
+            pass
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline and not all(p.stat().st_size > sizes[p] for p in logs):
+        time.sleep(0.05)        # polling files for the dumps, bounded by the deadline
+    return "\n".join(f"--- {p.name} ---\n{p.read_text(errors='replace')[-tail_chars:]}" for p in logs)
+
+
 def children_of(pid: int) -> list[int]:
     out = []
     for entry in os.listdir("/proc"):

@@ -11,7 +11,8 @@ import pytest
 from shared.bus import ZenohBus
 from shared.messages import Heartbeat
 from shared.zenoh_config import client_config, endpoint
-from tests.helpers import children_of, free_port, free_port_pair, grains_cmd, pid_alive, registry_toml, wait_until
+from tests.helpers import (children_of, free_port, free_port_pair, grains_cmd, pid_alive, registry_toml,
+                           stacks_and_logs, wait_until)
 
 pytestmark = pytest.mark.integration
 
@@ -47,9 +48,13 @@ def test_one_rake_through_the_real_graph(tmp_path, procs):
             while not stop_hb.wait(0.1):
                 pub.put(Heartbeat(service="jamming_detector", pid=0, uptime_s=0.0, ready=True))
         threading.Thread(target=detector_heartbeat, daemon=True).start()
-        wait_until(lambda: heartbeats.get("ft_reader") and heartbeats["ft_reader"].ready
-                   and heartbeats.get("arm_driver") and heartbeats["arm_driver"].ready, 90.0,
-                   what="ft_reader streaming and arm_driver connected")
+        try:
+            wait_until(lambda: heartbeats.get("ft_reader") and heartbeats["ft_reader"].ready
+                       and heartbeats.get("arm_driver") and heartbeats["arm_driver"].ready, 90.0,
+                       what="ft_reader streaming and arm_driver connected")
+        except AssertionError as exc:
+            # once under a CPU hog the sim's log stayed empty for 90 s: say where every service is
+            raise AssertionError(f"{exc}\n{stacks_and_logs(children_of(up.pid), tmp_path / 'logs')}") from None
         rake = subprocess.run(grains_cmd("rake", "--connect", ep, "--start", "0.1,0.1", "--goal", "0.13,0.1",
                                          "--kind", "linear", "--mv", "1.0", "--depth", "0.02", "--timeout", "60"),
                               capture_output=True, text=True, timeout=90)
