@@ -191,22 +191,29 @@ def test_detector_resets_at_every_rake(harness):
     assert rake.detector.prediction is not None and rake.n_seen == SKIP + WINDOW + 30
 
 
-def test_fail_safe_stop_when_the_horizon_runs_out(harness):
-    harness.start_rake(5)
+def _first_prediction_then_stuck_refits(harness, rake_id: int):
+    """A rake fed until its first prediction landed, then every refit held until `release` is set
+    (a refit that does not land in time). Returns (trace, samples fed, release)."""
+    harness.start_rake(rake_id)
     x = trace(SKIP + WINDOW + 3 * HORIZON)
     i = 0
     while harness.svc.core.rake.detector.prediction is None:
-        harness.sample(float(x[i]), 5)
+        harness.sample(float(x[i]), rake_id)
         i += 1
     det = harness.svc.core.rake.detector
     release = threading.Event()
     real_refit = det.refit
 
-    def stuck_refit(window):          # a refit that does not land in time
+    def stuck_refit(window):
         release.wait(10.0)
         return real_refit(window)
 
     det.refit = stuck_refit
+    return x, i, release
+
+
+def test_fail_safe_stop_when_the_horizon_runs_out(harness):
+    x, i, release = _first_prediction_then_stuck_refits(harness, 5)
     try:
         acks_before = len(harness.net.messages("flow_ack"))
         while not harness.net.messages("stop") and i < len(x):
@@ -231,21 +238,7 @@ def test_fail_safe_stop_when_the_horizon_runs_out(harness):
 
 def test_held_acks_are_kept_alive_as_busy_at_the_acked_seq(harness):
     """A held sim sends no samples: the heartbeat tells the flow gate the detector is busy, not hung."""
-    harness.start_rake(6)
-    x = trace(SKIP + WINDOW + 3 * HORIZON)
-    i = 0
-    while harness.svc.core.rake.detector.prediction is None:
-        harness.sample(float(x[i]), 6)
-        i += 1
-    det = harness.svc.core.rake.detector
-    release = threading.Event()
-    real_refit = det.refit
-
-    def stuck_refit(window):
-        release.wait(10.0)
-        return real_refit(window)
-
-    det.refit = stuck_refit
+    x, i, release = _first_prediction_then_stuck_refits(harness, 6)
     core = harness.svc.core
     try:
         harness.svc.heartbeat()

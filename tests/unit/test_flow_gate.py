@@ -28,6 +28,15 @@ def _waits_in_thread(gate, seq):
     return done, stop, th
 
 
+def _detector_behind(gate, at: int = 20, busy: bool = False):
+    """Logger far ahead, the detector stuck at `at`; a thread waits for sample 50."""
+    gate.on_ack("detector", 0)
+    gate.on_ack("logger", 0)
+    gate.on_ack("logger", 100)
+    gate.on_ack("detector", at, busy=busy)
+    return _waits_in_thread(gate, 50)
+
+
 def test_the_gate_waits_for_the_slowest_consumer():
     gate, _ = _gate()
     gate.on_ack("detector", 0)
@@ -78,11 +87,7 @@ def test_a_consumer_that_acks_on_without_moving_on_is_released_and_rejoins_caugh
     """The samples it waits for were lost on the way (the CAN hub went down with its host): its
     idle acks keep repeating the same number. It must not hold the sim forever."""
     gate, wall = _gate(release_s=3.0)
-    gate.on_ack("detector", 0)
-    gate.on_ack("logger", 0)
-    gate.on_ack("logger", 100)
-    gate.on_ack("detector", 20)
-    done, stop, th = _waits_in_thread(gate, 50)
+    done, stop, th = _detector_behind(gate)
     for _ in range(5):
         wall.t += 1.0
         gate.on_ack("detector", 20)                     # alive, acking, stuck
@@ -112,11 +117,7 @@ def test_a_busy_consumer_holds_the_sim_while_it_says_so_and_is_released_when_it_
     before it lands); under a CPU hog that took more than the 3 s release, and the released sim
     raced the detector into the arm driver's dead-man."""
     gate, wall = _gate(release_s=3.0)
-    gate.on_ack("detector", 0)
-    gate.on_ack("logger", 0)
-    gate.on_ack("logger", 100)
-    gate.on_ack("detector", 20)
-    done, stop, th = _waits_in_thread(gate, 50)
+    done, stop, th = _detector_behind(gate)
     for _ in range(8):                                  # 8 s of wall time, busy every second
         wall.t += 1.0
         gate.on_ack("detector", 20, busy=True)
@@ -129,11 +130,7 @@ def test_a_busy_consumer_holds_the_sim_while_it_says_so_and_is_released_when_it_
 def test_busy_is_honoured_for_at_most_busy_max_s():
     wall = FakeWall()
     gate = FlowGate(["detector", "logger"], lag=2, release_s=3.0, monotonic=wall, busy_max_s=10.0)
-    gate.on_ack("detector", 0)
-    gate.on_ack("logger", 0)
-    gate.on_ack("logger", 100)
-    gate.on_ack("detector", 20)
-    done, stop, th = _waits_in_thread(gate, 50)
+    done, stop, th = _detector_behind(gate)
     for _ in range(12):
         wall.t += 1.0
         gate.on_ack("detector", 20, busy=True)          # busy for ever: a hung fit
@@ -143,12 +140,8 @@ def test_busy_is_honoured_for_at_most_busy_max_s():
 
 def test_a_busy_consumer_that_moves_on_is_an_ordinary_one_again():
     gate, wall = _gate(release_s=3.0)
-    gate.on_ack("detector", 0)
-    gate.on_ack("logger", 0)
-    gate.on_ack("logger", 100)
     gate.on_ack("detector", 20, busy=True)
-    gate.on_ack("detector", 30)                         # the fit landed: acks move on, not busy
-    done, stop, th = _waits_in_thread(gate, 50)
+    done, stop, th = _detector_behind(gate, at=30)      # the fit landed: acks move on, not busy
     wall.t += 3.5
     assert done.wait(5.0) and gate.releases == 1
     th.join(5.0)
