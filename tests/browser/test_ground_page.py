@@ -101,6 +101,9 @@ def test_a_link_outage_is_alarmed_and_the_snapshot_shows_what_changed(rig, page)
     s.map(slides=2)
     s.explore_status(slides=2)
     rig.send(s.close())
+    # the page has the map before the outage: the station is shared by this module's tests, and the
+    # silence after the previous test is an outage the page may still show (a CPU-hog run did)
+    page.wait_for_selector('#latest tr[data-key="rover/explorer/map"]:has-text("slides 2/20")', timeout=WAIT_MS)
     page.wait_for_selector("#link.down", timeout=WAIT_MS)                 # no summary for 2 windows + 1 s
     page.locator('#alarms tr[data-kind="link outage"]').first.wait_for(timeout=WAIT_MS)
     assert "LINK OUT" in page.locator("#gap").inner_text()
