@@ -11,6 +11,7 @@ subscriber goes on. An exception in a callback is logged and counted, never kill
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -112,7 +113,7 @@ class Bus:
         says (a bag replay must deliver every message; the live rover may drop a stale status)."""
         t = _as_topic(topic)
         key = t.key(**parts)
-        qos = T.QoS(t.qos.priority, "block", t.qos.express) if block else t.qos
+        qos = dataclasses.replace(t.qos, congestion="block") if block else t.qos
         sink, handle = self._declare_publisher(key, qos)
         return Publisher(self, t, key, sink, handle)
 

@@ -102,15 +102,13 @@ def stacks_and_logs(pids: list[int], log_dir, wait_s: float = 5.0, tail_chars: i
 
     logs = sorted(Path(log_dir).glob("*.log"))
     sizes = {p: p.stat().st_size for p in logs}
-    services = {"arm_driver", "explorer", "ft_reader", "ground_station", "jamming_detector", "logger", "sim",
-                "space_link", "summariser"}      # run_service registers the dump; to others SIGUSR1 is fatal
     for pid in pids:
         try:
-            with open(f"/proc/{pid}/cmdline", "rb") as f:
-                argv = f.read().decode(errors="replace").split("\0")
-            if any(a.startswith("services.") and a.split(".")[1] in services for a in argv):
+            with open(f"/proc/{pid}/status") as f:
+                caught = int(next(line for line in f if line.startswith("SigCgt:")).split()[1], 16)
+            if caught >> (signal.SIGUSR1 - 1) & 1:      # only those that handle it: to others it is fatal
                 os.kill(pid, signal.SIGUSR1)
-        except (FileNotFoundError, ProcessLookupError, IndexError):
+        except (FileNotFoundError, ProcessLookupError, StopIteration):
             pass
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline and not all(p.stat().st_size > sizes[p] for p in logs):

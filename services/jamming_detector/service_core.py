@@ -221,9 +221,7 @@ class DetectorServiceCore:
                 self._start_rake(st)
             elif rake is not None and st.state in END_STATES and st.rake_id in (None, rake.rake_id):
                 self.rake = None
-                if self._acks_held:         # the sim may be held for a fit nobody needs now
-                    self._acks_held = False
-                    self._ack()
+                self._release_held_acks()   # the sim may be held for a fit nobody needs now
                 self._publish_rake_end(rake)
                 self._publish_status(rake)
 
@@ -377,6 +375,11 @@ class DetectorServiceCore:
         self._acked_seq = self._last_seq
         self.out.ack(FlowAck(consumer=CONSUMER, stream="wrench", last_seq=self._last_seq))
 
+    def _release_held_acks(self) -> None:
+        if self._acks_held:
+            self._acks_held = False
+            self._ack()
+
     def keepalive(self) -> None:
         """While acks are held for a fit in flight, say so (FlowAck.busy, at the acked seq): a held
         sim sends no samples, and a gate that hears nothing for seconds takes us for hung."""
@@ -404,11 +407,9 @@ class DetectorServiceCore:
             fit_ms = (time.perf_counter() - t0) * 1e3
             with self._lock:
                 self._landed = (det, pred, fit_ms)
-                if self._acks_held:
-                    # The sim may be waiting for us: ack now that the next prediction is here
-                    # (it is installed with the next sample, before that sample is scored).
-                    self._acks_held = False
-                    self._ack()
+                # The sim may be waiting for us: ack now that the next prediction is here
+                # (it is installed with the next sample, before that sample is scored).
+                self._release_held_acks()
 
     # --- status ------------------------------------------------------------------------------------------------
     def _publish_status(self, rake: RakeRun | None = None) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 
 from services.tools.cli import cmd_bag
+from shared import bag
 from shared.bus import FakeNetwork
 from tests.unit.logger_examples import record_all
 
@@ -22,7 +23,7 @@ class _Pub:
 def test_every_recorded_key_gets_its_publisher_before_the_first_message(tmp_path):
     rec, records = record_all(tmp_path / "run", per_topic=2, dt_ns=1_000_000)
     bus = FakeNetwork().bus("replay")
-    pubs = cmd_bag._declare_replay_publishers(bus, str(rec.paths[0]), None)
+    pubs = cmd_bag._declare_replay_publishers(bus, bag.info(rec.paths[0]), None)
     assert set(pubs) == {k for k, _ in records}
     assert all(p.key == k for k, p in pubs.items())
 
@@ -30,7 +31,7 @@ def test_every_recorded_key_gets_its_publisher_before_the_first_message(tmp_path
 def test_key_filter_limits_the_publishers(tmp_path):
     rec, _ = record_all(tmp_path / "run", per_topic=2, dt_ns=1_000_000)
     bus = FakeNetwork().bus("replay")
-    pubs = cmd_bag._declare_replay_publishers(bus, str(rec.paths[0]), ["rover/health/*"])
+    pubs = cmd_bag._declare_replay_publishers(bus, bag.info(rec.paths[0]), ["rover/health/*"])
     assert pubs and all(k.startswith("rover/health/") for k in pubs)
 
 

@@ -95,7 +95,6 @@ def test_time_map_resyncs_on_a_jump():
     assert tm.resyncs == 1
 
 
-
 def test_time_map_keeps_samples_apart_while_the_service_clock_stands_still():
     # ClockTicks late (a sim clock under load): the reader's clock stays at 76.3 s while the sensor's
     # samples, 16 ms apart, keep coming; they keep their own spacing instead of all being stamped 76.3 s
@@ -111,6 +110,7 @@ def test_time_map_keeps_samples_apart_while_the_service_clock_stands_still():
     # with a running clock a less delayed sample still lowers the offset (0.5 ms of latency now)
     assert tm.to_bus_ns(76_300_000_000 + 81 * period, 76_300_000_000 + 81 * period + 500_000) \
         == 76_300_500_000 + 81 * period
+
 
 @pytest.fixture
 def reader():

@@ -90,7 +90,7 @@ REPLAY_LINGER_S = 1.0
 REPLAY_MATCH_S = 2.0     # longest wait for the network to report the subscribers it knows of
 
 
-def _declare_replay_publishers(bus, path: str, keys) -> dict:
+def _declare_replay_publishers(bus, info, keys) -> dict:
     """One publisher per recorded key, all declared before the first message is sent: a publisher
     declared at its key's first message can lose that message while its declaration travels."""
     from shared import bag
@@ -98,7 +98,7 @@ def _declare_replay_publishers(bus, path: str, keys) -> dict:
 
     wanted = bag.key_filter(keys)
     publishers = {}
-    for ch in bag.info(path).channels:
+    for ch in info.channels:
         if not wanted(ch.key):
             continue
         topic = T.topic_for_key(ch.key)
@@ -133,7 +133,7 @@ def run_replay(args) -> int:
     rate = parse_rate(args.rate)
     path = _existing(args.file)
     try:
-        bag.info(path)      # fail early, with the bag's own message, on an unfinished file
+        info = bag.info(path)      # fail early, with the bag's own message, on an unfinished file
     except bag.BagError as exc:
         raise CliError(str(exc)) from None
     stop = threading.Event()
@@ -144,7 +144,7 @@ def run_replay(args) -> int:
     except ConnectionError as exc:
         raise CliError(str(exc)) from None
     try:
-        publishers = _declare_replay_publishers(bus, path, args.keys)
+        publishers = _declare_replay_publishers(bus, info, args.keys)
         _await_matching(publishers.values(), stop)
     except CliError:
         bus.close()
