@@ -78,6 +78,16 @@ def free_port_block(span: int = SIM_CAN_PORT_OFFSET + 1, attempts: int = 100) ->
     raise RuntimeError("no free block of loopback ports")
 
 
+def handles_signal(pid: int, signum: int) -> bool:
+    """Whether `pid` has a handler for `signum` (to a process without one, SIGUSR1 is fatal)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            caught = int(next(line for line in f if line.startswith("SigCgt:")).split()[1], 16)
+    except (OSError, StopIteration, ValueError):
+        return False
+    return bool(caught >> (signum - 1) & 1)
+
+
 def stop_process(proc: subprocess.Popen | None, timeout_s: float = 5.0) -> int | None:
     """SIGINT (the one shutdown path of every service), then SIGKILL after `timeout_s`."""
     if proc is None:

@@ -8,7 +8,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from shared.procs import free_port, grains_cmd, grains_env, stop_process  # noqa: F401 (the tests import them from here)
+from shared.procs import free_port, grains_cmd, grains_env, handles_signal, stop_process  # noqa: F401 (the tests import them from here)
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -103,13 +103,11 @@ def stacks_and_logs(pids: list[int], log_dir, wait_s: float = 5.0, tail_chars: i
     logs = sorted(Path(log_dir).glob("*.log"))
     sizes = {p: p.stat().st_size for p in logs}
     for pid in pids:
-        try:
-            with open(f"/proc/{pid}/status") as f:
-                caught = int(next(line for line in f if line.startswith("SigCgt:")).split()[1], 16)
-            if caught >> (signal.SIGUSR1 - 1) & 1:      # only those that handle it: to others it is fatal
+        if handles_signal(pid, signal.SIGUSR1):      # only those that handle it: to others it is fatal
+            try:
                 os.kill(pid, signal.SIGUSR1)
-        except (FileNotFoundError, ProcessLookupError, StopIteration):
-            pass
+            except ProcessLookupError:
+                pass
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline and not all(p.stat().st_size > sizes[p] for p in logs):
         time.sleep(0.05)        # polling files for the dumps, bounded by the deadline

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 from shared.process_registry import ProcessSpec, Registry, REPO_ROOT
 from shared.credentials import DICTIONARY
-from shared.procs import grains_cmd, port_open
+from shared.procs import grains_cmd, handles_signal, port_open
 from shared.zenoh_config import SIM_CAN_PORT_OFFSET
 from shared.topics import ROLES
 from shared.zenoh_config import endpoint
@@ -31,6 +31,7 @@ log = logging.getLogger("grains.supervisor")
 
 STOP_SERVICES_S = 3.0   # SIGINT -> SIGKILL for services
 STOP_ROUTERS_S = 2.0    # then the same for routers (services + routers stay within 5 s)
+DUMP_WAIT_S = 0.2       # a watchdog's SIGUSR1 (stack dump to the log) -> SIGINT
 
 
 @dataclass
@@ -175,9 +176,16 @@ class Supervisor:
                     if m.state == "starting":
                         m.state = "running"
 
-    def _kill(self, m: Managed, timeout_s: float = 2.0) -> None:
+    def _kill(self, m: Managed, timeout_s: float = 2.0, dump_stacks: bool = False) -> None:
         if not m.proc or m.proc.poll() is not None:
             return
+        if dump_stacks and handles_signal(m.proc.pid, signal.SIGUSR1):
+            # a hung process is about to go: first it writes where every thread is to its log
+            m.proc.send_signal(signal.SIGUSR1)
+            try:
+                m.proc.wait(DUMP_WAIT_S)
+            except subprocess.TimeoutExpired:
+                pass
         m.proc.send_signal(signal.SIGINT)
         try:
             m.proc.wait(timeout_s)
@@ -231,11 +239,11 @@ class Supervisor:
                         continue
                     last = m.last_heartbeat
                     if last is None and now - m.started_at > m.spec.startup_grace_s:
-                        self._kill(m)
+                        self._kill(m, dump_stacks=True)
                         m.last_exit = m.proc.returncode
                         self._schedule_restart(m, now, f"no heartbeat within {m.spec.startup_grace_s:.0f} s of start")
                     elif last is not None and now - last > m.spec.watchdog_s:
-                        self._kill(m)
+                        self._kill(m, dump_stacks=True)
                         m.last_exit = m.proc.returncode
                         self._schedule_restart(m, now, f"watchdog: no heartbeat for {now - last:.1f} s")
                 elif m.state == "backoff" and now >= m.next_start:

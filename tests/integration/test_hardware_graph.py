@@ -32,9 +32,11 @@ def test_one_rake_through_the_real_graph(tmp_path, procs):
     reg.write_text(registry_toml(port, clock="sim", defaults={"restart": "never", "startup_grace_s": 20.0,
                                                                "watchdog_s": 10.0},
                                  processes=processes(can_channel)))
-    up = procs.start(grains_cmd("up", "--profile", "sim", "--registry", str(reg), "--port", str(port), "--quiet",
-                                "--log-dir", str(tmp_path / "logs")),
-                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    up_log = tmp_path / "supervisor.log"       # the supervisor's own lines: starts, exits, watchdogs
+    with open(up_log, "wb") as out:
+        up = procs.start(grains_cmd("up", "--profile", "sim", "--registry", str(reg), "--port", str(port),
+                                    "--log-dir", str(tmp_path / "logs")),
+                         stdout=out, stderr=subprocess.STDOUT)
     ep = endpoint(port)
     stop_hb = threading.Event()
     bus = ZenohBus("test_detector", client_config(ep), retry_s=20.0)
@@ -54,7 +56,8 @@ def test_one_rake_through_the_real_graph(tmp_path, procs):
                        what="ft_reader streaming and arm_driver connected")
         except AssertionError as exc:
             # once under a CPU hog the sim's log stayed empty for 90 s: say where every service is
-            raise AssertionError(f"{exc}\n{stacks_and_logs(children_of(up.pid), tmp_path / 'logs')}") from None
+            raise AssertionError(f"{exc}\n--- supervisor ---\n{up_log.read_text(errors='replace')[-3000:]}\n"
+                                 f"{stacks_and_logs(children_of(up.pid), tmp_path / 'logs')}") from None
         rake = subprocess.run(grains_cmd("rake", "--connect", ep, "--start", "0.1,0.1", "--goal", "0.13,0.1",
                                          "--kind", "linear", "--mv", "1.0", "--depth", "0.02", "--timeout", "60"),
                               capture_output=True, text=True, timeout=90)

@@ -36,7 +36,8 @@ def test_supervisor_restarts_watchdogs_and_stops_cleanly(tmp_path, procs):
     reg.write_text(registry_toml(port, clock="wall", defaults={"backoff_initial_s": 0.2, "startup_grace_s": 10.0},
                                  processes=PROCESSES))
     up = procs.start(grains_cmd("up", "--profile", "sim", "--registry", str(reg), "--port", str(port),
-                                "--quiet"), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                                "--quiet", "--log-dir", str(tmp_path / "logs")),
+                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     bus = None
     try:
         bus = ZenohBus("test", client_config(endpoint(port)), retry_s=15.0)
@@ -54,6 +55,8 @@ def test_supervisor_restarts_watchdogs_and_stops_cleanly(tmp_path, procs):
         st = wait_until(lambda: (s := _status(bus)) and s["staller"].state == "stopped" and s, 30,
                         what="watchdog fired on the staller")
         assert "watchdog" in st["staller"].reason
+        # before it killed the hung staller, the watchdog had it write its threads' stacks to its log
+        assert "most recent call first" in (tmp_path / "logs" / "staller.log").read_text()
         # the operator's view from another terminal
         ep = endpoint(port)
         out = subprocess.run(grains_cmd("status", "--json", "--connect", ep, "--window", "1.5"),

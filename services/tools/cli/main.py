@@ -8,8 +8,10 @@ Modules import their heavy dependencies (sklearn, zenoh, matplotlib) inside the 
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import importlib
 import os
+import signal
 import sys
 
 from services.tools.cli.errors import CliError
@@ -45,6 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # Before the imports: a process that crashes in native code, or hangs anywhere (SIGUSR1, which
+    # the supervisor's watchdog sends before it kills), leaves every thread's stack on stderr.
+    faulthandler.enable()
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
