@@ -46,11 +46,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _dump_stacks_on_crash_or_sigusr1() -> None:
+    """Before the imports: a process that crashes in native code, or hangs anywhere (SIGUSR1, which
+    the supervisor's watchdog sends before it kills), leaves every thread's stack on stderr."""
+    try:
+        faulthandler.enable()
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
+    except (AttributeError, ValueError, OSError, RuntimeError):
+        pass    # stderr is no file (main() called in-process, under a test's capture): nothing to dump to
+
+
 def main(argv: list[str] | None = None) -> int:
-    # Before the imports: a process that crashes in native code, or hangs anywhere (SIGUSR1, which
-    # the supervisor's watchdog sends before it kills), leaves every thread's stack on stderr.
-    faulthandler.enable()
-    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    _dump_stacks_on_crash_or_sigusr1()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
