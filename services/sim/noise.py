@@ -1,6 +1,6 @@
 """Grain-scale force fluctuations, generated in the displacement domain and averaged per sample.
 
-Pure library (numpy, scipy.signal). The fluctuations of granular drag are a property of how far
+Pure library (numpy). The fluctuations of granular drag are a property of how far
 the rod has moved, not of time: force chains load and fail over a fraction of a grain diameter
 (stick-slip, Albert et al. PRL 84:5122) with power-law distributed drops (Kahng et al. PRE 64,
 2001; drops of up to 60 %, Hossain & Rognon 2020), and large grains hit the rod in discrete
@@ -13,14 +13,26 @@ All series are relative (dimensionless) and multiply the mean drag.
 from __future__ import annotations
 
 import math
+from itertools import accumulate
 
 import numpy as np
-from scipy.signal import lfilter
 
 from services.sim.materials import Material
 
 CELL_M = 5e-5            # displacement resolution of the fine series
 CHUNK_CELLS = 1 << 15    # 1.6 m of travel per generated chunk
+
+
+def _first_order(b0: float, pole: float, x: np.ndarray, zi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """scipy.signal.lfilter([b0], [1, -pole], x, zi=zi), bit for bit (the same two products and sum
+    per sample). Not scipy.signal: importing it takes half the sim's start-up (scipy.stats comes
+    with it), over 20 s on a loaded 2-core machine; a chunk of 2^15 cells costs a few ms here."""
+    bx = (b0 * np.asarray(x, dtype=float)).tolist()
+    if not bx:
+        return np.zeros(0), np.asarray(zi, dtype=float)
+    y = np.fromiter(accumulate(bx[1:], lambda prev, v: v + pole * prev, initial=bx[0] + float(zi[0])),
+                    dtype=float, count=len(bx))
+    return y, np.array([pole * y[-1]])
 
 
 def _power_law(rng, n: int, lo: float, hi: float, alpha: float) -> np.ndarray:
@@ -94,7 +106,7 @@ class _Collisions:
         if len(nz):
             sizes = self.rng.pareto(self.pareto_a, counts[nz].sum()) + 1.0
             np.add.at(imp, np.repeat(nz, counts[nz]), sizes)
-        out, self.state = lfilter([1.0 - self.pole], [1.0, -self.pole], imp, zi=self.state)
+        out, self.state = _first_order(1.0 - self.pole, self.pole, imp, self.state)
         if self.scale is None:
             sd = float(out.std()) or 1.0
             self.scale = (float(out.mean()), sd)
@@ -111,7 +123,7 @@ class _Coloured:
 
     def chunk(self, n: int) -> np.ndarray:
         w = self.rng.normal(0.0, math.sqrt(1.0 - self.a * self.a), n)
-        out, self.state = lfilter([1.0], [1.0, -self.a], w, zi=self.state)
+        out, self.state = _first_order(1.0, self.a, w, self.state)
         return out
 
 

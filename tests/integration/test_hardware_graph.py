@@ -29,7 +29,7 @@ def test_one_rake_through_the_real_graph(tmp_path, procs):
     port = free_port_pair()
     can_channel = f"tcp/127.0.0.1:{free_port()}"
     reg = tmp_path / "processes.toml"
-    reg.write_text(registry_toml(port, clock="sim", defaults={"restart": "never", "startup_grace_s": 20.0,
+    reg.write_text(registry_toml(port, clock="sim", defaults={"restart": "never", "startup_grace_s": 60.0,
                                                                "watchdog_s": 10.0},
                                  processes=processes(can_channel)))
     up_log = tmp_path / "supervisor.log"       # the supervisor's own lines: starts, exits, watchdogs
@@ -55,7 +55,7 @@ def test_one_rake_through_the_real_graph(tmp_path, procs):
                        and heartbeats.get("arm_driver") and heartbeats["arm_driver"].ready, 90.0,
                        what="ft_reader streaming and arm_driver connected")
         except AssertionError as exc:
-            # once under a CPU hog the sim's log stayed empty for 90 s: say where every service is
+            # say where every service is (a sim once spent > 20 s importing scipy under a loaded suite)
             raise AssertionError(f"{exc}\n--- supervisor ---\n{up_log.read_text(errors='replace')[-3000:]}\n"
                                  f"{stacks_and_logs(children_of(up.pid), tmp_path / 'logs')}") from None
         rake = subprocess.run(grains_cmd("rake", "--connect", ep, "--start", "0.1,0.1", "--goal", "0.13,0.1",

@@ -33,7 +33,7 @@ def test_supervisor_restarts_watchdogs_and_stops_cleanly(tmp_path, procs):
     port = free_port_pair()
     reg = tmp_path / "processes.toml"
     # The staller runs under another service name so both can be told apart.
-    reg.write_text(registry_toml(port, clock="wall", defaults={"backoff_initial_s": 0.2, "startup_grace_s": 10.0},
+    reg.write_text(registry_toml(port, clock="wall", defaults={"backoff_initial_s": 0.2, "startup_grace_s": 30.0},
                                  processes=PROCESSES))
     up = procs.start(grains_cmd("up", "--profile", "sim", "--registry", str(reg), "--port", str(port),
                                 "--quiet", "--log-dir", str(tmp_path / "logs")),

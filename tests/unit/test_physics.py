@@ -282,3 +282,18 @@ def test_soybean_near_field_chain_jam_leaves_object_free_traces_alone():
     first_within_reach = int(np.argmax(c.gap_m < 0.026))
     assert first_within_reach > 100
     assert np.array_equal(c.fx_N[:first_within_reach], d.fx_N[:first_within_reach])
+
+
+def test_the_noise_filter_is_scipys_lfilter_bit_for_bit():
+    from scipy.signal import lfilter
+
+    from services.sim.noise import _first_order
+    rng = np.random.default_rng(3)
+    for pole in (0.3, 0.99, 0.999937):
+        for b0 in (1.0, 1.0 - pole):
+            x = rng.normal(size=4096) * (rng.pareto(2.2, 4096) + 1.0)
+            zi = np.array([rng.normal()])
+            want, want_z = lfilter([b0], [1.0, -pole], x, zi=zi)
+            got, got_z = _first_order(b0, pole, x, zi)
+            assert np.array_equal(got, want) and np.array_equal(got_z, want_z)
+    assert _first_order(1.0, 0.5, np.zeros(0), np.array([0.25]))[1][0] == 0.25
