@@ -85,6 +85,20 @@ def test_rake_clipped_before_a_likely_region_and_denied_when_heading_into_it():
     assert s.clip_rake(edge, (0.02, edge[1]), "linear") is None
 
 
+def test_a_clipped_rake_clips_to_itself():
+    # the explorer service re-checks every rake with the same clip before it sends it (runner.check_safe)
+    m = map_with_object()
+    s = policy(m)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        start, goal = tuple(rng.uniform(0.0, 0.4, 2)), tuple(rng.uniform(0.0, 0.4, 2))
+        for kind in ("linear", "spiral"):
+            once = s.clip_rake(start, goal, kind, 0.02)
+            if once is not None:
+                again = s.clip_rake(start, once, kind, 0.02)
+                assert again is not None and math.dist(again, once) <= s.axis_step_m + 1e-9
+
+
 def test_explorer_never_commands_an_unsafe_penetration_or_rake():
     brick = square((0.2, 0.22), 0.10)
     world = OracleWorld([brick])
