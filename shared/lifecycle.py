@@ -15,7 +15,6 @@ like a dead service); run; then close the service, undeclare everything, close t
 from __future__ import annotations
 
 import argparse
-import faulthandler
 import logging
 import os
 import signal
@@ -27,6 +26,7 @@ from shared import topics as T
 from shared.bus import Bus, ZenohBus
 from shared.clock import Clock, SimClock, WallClock
 from shared.messages import Heartbeat
+from shared.procs import install_stack_dumps
 from shared.zenoh_config import Credentials, client_config, endpoint, DEFAULT_ROVER_PORT
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -156,8 +156,8 @@ def run_service(service_cls: type[Service], argv: list[str] | None = None) -> in
     args = common_parser(service_cls).parse_args(argv)
     name = args.instance
     # SIGUSR1 writes every thread's stack to stderr (the service's log under `grains up`), also
-    # while the main thread is blocked in native code: how a test names where a graph got stuck.
-    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    # while the main thread is blocked in native code (already so under `grains service`)
+    install_stack_dumps()
     # A zenoh callback thread waits for the GIL while the service's own thread runs Python: at the
     # default 5 ms that wait is most of a hop's latency on the flow-control round trip (docs/graph.md).
     sys.setswitchinterval(SWITCH_INTERVAL_S)

@@ -5,6 +5,7 @@ One place for what the supervisor, the benchmarks, the harness and the tests all
 """
 from __future__ import annotations
 
+import faulthandler
 import os
 import random
 import signal
@@ -76,6 +77,17 @@ def free_port_block(span: int = SIM_CAN_PORT_OFFSET + 1, attempts: int = 100) ->
         if all(port_free(base + k) for k in range(span)):
             return base
     raise RuntimeError("no free block of loopback ports")
+
+
+def install_stack_dumps() -> None:
+    """Every thread's stack to stderr on SIGUSR1 (which the supervisor's watchdog sends before it
+    kills; a test's failure message asks for it too) and on a crash in native code. Skipped where
+    stderr is no file (main() called in-process, under a test's capture): nothing to dump to."""
+    try:
+        faulthandler.enable()
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
+    except (AttributeError, ValueError, OSError, RuntimeError):
+        pass
 
 
 def handles_signal(pid: int, signum: int) -> bool:

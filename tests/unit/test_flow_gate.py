@@ -28,12 +28,12 @@ def _waits_in_thread(gate, seq):
     return done, stop, th
 
 
-def _detector_behind(gate, at: int = 20, busy: bool = False):
+def _detector_behind(gate, at: int = 20):
     """Logger far ahead, the detector stuck at `at`; a thread waits for sample 50."""
     gate.on_ack("detector", 0)
     gate.on_ack("logger", 0)
     gate.on_ack("logger", 100)
-    gate.on_ack("detector", at, busy=busy)
+    gate.on_ack("detector", at)
     return _waits_in_thread(gate, 50)
 
 

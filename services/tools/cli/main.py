@@ -8,13 +8,12 @@ Modules import their heavy dependencies (sklearn, zenoh, matplotlib) inside the 
 from __future__ import annotations
 
 import argparse
-import faulthandler
 import importlib
 import os
-import signal
 import sys
 
 from services.tools.cli.errors import CliError
+from shared.procs import install_stack_dumps
 
 # One service process per core: BLAS threads would only fight each other on a 2-core rover computer.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -46,18 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _dump_stacks_on_crash_or_sigusr1() -> None:
-    """Before the imports: a process that crashes in native code, or hangs anywhere (SIGUSR1, which
-    the supervisor's watchdog sends before it kills), leaves every thread's stack on stderr."""
-    try:
-        faulthandler.enable()
-        faulthandler.register(signal.SIGUSR1, all_threads=True)
-    except (AttributeError, ValueError, OSError, RuntimeError):
-        pass    # stderr is no file (main() called in-process, under a test's capture): nothing to dump to
-
-
 def main(argv: list[str] | None = None) -> int:
-    _dump_stacks_on_crash_or_sigusr1()
+    install_stack_dumps()       # before the imports: a hang or a crash while importing leaves a stack
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
