@@ -21,6 +21,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
+from shared import topics as T
 from shared.clock import Clock
 from shared.messages import ArmHwCommand, ArmHwState, PathSpec
 from shared.trajectory import CONTROL_RATE_HZ, TrajectorySpec
@@ -90,6 +91,10 @@ class ArmBackend(abc.ABC):
     def servo(self, x: float, y: float, z: float) -> int:
         """Move to a pose (the controller interpolates at its own rate)."""
 
+    def link_down(self) -> bool:
+        """The link to the controller is known lost (the driver halts and answers at once)."""
+        return False
+
     def on_status(self, callback: Callable[[ArmStatus], None]) -> None:
         """Call `callback` for every controller state (in the link's receive thread)."""
         self._status_callbacks.append(callback)
@@ -116,11 +121,19 @@ class SimArmBackend(ArmBackend):
         self._status_callbacks = []
         self._pub = bus.publisher("arm_hw_cmd")     # a halt must work even before connect() returns
         self._sub = None
+        # The far end of the link is whoever the contract says serves the controller state; its
+        # liveliness token going is this link's "connection lost" (an RTDE socket closing): waits
+        # end at once instead of at their wall fallback (a dead sim left a rake unanswered 110 s).
+        self._controllers = {T.liveliness_key(p) for p in T.topic("arm_hw_state").publishers}
+        self._lost: set[str] = set()
+        self._live_sub = None
 
     # --- link -----------------------------------------------------------------------------------
     def connect(self, timeout_s: float = 5.0) -> None:
         if self._sub is None:
             self._sub = self.bus.subscribe("arm_hw_state", self._on_state)
+        if self._live_sub is None:
+            self._live_sub = [self.bus.liveliness_subscribe(key, self._on_liveliness) for key in self._controllers]
         deadline = time.monotonic() + timeout_s   # wall time: the sim clock may not run yet
         with self._cond:
             while self._status is None:
@@ -130,6 +143,15 @@ class SimArmBackend(ArmBackend):
 
     def close(self) -> None:
         self._status_callbacks.clear()
+
+    def _on_liveliness(self, key: str, alive: bool) -> None:
+        with self._cond:
+            (self._lost.discard if alive else self._lost.add)(key)
+            self._cond.notify_all()
+
+    def link_down(self) -> bool:
+        """The controller's end of the link is known gone (its token was seen, then lost)."""
+        return bool(self._lost)
 
     def _on_state(self, msg: ArmHwState, _key: str) -> None:
         st = status_from_state(msg)
@@ -162,7 +184,7 @@ class SimArmBackend(ArmBackend):
                 if st is not None and pred(st):
                     return st
                 if (stop is not None and stop.is_set()) or self.clock.now_ns() >= deadline_ns \
-                        or time.monotonic() >= wall_deadline:
+                        or time.monotonic() >= wall_deadline or self._lost:
                     return None
                 self._cond.wait(WAIT_SLICE_S)
 
@@ -172,6 +194,8 @@ class SimArmBackend(ArmBackend):
         st = self._wait(lambda s: s.last_cmd_id >= cmd_id and s.mode in ("idle", "fault", "halted"),
                         timeout_s, stop)
         if st is None:
+            if self.link_down():
+                return False, "the arm controller is gone (its liveliness token was lost)"
             return False, f"penetration not finished within {timeout_s:.1f} s"
         if st.mode == "fault":
             return False, st.fault or "controller fault"

@@ -15,6 +15,7 @@ RakeResult. Any abort halts the backend at once, in the thread that detected it:
   a force sample flagged invalid (frozen sensor, overload) while in the bed        -> at once, same
   no detector heartbeat for `detector_deadline_s`, likewise                   -> DETECTOR_DEADMAN
   ft_reader's or jamming_detector's liveliness token gone (a dead process)    -> at once, same outcomes
+  the controller's end of the arm link gone (SimArmBackend: the sim's token)  -> CONTROLLER_FAULT
 Both clocks, because in the sim profile sim time can be held (flow control waits for a consumer):
 a dead or hung source must halt the arm in wall time whatever sim time does.
 The watchdogs run at `watchdog_hz` (100 Hz) on the service clock; the stop key and the force cap
@@ -174,6 +175,10 @@ class ArmDriverCore:
                 self.counters["refused"] += 1
                 self._result(cmd, RakeOutcome.STALE_FORCE, "no fresh force samples: is ft_reader running?")
                 return
+            if self.backend.link_down():
+                self.counters["refused"] += 1
+                self._result(cmd, RakeOutcome.CONTROLLER_FAULT, "the arm controller link is down")
+                return
             self.busy = True
             self.calibration_rake = cmd.purpose == "calibration"
             self._queue.put((cmd, wp))
@@ -308,7 +313,9 @@ class ArmDriverCore:
 
     def _watchdogs(self) -> None:
         c = self.config
-        if self._force_stale():
+        if self.backend.link_down():
+            self._halt(RakeOutcome.CONTROLLER_FAULT, "the arm controller link is down")
+        elif self._force_stale():
             self._halt(RakeOutcome.STALE_FORCE, f"no force sample for > {c.force_deadline_s:g} s "
                        f"({self._ages(self.last_wrench_ns, self.last_wrench_wall_ns)})")
         elif c.require_detector and not self.calibration_rake and self._detector_missing():
@@ -380,7 +387,8 @@ class ArmDriverCore:
             self._abort = None
             self._abort_event.clear()
             self.rake_id = cmd.rake_id
-        abort_or_stop = _AnyEvent(self._abort_event, stop)
+        # the watchdogs run whenever the penetration's wait polls: no force means a halt there too
+        abort_or_stop = _AnyEvent(self._abort_event, stop, check=self._watchdogs)
         self.clear_the_bed()
         self._set_phase(RakeState.PENETRATING)
         speed = self.config.penetrate_speed_m_s or 0.02
@@ -473,8 +481,10 @@ def _fresher(received_ns: int, stamped_ns: int) -> int:
 class _AnyEvent:
     """`is_set()` of several events (what the backend's waits poll)."""
 
-    def __init__(self, *events: threading.Event):
-        self._events = events
+    def __init__(self, *events: threading.Event, check: Callable[[], None] | None = None):
+        self._events, self._check = events, check
 
     def is_set(self) -> bool:
+        if self._check is not None:
+            self._check()
         return any(e.is_set() for e in self._events)

@@ -28,9 +28,9 @@ def processes(can: str) -> list[dict]:
 def test_one_rake_through_the_real_graph(tmp_path, procs):
     port = free_port_pair()
     can_channel = f"tcp/127.0.0.1:{free_port()}"
-    reg = tmp_path / "processes.toml"
+    reg = tmp_path / "processes.toml"      # restart never, a lenient watchdog: the supervisor has its own test
     reg.write_text(registry_toml(port, clock="sim", defaults={"restart": "never", "startup_grace_s": 60.0,
-                                                               "watchdog_s": 10.0},
+                                                               "watchdog_s": 30.0},
                                  processes=processes(can_channel)))
     up_log = tmp_path / "supervisor.log"       # the supervisor's own lines: starts, exits, watchdogs
     with open(up_log, "wb") as out:
@@ -61,7 +61,10 @@ def test_one_rake_through_the_real_graph(tmp_path, procs):
         rake = subprocess.run(grains_cmd("rake", "--connect", ep, "--start", "0.1,0.1", "--goal", "0.13,0.1",
                                          "--kind", "linear", "--mv", "1.0", "--depth", "0.02", "--timeout", "60"),
                               capture_output=True, text=True, timeout=90)
-        assert rake.returncode == 0, rake.stdout + rake.stderr
+        if rake.returncode != 0:        # where the graph stood when the rake got no answer
+            pytest.fail(f"{rake.stdout}{rake.stderr}\n--- supervisor ---\n"
+                        f"{up_log.read_text(errors='replace')[-3000:]}\n"
+                        f"{stacks_and_logs(children_of(up.pid), tmp_path / 'logs', tail_chars=6000)}")
         result = json.loads(rake.stdout)
         assert result["outcome"] == "reached_goal"
         assert result["stop_xy"] == pytest.approx([0.13, 0.1], abs=1e-6)

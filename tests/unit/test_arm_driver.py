@@ -17,6 +17,7 @@ from services.sim.hardware import SimArmController
 from services.arm_driver.backend import SimArmBackend
 from shared.bus import FakeNetwork
 from shared.clock import ManualClock
+from shared.topics import liveliness_key
 from shared.messages import (ArmHwState, FlowAck, Heartbeat, RakeCommand, RakeOutcome, RakeState, StopCommand,
                              WrenchSample)
 
@@ -48,6 +49,7 @@ class World:
         self.clock = ManualClock(1_000_000_000)
         self.arm = SimArmController(bed, penetrate_speed_m_s=0.2, retract_speed_m_s=0.5, start_xy=(0.1, 0.1))
         self.bus = net.bus("sim", self.clock)
+        self.bus.liveliness_token(liveliness_key("sim"))   # the controller's end of the arm link
         self.det_bus = net.bus("jamming_detector", self.clock)
         self.bus.subscribe("arm_hw_cmd", lambda cmd, _k: self.arm.command(cmd))
         self.pub_state = self.bus.publisher("arm_hw_state")
@@ -56,6 +58,7 @@ class World:
         self.feed_force, self.detector_alive, self.detector_ready = True, True, True
         self.force_n = 0.5
         self.speedup = speedup
+        self.dead = False
         self.held = False               # sim time held (what flow control does to the real sim)
         self.wall_offset_ns = 0         # the driver's wall clock runs with sim time, plus this
         self.stop = threading.Event()
@@ -63,9 +66,14 @@ class World:
         self.force_valid = True         # False: samples flagged untrustworthy (a frozen sensor)
         self.thread = threading.Thread(target=self._loop, daemon=True)
 
+    def die(self):
+        """The sim process ends: nothing more is published and its liveliness token goes."""
+        self.dead = True
+        self.bus.close()
+
     def _loop(self):
         tick, wall0 = 0, time.monotonic()
-        while not self.stop.is_set():
+        while not self.stop.is_set() and not self.dead:
             if self.held:
                 self.stop.wait(0.002)   # a held world: nothing moves, nothing is published
                 wall0 = time.monotonic() - tick * 0.002 / self.speedup
@@ -220,6 +228,32 @@ def test_wall_time_deadmen_halt_while_sim_time_is_held(rig):
     assert rig.world.arm.mode == "halted"
     rig.world.held = False
     assert _result(rig, 20).outcome in (RakeOutcome.STALE_FORCE, RakeOutcome.DETECTOR_DEADMAN)
+
+
+def test_a_controller_that_dies_mid_rake_gets_an_answer_at_once(rig):
+    """The sim (the arm controller) dies while raking: the halt, the retract and the rake's own
+    waits would each run to their wall fallback (a dead sim left `grains rake` unanswered for
+    110 s); its lost token ends them, and the result names the controller."""
+    _rake(rig, 24)
+    _wait_raking(rig, 24)
+    rig.world.die()
+    res = _result(rig, 24)
+    assert res.outcome == RakeOutcome.CONTROLLER_FAULT and "controller" in res.reason, res
+    _rake(rig, 25)                      # refused while the controller is gone
+    res = _result(rig, 25)
+    assert res.outcome in (RakeOutcome.CONTROLLER_FAULT, RakeOutcome.STALE_FORCE), res
+
+
+def test_stale_force_halts_a_penetration(rig):
+    """The watchdogs watch the descent too, not only the hold and the rake."""
+    rig.world.arm.penetrate_speed = 0.002           # 10 s of sim time for 2 cm
+    _rake(rig, 26)
+    _wait(lambda: rig.core.phase == RakeState.PENETRATING and rig.world.arm.mode == "penetrating",
+          "the probe going down")
+    rig.world.feed_force = False
+    res = _result(rig, 26)
+    assert res.outcome == RakeOutcome.STALE_FORCE, res
+    assert res.duration_s < 5.0                     # sim seconds: halted well before the depth was reached
 
 
 @pytest.mark.parametrize("lost", ["jamming_detector", "ft_reader"])
