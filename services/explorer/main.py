@@ -47,7 +47,12 @@ class ExplorerService(Service):
         a, bus = self.args, self.bus
         settings = Settings(mv=a.mv, cr=a.cr, av=a.av, depth=a.depth, presence_offset=a.presence_offset,
                             material=a.material)
-        out = Outputs(rake=bus.publisher("rake_cmd").put, observation=bus.publisher("observation").put,
+        rake_pub = bus.publisher("rake_cmd")
+
+        def rake(cmd):      # a plan that finishes after the stop commands nothing
+            if not self.stop.is_set():
+                rake_pub.put(cmd)
+        out = Outputs(rake=rake, observation=bus.publisher("observation").put,
                       map=bus.publisher("map").put, status=bus.publisher("explore_status").put)
         self.core = core = ExplorerRunner(settings, self.clock, self.stop, out, self.counters)
         self._lock = threading.Lock()
@@ -74,7 +79,14 @@ class ExplorerService(Service):
             with self._lock:
                 cmd = self._requests.pop(0) if self._requests else None
             if cmd is not None:
-                self.core.explore(cmd)
+                # A slide's planning is seconds of CPU no stop can interrupt (bayes_opt's suggest): it
+                # runs in its own thread, so a stop is obeyed within the supervisor's 3 s mid-plan too;
+                # the thread, a daemon, ends with the process.
+                worker = threading.Thread(target=self.core.explore, args=(cmd,), name="exploration", daemon=True)
+                worker.start()
+                while worker.is_alive() and not self.stop.is_set():
+                    worker.join(timeout=0.2)
+                worker.join(timeout=1.0)        # a stopped exploration ends at its next check
 
     def heartbeat(self):
         self.detail = self.core.detail

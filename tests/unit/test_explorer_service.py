@@ -187,3 +187,29 @@ def test_the_blind_stretch_is_the_calibrations_warm_start_revolutions():
     mv = cmd.mv or s.mv
     assert paper.safety.blind_m == pytest.approx(2500 / period_prior_samples(s.cr, s.av, mv, 62.5) * s.av)
     assert warm.safety.blind_m == pytest.approx(2 * s.av, rel=0.01)      # the third revolution: 2 cm at AV 1 cm
+
+
+def test_a_stop_mid_plan_ends_the_service_and_commands_nothing_after_it():
+    """Planning is seconds of CPU nothing can interrupt: the service's loop must still return on
+    the stop (the supervisor SIGKILLs after 3 s), and a plan that finishes later sends no rake."""
+    net = FakeNetwork()
+    svc = service(net)
+    planning, release, planned = threading.Event(), threading.Event(), threading.Event()
+
+    def stuck_plan(cmd):              # an exploration stuck in an uninterruptible plan
+        planning.set()
+        release.wait(30.0)
+        svc.core.out.rake(RakeCommand(rake_id=1, start=(0.1, 0.1), goal=(0.2, 0.1), mv=0.3, requester="explorer"))
+        planned.set()
+    svc.core.explore = stuck_plan
+    loop = threading.Thread(target=svc.run, daemon=True)
+    loop.start()
+    net.bus("operator").publisher("explore_cmd").put(ExploreCommand(explore_id=8, slides=3, bounds=BOUNDS,
+                                                                    x_init=(0.10, 0.10), seed=0))
+    assert planning.wait(10.0), "the exploration never started"
+    svc.stop.set()
+    loop.join(10.0)
+    assert not loop.is_alive(), "the service's loop waited for the plan"
+    release.set()
+    assert planned.wait(10.0)
+    assert not net.messages("rake_cmd")
