@@ -57,6 +57,19 @@ DEFAULT_TAIL_FRACTION = 0.02  # exceedances of the top 2 % of s (>= ~40 clusters
 BOOTSTRAP_SAMPLES = 400
 # Median of 5 z: robust to 2 impulsive samples in a row, ~3 samples (48 ms) of delay (docs/detector.md).
 CALIBRATION_SCORE_WINDOW = 5
+# A window over the same path at every MV instead (`score_path_mm`, e.g. 5 mm: 5 samples at MV 0.7),
+# at most 17 samples: an option, not the default. It cured soybean's slow rakes in the sim and cost
+# warning distance on the DEM set (docs/detector.md, "A score window over a path").
+SCORE_WINDOW_MAX = 17
+
+
+def path_score_window(path_mm: float, mv: float, fs: float, least: int = 1, most: int = SCORE_WINDOW_MAX) -> int:
+    """The odd number of samples nearest to `path_mm` of probe path at MV `mv`, within [least, most]."""
+    from shared.trajectory import speed_m_s
+
+    per_sample_mm = speed_m_s(mv) / fs * 1e3
+    m = 2 * int(round((path_mm / per_sample_mm - 1) / 2)) + 1
+    return max(least, min(most, m))
 
 
 @dataclass(frozen=True)
@@ -124,6 +137,7 @@ class CalibrationRow:
     # the MV's kernel (median over its windows; period_ratio = fitted period / prior): a warm-started
     # rake's fixed kernel. None: files from before.
     hyper: dict | None = None
+    score_window: int | None = None     # the median window this MV was scored with (None: the file's)
 
 
 @dataclass
@@ -161,6 +175,18 @@ class Calibration:
     # WarmStart (revolutions): rakes use the row's kernel, fixed, and a growing first window; the
     # rows' scores and the threshold are on that schedule. None: windows are trained in full first.
     warm_start: dict | None = None
+    # The score's median window as a path length (mm; `score_window` is then its least sample count):
+    # every MV's window covers the same path. None (files from before): `score_window` samples at every MV.
+    score_path_mm: float | None = None
+
+    def score_window_at(self, mv: float) -> int:
+        """The median window of a rake at `mv`, in samples: its row's, or for an MV without a row
+        the path rule's."""
+        if self.score_path_mm is None:
+            return self.score_window
+        row = next((r for r in self.rows if abs(r.mv - mv) < 1e-9 and r.score_window), None)
+        return row.score_window if row is not None else path_score_window(self.score_path_mm, mv, self.fs,
+                                                                          self.score_window)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -240,7 +266,7 @@ class Calibration:
                 threshold, cr, av, mv, fs, train_window=window, horizon=horizon,
                 refit_every=refit_every or min(self.refit_every, horizon),
                 min_consecutive=self.min_consecutive, two_sided=self.two_sided, trend=self.trend,
-                engine=engine or self.engine, score_window=self.score_window, optimize=False,
+                engine=engine or self.engine, score_window=self.score_window_at(mv), optimize=False,
                 init_hyper=self.warm_hyper(mv, own / fs), **WarmStart.from_dict(self.warm_start).samples(own, window))
         if self.sizing is not None and train_window is None:
             from shared.trajectory import period_prior_samples
@@ -261,7 +287,7 @@ class Calibration:
                 n["refit_every"] = refit_every
             return DetectorConfig.for_rake(threshold, cr, av, mv, fs, min_consecutive=self.min_consecutive,
                                            two_sided=self.two_sided, trend=self.trend, engine=engine or self.engine,
-                                           score_window=self.score_window, **n)
+                                           score_window=self.score_window_at(mv), **n)
         window = train_window or self.train_window
         horizon = horizon or self.horizon
         return DetectorConfig.for_rake(
@@ -269,7 +295,7 @@ class Calibration:
             refit_every=refit_every or min(self.refit_every, horizon),
             start_skip=self.start_skip if window == self.train_window else None,
             min_consecutive=self.min_consecutive, two_sided=self.two_sided, trend=self.trend,
-            engine=engine or self.engine, score_window=self.score_window)
+            engine=engine or self.engine, score_window=self.score_window_at(mv))
 
     def warm_hyper(self, mv: float, period_prior_s: float) -> Hyper:
         """The kernel of the row nearest `mv` (the calibration's own fit), its period rescaled to
@@ -326,7 +352,9 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
               sizing: PeriodSizing | None = None, warm_start: WarmStart | None = None,
               min_consecutive: int = DEFAULT_MIN_CONSECUTIVE, two_sided: bool = False,
               threshold_margin: float = 0.0, trend: bool = True, material: str = "unknown", engine: str = "fast",
-              score_window: int = CALIBRATION_SCORE_WINDOW, threshold_rule: str = "evt",
+              score_window: int = CALIBRATION_SCORE_WINDOW,
+              score_path_mm: float | None = None,
+              threshold_rule: str = "evt",
               mv_rule: str = "tied_slowest",
               alpha: float = DEFAULT_ALPHA, rake_span: int = DEFAULT_RAKE_SPAN,
               progress: Callable[[str], None] | None = None) -> Calibration:
@@ -335,7 +363,8 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
     2000 / 1000, refit min(250, horizon), skip window // 4), or with `sizing` (e.g. DEFAULT_SIZING)
     in periods of each MV's prior, unless one of train_window, horizon, refit_every, start_skip is
     given. Sizing is not the default yet: docs/blind_stretch.md has the measurements. `warm_start`
-    (with sample counts, not with a sizing): see the module docstring."""
+    (with sample counts, not with a sizing): see the module docstring. `score_path_mm`: each MV's
+    median window covers this much path (at least `score_window` samples)."""
     from shared.trajectory import period_prior_samples
 
     if not runs:
@@ -361,9 +390,10 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
         t_prior = period_prior_samples(cr, av, mv, fs)
         counts = sizing.samples(t_prior) if sizing is not None else dict(
             train_window=train_window, horizon=horizon, refit_every=refit_every, start_skip=start_skip)
+        window = score_window if score_path_mm is None else path_score_window(score_path_mm, mv, fs, score_window)
         cfg = DetectorConfig(threshold=math.inf, period_prior_s=t_prior / fs, fs=fs,
                              min_consecutive=min_consecutive, two_sided=two_sided, trend=trend, engine=engine,
-                             score_window=score_window, **counts)
+                             score_window=window, **counts)
         zs, held, periods, skipped, n_segments = [], [], [], [], 0
         fitted: list[Hyper] = []
         for run in by_mv[mv]:
@@ -392,7 +422,8 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
                 mv_star=mv, t_star=t_prior, t_star_fit=t_prior, threshold=math.inf, cr=cr, av=av, fs=fs,
                 train_window=train_window, horizon=horizon, refit_every=refit_every, start_skip=0,
                 min_consecutive=min_consecutive, two_sided=two_sided, threshold_margin=0.0, engine=engine,
-                created="", trend=trend, score_window=score_window, warm_start=warm_start.as_dict())
+                created="", trend=trend, score_window=score_window, warm_start=warm_start.as_dict(),
+                score_path_mm=score_path_mm)
             cfg = one_row.detector_config(cr, av, mv)
             zs, held, skipped, n_segments = _score_as_rakes(by_mv[mv], cfg, rake_span, min_consecutive, two_sided)
         z_all = np.concatenate(zs)
@@ -410,7 +441,7 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
                                    n_scored=len(z_all), rmse_se=bootstrap_rmse_se(zs, cfg.refit_every),
                                    threshold_evt=thr_evt, tail=tail, block_exceed=exceed, n_blocks=n_blocks,
                                    train_window=cfg.train_window, horizon=cfg.horizon, start_skip=cfg.skip,
-                                   skipped=skipped, hyper=kernel))
+                                   skipped=skipped, hyper=kernel, score_window=cfg.score_window))
         if progress:
             r = rows[-1]
             progress(f"MV {mv:g}: RMSE {r.rmse:.4f} +- {r.rmse_se or math.nan:.4f}  max z {r.max_z:.2f}  "
@@ -436,6 +467,7 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
                        min_consecutive=min_consecutive, two_sided=two_sided, threshold_margin=threshold_margin,
                        engine=engine, created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
                        sources=[r.source for r in runs], trend=trend, score_window=score_window,
+                       score_path_mm=score_path_mm,
                        threshold_rule=threshold_rule, mv_rule=mv_rule, alpha=alpha, rake_span=rake_span,
                        sizing=sizing.as_dict() if sizing is not None else None,
                        warm_start=warm_start.as_dict() if warm_start is not None else None)
@@ -570,15 +602,18 @@ def _skipped(row: CalibrationRow, cal: Calibration) -> str:
 def format_table(cal: Calibration) -> str:
     """Table-2-style text: one line per MV, the chosen MV* marked with '*'."""
     score = "|z|" if cal.two_sided else "z"
-    stat = score if cal.score_window == 1 else f"{score}{cal.score_window}"
+    stat = score if cal.score_window == 1 and cal.score_path_mm is None else f"{score}{cal.score_window}"
+    if cal.score_path_mm is not None:
+        stat = f"med {score}"
     held = f"max {stat} x{cal.min_consecutive}"
     evt = f"EVT a={cal.alpha:g}/{cal.rake_span}"
     lines = [f"GM {cal.material}: CR {cal.cr:g} m, AV {cal.av:g} m, fs {cal.fs:g} Hz, window {cal.train_window}, "
              f"horizon {cal.horizon}, segments of {cal.refit_every}, engine {cal.engine}"
-             f"{', trend' if cal.trend else ''}, score window {cal.score_window}, "
+             f"{', trend' if cal.trend else ''}, score window "
+             f"{cal.score_window if cal.score_path_mm is None else f'{cal.score_path_mm:g} mm of path'}, "
              f"MV rule {cal.mv_rule}, threshold rule {cal.threshold_rule}",
              f"{'':2}{'MV':>5} {'T_prior':>8} {'T_fit':>8} {'RMSE':>8} {'+-SE':>7} {'max ' + score:>8} {held:>12} "
-             f"{evt:>16} {'blocks>':>9} {'segments':>9} {'window':>7} {'skipped':>8}"]
+             f"{evt:>16} {'blocks>':>9} {'segments':>9} {'window':>7} {'skipped':>8} {'median':>6}"]
     for r in cal.rows:
         mark = "*" if r.mv == cal.mv_star else " "
         blocks = f"{r.block_exceed:.2f}/{r.n_blocks}" if r.block_exceed is not None else "-"
@@ -586,7 +621,8 @@ def format_table(cal: Calibration) -> str:
         evt_thr = f"{r.threshold_evt:16.2f}" if r.threshold_evt is not None else f"{'-':>16}"
         lines.append(f"{mark:2}{r.mv:5.2f} {r.t_prior:8.0f} {r.t_fit:8.1f} {r.rmse:8.4f} {se} "
                      f"{r.max_z:8.2f} {r.max_z_sustained:12.2f} {evt_thr} {blocks:>9} {r.n_segments:9d} "
-                     f"{r.train_window or cal.train_window:7d} {_skipped(r, cal):>8}")
+                     f"{r.train_window or cal.train_window:7d} {_skipped(r, cal):>8} "
+                     f"{r.score_window or cal.score_window_at(r.mv):6d}")
     lines.append(f"MV* = {cal.mv_star:g}   T* = {cal.t_star:.0f} samples (fitted {cal.t_star_fit:.1f})   "
                  f"threshold = {cal.threshold:.2f}")
     if cal.sizing is not None:

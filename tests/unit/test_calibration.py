@@ -9,7 +9,7 @@ import pytest
 
 from services.jamming_detector.calibration import (Calibration, CalibrationRow, CalibrationRun, block_exceedance,
                                                    calibrate, choose_mv_star, evt_threshold, extremal_index,
-                                                   fit_tail, format_table)
+                                                   fit_tail, format_table, path_score_window)
 from services.jamming_detector.core import run_trace
 from services.jamming_detector.synthetic import synthetic_trace
 from shared.trajectory import period_prior_samples
@@ -175,6 +175,25 @@ def test_period_sizing_scores_every_mv_with_the_same_periods_and_rakes_get_their
     own = sizing.samples(period_prior_samples(2 * CR, AV, 0.6))
     assert (cfg.train_window, cfg.horizon, cfg.refit_every) == (n["train_window"], n["horizon"], n["refit_every"])
     assert (cfg.transient_period, cfg.transient_cap) == (own["transient_period"], own["transient_cap"])
+
+
+def test_a_score_window_over_a_path_grows_as_the_rake_slows(runs, tmp_path):
+    """The option `score_path_mm`: each MV's median covers the same probe path (5 mm: 5 samples at
+    MV 0.7, 17 at MV 0.2), in calibration and online; the default stays 5 samples at every MV."""
+    assert [path_score_window(5.0, mv, 62.5, 5) for mv in MVS] == [17, 11, 9, 7, 5, 5]
+    assert path_score_window(5.0, 0.05, 62.5, 5) == 17          # capped: a longer median lags the precursor
+    cal = calibrate(runs, CR, AV, train_window=N, horizon=M, material="synthetic sand", score_path_mm=5.0)
+    assert cal.score_path_mm == 5.0 and cal.score_window == 5
+    assert [r.score_window for r in cal.rows] == [path_score_window(5.0, r.mv, cal.fs, 5) for r in cal.rows]
+    for r in cal.rows:
+        assert cal.detector_config(0.01, 0.01, r.mv).score_window == r.score_window
+    d = cal.to_dict()                 # a file from before: its window at every MV
+    d.pop("score_path_mm")
+    for r in d["rows"]:
+        r.pop("score_window")
+    (tmp_path / "old.json").write_text(json.dumps(d))
+    old = Calibration.load(tmp_path / "old.json")
+    assert {old.detector_config(0.01, 0.01, mv).score_window for mv in MVS} == {5}
 
 
 def test_files_without_a_sizing_keep_their_sample_counts(cal, tmp_path):
