@@ -31,6 +31,10 @@ then scores its own runs again on exactly that schedule (fresh detectors restart
 blind + rake_span samples, so every stretch of the runs is scored as the start of a rake is), and
 the rows, MV* and the threshold come from those scores (docs/blind_stretch.md).
 
+Score window (`score_window`, `score_path_mm`, `score_path_xi`): the score is the median of the last
+5 z; an MV whose median-of-5 tail is heavy (xi > 0.25) is scored with a median over 5 mm of path
+instead (at most 17 samples), and its row keeps the window its rakes then use (docs/detector.md).
+
 The result is a plain dataclass saved as JSON: the calibration file the detector service loads.
 """
 from __future__ import annotations
@@ -57,9 +61,12 @@ DEFAULT_TAIL_FRACTION = 0.02  # exceedances of the top 2 % of s (>= ~40 clusters
 BOOTSTRAP_SAMPLES = 400
 # Median of 5 z: robust to 2 impulsive samples in a row, ~3 samples (48 ms) of delay (docs/detector.md).
 CALIBRATION_SCORE_WINDOW = 5
-# A window over the same path at every MV instead (`score_path_mm`, e.g. 5 mm: 5 samples at MV 0.7),
-# at most 17 samples: an option, not the default. It cured soybean's slow rakes in the sim and cost
-# warning distance on the DEM set (docs/detector.md, "A score window over a path").
+# ... widened where that score's tail is heavy (xi > 0.25: soybean at MV 0.2 and 0.3, xi 0.58 / 0.38)
+# to the window over the same path as at MV 0.7 (5 mm), at most 17 samples. At every MV it cost the
+# DEM set half its warning distance; where the tail is heavy it cured soybean's slow rakes in the sim
+# (docs/detector.md, "A score window over a path").
+DEFAULT_SCORE_PATH_MM = 5.0
+DEFAULT_SCORE_PATH_XI = 0.25
 SCORE_WINDOW_MAX = 17
 
 
@@ -178,6 +185,8 @@ class Calibration:
     # The score's median window as a path length (mm; `score_window` is then its least sample count):
     # every MV's window covers the same path. None (files from before): `score_window` samples at every MV.
     score_path_mm: float | None = None
+    # ... only at the MVs whose `score_window` tail has xi above this (None: at every MV)
+    score_path_xi: float | None = None
 
     def score_window_at(self, mv: float) -> int:
         """The median window of a rake at `mv`, in samples: its row's, or for an MV without a row
@@ -185,8 +194,13 @@ class Calibration:
         if self.score_path_mm is None:
             return self.score_window
         row = next((r for r in self.rows if abs(r.mv - mv) < 1e-9 and r.score_window), None)
-        return row.score_window if row is not None else path_score_window(self.score_path_mm, mv, self.fs,
-                                                                          self.score_window)
+        if row is not None:
+            return row.score_window
+        if self.score_path_xi is not None:     # an MV without a row: its nearest row decides
+            near = min((r for r in self.rows if r.score_window), key=lambda r: abs(r.mv - mv), default=None)
+            if near is None or near.score_window == self.score_window:
+                return self.score_window
+        return path_score_window(self.score_path_mm, mv, self.fs, self.score_window)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -353,7 +367,8 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
               min_consecutive: int = DEFAULT_MIN_CONSECUTIVE, two_sided: bool = False,
               threshold_margin: float = 0.0, trend: bool = True, material: str = "unknown", engine: str = "fast",
               score_window: int = CALIBRATION_SCORE_WINDOW,
-              score_path_mm: float | None = None,
+              score_path_mm: float | None = DEFAULT_SCORE_PATH_MM,
+              score_path_xi: float | None = DEFAULT_SCORE_PATH_XI,
               threshold_rule: str = "evt",
               mv_rule: str = "tied_slowest",
               alpha: float = DEFAULT_ALPHA, rake_span: int = DEFAULT_RAKE_SPAN,
@@ -364,7 +379,8 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
     in periods of each MV's prior, unless one of train_window, horizon, refit_every, start_skip is
     given. Sizing is not the default yet: docs/blind_stretch.md has the measurements. `warm_start`
     (with sample counts, not with a sizing): see the module docstring. `score_path_mm`: each MV's
-    median window covers this much path (at least `score_window` samples)."""
+    median window covers this much path (at least `score_window` samples); with `score_path_xi`
+    only where the tail of the `score_window` score is heavier than that (xi above it)."""
     from shared.trajectory import period_prior_samples
 
     if not runs:
@@ -379,6 +395,9 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
         sizing = None
     if warm_start is not None and sizing is not None:
         raise ValueError("warm_start works with sample-count windows, not with a period sizing")
+    if score_path_mm is None or (warm_start is not None and score_path_xi is not None):
+        # the heavy-tail rule scores on the cold schedule only: a warm start keeps its one window
+        score_path_mm = score_path_xi = None
     train_window = DEFAULT_TRAIN_WINDOW if train_window is None else train_window
     horizon = DEFAULT_HORIZON if horizon is None else horizon
     refit_every = default_refit_every(horizon) if refit_every is None else refit_every
@@ -390,29 +409,41 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
         t_prior = period_prior_samples(cr, av, mv, fs)
         counts = sizing.samples(t_prior) if sizing is not None else dict(
             train_window=train_window, horizon=horizon, refit_every=refit_every, start_skip=start_skip)
-        window = score_window if score_path_mm is None else path_score_window(score_path_mm, mv, fs, score_window)
-        cfg = DetectorConfig(threshold=math.inf, period_prior_s=t_prior / fs, fs=fs,
-                             min_consecutive=min_consecutive, two_sided=two_sided, trend=trend, engine=engine,
-                             score_window=window, **counts)
-        zs, held, periods, skipped, n_segments = [], [], [], [], 0
-        fitted: list[Hyper] = []
-        for run in by_mv[mv]:
-            valid = int(np.sum(np.isfinite(run.f_xy) & np.isfinite(run.t_s)))
-            if valid < cfg.min_samples:
-                name = run.source or f"run at MV {mv}"
-                raise ValueError(f"{name}: {valid} valid samples, need at least {cfg.min_samples} "
-                                 f"(start skip {cfg.skip} + train window {cfg.train_window} + 1)")
-            if progress:
-                progress(f"MV {mv:g}: T prior {t_prior:.1f} samples, {len(run.f_xy)} samples"
-                         f"{' from ' + run.source if run.source else ''}")
-            res = run_trace(run.t_s, run.f_xy, cfg, make_engine(engine))
-            z = res.z[np.isfinite(res.z)]
-            zs.append(np.abs(z) if two_sided else z)
-            held.append(held_statistic(res.stat, min_consecutive))
-            n_segments += len(res.predictions)
-            periods += [p.hyper.period_s * fs for p in res.predictions]
-            fitted += [p.hyper for p in res.predictions]
-            skipped.append(res.stats["skipped"])
+        path_window = None if score_path_mm is None else path_score_window(score_path_mm, mv, fs, score_window)
+        window = path_window if path_window is not None and score_path_xi is None else score_window
+
+        def score_runs(window: int):
+            cfg = DetectorConfig(threshold=math.inf, period_prior_s=t_prior / fs, fs=fs,
+                                 min_consecutive=min_consecutive, two_sided=two_sided, trend=trend, engine=engine,
+                                 score_window=window, **counts)
+            zs, held, periods, skipped, n_segments = [], [], [], [], 0
+            fitted: list[Hyper] = []
+            for run in by_mv[mv]:
+                valid = int(np.sum(np.isfinite(run.f_xy) & np.isfinite(run.t_s)))
+                if valid < cfg.min_samples:
+                    name = run.source or f"run at MV {mv}"
+                    raise ValueError(f"{name}: {valid} valid samples, need at least {cfg.min_samples} "
+                                     f"(start skip {cfg.skip} + train window {cfg.train_window} + 1)")
+                if progress:
+                    progress(f"MV {mv:g}: T prior {t_prior:.1f} samples, {len(run.f_xy)} samples"
+                             f"{' from ' + run.source if run.source else ''}, median of {window}")
+                res = run_trace(run.t_s, run.f_xy, cfg, make_engine(engine))
+                z = res.z[np.isfinite(res.z)]
+                zs.append(np.abs(z) if two_sided else z)
+                held.append(held_statistic(res.stat, min_consecutive))
+                n_segments += len(res.predictions)
+                periods += [p.hyper.period_s * fs for p in res.predictions]
+                fitted += [p.hyper for p in res.predictions]
+                skipped.append(res.stats["skipped"])
+            return cfg, zs, held, periods, skipped, n_segments, fitted
+
+        cfg, zs, held, periods, skipped, n_segments, fitted = score_runs(window)
+        if score_path_xi is not None and path_window > window:
+            # a heavy tail at this MV: excursions longer than the median removes (soybean at MV 0.2:
+            # 3-8 samples, xi 0.58); widen it to the path rule's window, which removes them
+            tail5 = fit_tail(held)
+            if tail5 is not None and tail5["xi"] > score_path_xi:
+                cfg, zs, held, periods, skipped, n_segments, fitted = score_runs(path_window)
         kernel = _median_kernel(fitted, t_prior / fs)
         if warm_start is not None:
             # score again on the warm-started schedule: the threshold must be that of the rakes' scores
@@ -467,7 +498,7 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
                        min_consecutive=min_consecutive, two_sided=two_sided, threshold_margin=threshold_margin,
                        engine=engine, created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
                        sources=[r.source for r in runs], trend=trend, score_window=score_window,
-                       score_path_mm=score_path_mm,
+                       score_path_mm=score_path_mm, score_path_xi=score_path_xi,
                        threshold_rule=threshold_rule, mv_rule=mv_rule, alpha=alpha, rake_span=rake_span,
                        sizing=sizing.as_dict() if sizing is not None else None,
                        warm_start=warm_start.as_dict() if warm_start is not None else None)
@@ -599,6 +630,13 @@ def _skipped(row: CalibrationRow, cal: Calibration) -> str:
     return f"{int(np.median(row.skipped))}"
 
 
+def _window_rule(cal: Calibration) -> str:
+    if cal.score_path_mm is None:
+        return str(cal.score_window)
+    where = "" if cal.score_path_xi is None else f" where xi > {cal.score_path_xi:g}"
+    return f"{cal.score_window}, {cal.score_path_mm:g} mm of path{where}"
+
+
 def format_table(cal: Calibration) -> str:
     """Table-2-style text: one line per MV, the chosen MV* marked with '*'."""
     score = "|z|" if cal.two_sided else "z"
@@ -610,7 +648,7 @@ def format_table(cal: Calibration) -> str:
     lines = [f"GM {cal.material}: CR {cal.cr:g} m, AV {cal.av:g} m, fs {cal.fs:g} Hz, window {cal.train_window}, "
              f"horizon {cal.horizon}, segments of {cal.refit_every}, engine {cal.engine}"
              f"{', trend' if cal.trend else ''}, score window "
-             f"{cal.score_window if cal.score_path_mm is None else f'{cal.score_path_mm:g} mm of path'}, "
+             f"{_window_rule(cal)}, "
              f"MV rule {cal.mv_rule}, threshold rule {cal.threshold_rule}",
              f"{'':2}{'MV':>5} {'T_prior':>8} {'T_fit':>8} {'RMSE':>8} {'+-SE':>7} {'max ' + score:>8} {held:>12} "
              f"{evt:>16} {'blocks>':>9} {'segments':>9} {'window':>7} {'skipped':>8} {'median':>6}"]

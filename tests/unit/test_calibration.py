@@ -2,6 +2,7 @@
 or one-SE tie rule), threshold (paper max z, or the EVT quantile of the per-rake maximum)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -178,17 +179,19 @@ def test_period_sizing_scores_every_mv_with_the_same_periods_and_rakes_get_their
 
 
 def test_a_score_window_over_a_path_grows_as_the_rake_slows(runs, tmp_path):
-    """The option `score_path_mm`: each MV's median covers the same probe path (5 mm: 5 samples at
-    MV 0.7, 17 at MV 0.2), in calibration and online; the default stays 5 samples at every MV."""
+    """`score_path_mm` at every MV (score_path_xi None): each MV's median covers the same probe path
+    (5 mm: 5 samples at MV 0.7, 17 at MV 0.2), in calibration and online."""
     assert [path_score_window(5.0, mv, 62.5, 5) for mv in MVS] == [17, 11, 9, 7, 5, 5]
     assert path_score_window(5.0, 0.05, 62.5, 5) == 17          # capped: a longer median lags the precursor
-    cal = calibrate(runs, CR, AV, train_window=N, horizon=M, material="synthetic sand", score_path_mm=5.0)
+    cal = calibrate(runs, CR, AV, train_window=N, horizon=M, material="synthetic sand", score_path_mm=5.0,
+                    score_path_xi=None)
     assert cal.score_path_mm == 5.0 and cal.score_window == 5
     assert [r.score_window for r in cal.rows] == [path_score_window(5.0, r.mv, cal.fs, 5) for r in cal.rows]
     for r in cal.rows:
         assert cal.detector_config(0.01, 0.01, r.mv).score_window == r.score_window
     d = cal.to_dict()                 # a file from before: its window at every MV
     d.pop("score_path_mm")
+    d.pop("score_path_xi")
     for r in d["rows"]:
         r.pop("score_window")
     (tmp_path / "old.json").write_text(json.dumps(d))
@@ -268,3 +271,26 @@ def test_warm_start_scores_from_the_third_revolution_with_the_calibrated_kernel(
     with pytest.raises(ValueError, match="warm_start"):
         from services.jamming_detector.core import PeriodSizing
         calibrate(runs, CR, AV, sizing=PeriodSizing(), warm_start=WarmStart())
+
+
+def test_only_a_heavy_tailed_mv_gets_the_wider_median():
+    """The default rule: an MV whose median-of-5 tail is heavy (xi > 0.25: bursts of a few samples,
+    as soybean's at MV 0.2) is scored with the path rule's wider median; a light-tailed one keeps 5."""
+    length = 6000                       # ~110 exceedances: enough for the tail's shape
+
+    def run(mv, seed, bursts):
+        tr = synthetic_trace(length, period_prior_samples(CR, AV, mv), seed=seed, noise=0.08)
+        f, rng = tr.f_xy.copy(), np.random.default_rng(seed + 50)
+        for start in rng.choice(np.arange(N, length - 8), size=bursts, replace=False):
+            f[start:start + 5] += 0.05 * (1.0 + rng.pareto(1.0))       # 5-sample bursts, Pareto sizes
+        return CalibrationRun(mv=mv, t_s=tr.t_s, f_xy=f, source=f"synthetic-{mv}")
+    runs = [run(0.2, 0, 150), run(0.4, 1, 0)]
+    plain = calibrate(runs, CR, AV, train_window=N, horizon=M, score_path_mm=None, score_path_xi=None)
+    cal = calibrate(runs, CR, AV, train_window=N, horizon=M)
+    heavy, light = plain.rows
+    assert heavy.tail["xi"] > 0.25 >= light.tail["xi"]
+    assert [r.score_window for r in cal.rows] == [17, 5]
+    assert cal.rows[0].threshold_evt < heavy.threshold_evt / 10     # the bursts no longer set it
+    assert cal.rows[1] == dataclasses.replace(light, score_window=5)
+    assert cal.detector_config(0.01, 0.01, 0.2).score_window == 17
+    assert cal.detector_config(0.01, 0.01, 0.4).score_window == 5

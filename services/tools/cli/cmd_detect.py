@@ -47,11 +47,14 @@ def register(sub) -> None:
     p.add_argument("--mv-rule", choices=("tied_slowest", "paper"), default="tied_slowest",
                    help="tied_slowest: slowest MV within one SE of the min RMSE (default); paper: argmin RMSE")
     p.add_argument("--score-window", type=int, default=None,
-                   help="score = median of the last m z (default 5; 1 = the paper's raw z); with "
-                        "--score-path-mm the least window")
+                   help="score = median of the last m z (default 5; 1 = the paper's raw z); given alone, "
+                        "m at every MV (no path rule)")
     p.add_argument("--score-path-mm", type=float, default=None,
-                   help="each MV's median window covers this much probe path, at most 17 samples (e.g. 5: 5 "
-                        "samples at MV 0.7, 17 at MV 0.2); default: --score-window samples at every MV")
+                   help="where an MV's score tail is heavy, widen its median to cover this much probe path, "
+                        "at most 17 samples (default 5 mm: 5 samples at MV 0.7, 17 at MV 0.2; 0: never)")
+    p.add_argument("--score-path-xi", type=float, default=None,
+                   help="heavy: the tail's xi above this (default 0.25)")
+    p.add_argument("--score-path-every-mv", action="store_true", help="widen at every MV, heavy tail or not")
     p.add_argument("--alpha", type=float, default=None, help="evt rule: per-rake false-alarm rate (default 0.05)")
     p.add_argument("--period-windows", action="store_true",
                    help="window, horizon, refit cadence in periods of each MV's prior (the paper's 2000/1000/250 at "
@@ -169,10 +172,17 @@ def _rule_kwargs(args) -> dict:
             raise CliError("--score-window must be >= 1")
         kw["score_window"] = args.score_window
     path_mm = getattr(args, "score_path_mm", None)
-    if path_mm is not None:
-        if path_mm <= 0:
-            raise CliError("--score-path-mm must be > 0")
-        kw["score_path_mm"] = path_mm
+    if path_mm is not None and path_mm < 0:
+        raise CliError("--score-path-mm must be >= 0")
+    if path_mm == 0 or (path_mm is None and args.score_window is not None):
+        kw["score_path_mm"], kw["score_path_xi"] = None, None     # m samples at every MV
+    else:
+        if path_mm is not None:
+            kw["score_path_mm"] = path_mm
+        if getattr(args, "score_path_every_mv", False):
+            kw["score_path_xi"] = None
+        elif getattr(args, "score_path_xi", None) is not None:
+            kw["score_path_xi"] = args.score_path_xi
     if args.alpha is not None:
         if not 0.0 < args.alpha < 1.0:
             raise CliError("--alpha must be in (0, 1)")

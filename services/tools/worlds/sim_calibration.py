@@ -26,7 +26,7 @@ from typing import Callable
 import numpy as np
 
 from services.jamming_detector.calibration import (CALIBRATION_SCORE_WINDOW, DEFAULT_ALPHA, DEFAULT_RAKE_SPAN,
-                                                   Calibration, CalibrationRun, WarmStart, calibrate)
+                                                   DEFAULT_SCORE_PATH_MM, DEFAULT_SCORE_PATH_XI, Calibration, CalibrationRun, WarmStart, calibrate)
 from services.jamming_detector.core import DEFAULT_MIN_CONSECUTIVE, DetectorConfig, PeriodSizing
 from shared.trajectory import FS_FT_HZ, period_prior_samples, revolution_length_m, speed_m_s
 
@@ -112,7 +112,8 @@ def calibrate_in_sim(material: str, planet: str | float = "earth", seed: int = 0
                      refit_every: int | None = None, min_consecutive: int = DEFAULT_MIN_CONSECUTIVE,
                      two_sided: bool = False, threshold_margin: float = 0.0, trend: bool = True,
                      engine: str = "fast", fs: float = FS_FT_HZ, score_window: int = CALIBRATION_SCORE_WINDOW,
-                     score_path_mm: float | None = None,
+                     score_path_mm: float | None = DEFAULT_SCORE_PATH_MM,
+                     score_path_xi: float | None = DEFAULT_SCORE_PATH_XI,
                      threshold_rule: str = "evt", mv_rule: str = "tied_slowest", alpha: float = DEFAULT_ALPHA,
                      rake_span: int = DEFAULT_RAKE_SPAN,
                      progress: Callable[[str], None] | None = None) -> Calibration:
@@ -133,5 +134,6 @@ def calibrate_in_sim(material: str, planet: str | float = "earth", seed: int = 0
     return calibrate(runs, CAL_CR_M, CAL_AV_M, fs=fs, train_window=train_window, horizon=horizon,
                      refit_every=refit_every, sizing=sizing, warm_start=warm_start, min_consecutive=min_consecutive, two_sided=two_sided,
                      threshold_margin=threshold_margin, trend=trend, material=material, engine=engine,
-                     score_window=score_window, score_path_mm=score_path_mm, threshold_rule=threshold_rule, mv_rule=mv_rule, alpha=alpha,
+                     score_window=score_window, score_path_mm=score_path_mm, score_path_xi=score_path_xi,
+                     threshold_rule=threshold_rule, mv_rule=mv_rule, alpha=alpha,
                      rake_span=rake_span, progress=progress)
