@@ -52,6 +52,12 @@ MOVING_MODES = ("penetrating", "moving", "retracting")
 # can arrive in a burst (1.1 s of sim time in 10 ms) while the samples of that second are still on
 # their way, and two fresh-clone runs halted rakes so. Dead sources are caught by liveliness at once.
 SIM_STALE_WALL_GRACE_NS = 50_000_000
+# A detector that holds its acks for a refit in flight says so (FlowAck.busy, >= 1 per wall second) and
+# the sim's gate then waits up to 60 s (shared/flow.py busy_max_s): sim time stands still, nothing in
+# the sim moves and no force comes. The wall force dead-man gives that hold as long, so long as the
+# busy acks keep coming: a loaded suite's refit held the quick demo 5 s and its rake ended stale_force.
+DETECTOR_BUSY_FRESH_NS = 2_000_000_000
+HELD_FORCE_DEADLINE_WALL_S = 60.0
 # The same for the detector's heartbeat, which comes 2 Hz in sim time and >= 1 Hz in wall time: at
 # max speed 1.5 s of sim time is a quarter second of wall time, and a CPU hog starved the detector's
 # heartbeat thread that long (0.33 s) in a CI-like run while it kept up with every sample.
@@ -141,6 +147,7 @@ class ArmDriverCore:
         self.detector_seen_wall_ns: int | None = None
         self.last_wrench_seq: int | None = None
         self.detector_acked_seq: int | None = None   # the last wrench sample the detector scored
+        self.detector_busy_wall_ns: int | None = None   # when it last said it holds the sim for a refit
         self.peers_gone: set[str] = set()      # liveliness: sources known dead until they return
         self.detector_ready = False
         self.calibration_rake = False   # the running rake is a calibration rake (no detector needed)
@@ -226,6 +233,12 @@ class ArmDriverCore:
     def on_detector_ack(self, ack: FlowAck) -> None:
         if ack.consumer == DETECTOR_SERVICE and ack.stream == "wrench":
             self.detector_acked_seq = ack.last_seq
+            self.detector_busy_wall_ns = self.wall_ns() if ack.busy else None
+
+    def _held_for_detector(self) -> bool:
+        """Sim time is held for the detector's refit in flight (fresh busy acks, sim clock only)."""
+        seen = self.detector_busy_wall_ns
+        return self.clock.is_sim and seen is not None and self.wall_ns() - seen <= DETECTOR_BUSY_FRESH_NS
 
     def detector_lag(self) -> int | None:
         """Force samples seen here that the detector has not scored (None: no acks, or the sensor's
@@ -290,8 +303,11 @@ class ArmDriverCore:
 
     def _force_stale(self) -> bool:
         c = self.config
+        wall = c.force_deadline_s if c.force_deadline_wall_s is None else c.force_deadline_wall_s
+        if self._held_for_detector():
+            wall = max(wall, HELD_FORCE_DEADLINE_WALL_S)
         return FORCE_SERVICE in self.peers_gone or self._expired(
-            self.last_wrench_ns, self.last_wrench_wall_ns, c.force_deadline_s, c.force_deadline_wall_s)
+            self.last_wrench_ns, self.last_wrench_wall_ns, c.force_deadline_s, wall)
 
     def _halt(self, outcome: RakeOutcome, reason: str) -> None:
         """Halt the arm now; the first abort of a rake names its outcome."""

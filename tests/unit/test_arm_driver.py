@@ -256,6 +256,31 @@ def test_stale_force_halts_a_penetration(rig):
     assert res.duration_s < 5.0                     # sim seconds: halted well before the depth was reached
 
 
+def test_a_sim_held_for_the_detectors_refit_is_no_stale_force(rig):
+    """The detector holds the sim for a refit in flight and says so (FlowAck.busy): sim time stands
+    still and no force comes, for as long as the refit takes under load (5 s once in a loaded suite);
+    the wall dead-man waits as the flow gate does, and halts once the busy acks stop."""
+    _rake(rig, 27)
+    _wait_raking(rig, 27)
+    rig.world.held = True
+    hb = rig.net.bus("jamming_detector").publisher("heartbeat", service="jamming_detector")
+
+    def detector_busy():            # what a busy detector sends at >= 1 Hz in wall time
+        rig.core.on_detector_ack(FlowAck(consumer="jamming_detector", stream="wrench",
+                                         last_seq=rig.core.last_wrench_seq, busy=True))
+        hb.put(Heartbeat(service="jamming_detector", pid=1, uptime_s=1.0, ready=True))
+    for _ in range(10):             # 10 s of wall time, 0 of sim time
+        rig.world.wall_offset_ns += int(1e9)
+        detector_busy()
+        assert not rig.core._force_stale()
+    assert rig.world.arm.halt_cmd_id is None
+    rig.world.wall_offset_ns += int(3e9)         # the busy acks stop: the force is 13 s old
+    hb.put(Heartbeat(service="jamming_detector", pid=1, uptime_s=1.0, ready=True))
+    _wait(lambda: rig.world.arm.halt_cmd_id is not None, "the halt once the detector stops saying busy")
+    rig.world.held = False
+    assert _result(rig, 27).outcome == RakeOutcome.STALE_FORCE
+
+
 @pytest.mark.parametrize("lost", ["jamming_detector", "ft_reader"])
 def test_a_lost_liveliness_token_halts_at_once(rig, lost):
     _rake(rig, 21)
