@@ -59,6 +59,7 @@ class World:
         self.force_n = 0.5
         self.speedup = speedup
         self.dead = False
+        self.holding = False            # the loop has seen `held` (a publication in flight is out)
         self.held = False               # sim time held (what flow control does to the real sim)
         self.wall_offset_ns = 0         # the driver's wall clock runs with sim time, plus this
         self.stop = threading.Event()
@@ -75,9 +76,11 @@ class World:
         tick, wall0 = 0, time.monotonic()
         while not self.stop.is_set() and not self.dead:
             if self.held:
+                self.holding = True     # past its last publication: nothing more comes until released
                 self.stop.wait(0.002)   # a held world: nothing moves, nothing is published
                 wall0 = time.monotonic() - tick * 0.002 / self.speedup
                 continue
+            self.holding = False
             tick += 1
             self.clock.tick(0.002)
             self.arm.tick(self.clock.now_ns())
@@ -153,6 +156,13 @@ def _result(rig, rake_id):
     return next(r for r in rig.results if r.rake_id == rake_id)
 
 
+def _hold(rig):
+    """Hold sim time, and wait until the world's loop has seen it: a sample it was about to publish
+    when a CPU hog descheduled it would otherwise land after the test moved the wall clock on."""
+    rig.world.held = True
+    _wait(lambda: rig.world.holding, "the world to hold")
+
+
 def _wait_raking(rig, rake_id):
     _wait(lambda: rig.core.phase == RakeState.RAKING and rig.core.rake_id == rake_id
           and rig.world.arm.mode == "moving", "the rake to move")
@@ -221,7 +231,7 @@ def test_wall_time_deadmen_halt_while_sim_time_is_held(rig):
     # chain): nothing flows and sim time stands still, so only the wall clock can halt the arm.
     _rake(rig, 20)
     _wait_raking(rig, 20)
-    rig.world.held = True
+    _hold(rig)
     assert rig.world.arm.halt_cmd_id is None
     rig.world.wall_offset_ns = int(5e9)          # 5 s of wall time pass, no sim time
     _wait(lambda: rig.world.arm.halt_cmd_id is not None, "the halt on the wall-clock dead-man")
@@ -262,7 +272,7 @@ def test_a_sim_held_for_the_detectors_refit_is_no_stale_force(rig):
     the wall dead-man waits as the flow gate does, and halts once the busy acks stop."""
     _rake(rig, 27)
     _wait_raking(rig, 27)
-    rig.world.held = True
+    _hold(rig)
     hb = rig.net.bus("jamming_detector").publisher("heartbeat", service="jamming_detector")
 
     def detector_busy():            # what a busy detector sends at >= 1 Hz in wall time
