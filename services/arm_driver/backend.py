@@ -184,7 +184,7 @@ class SimArmBackend(ArmBackend):
                 if st is not None and pred(st):
                     return st
                 if (stop is not None and stop.is_set()) or self.clock.now_ns() >= deadline_ns \
-                        or time.monotonic() >= wall_deadline or self._lost:
+                        or time.monotonic() >= wall_deadline or self.link_down():
                     return None
                 self._cond.wait(WAIT_SLICE_S)
 

@@ -26,7 +26,8 @@ from typing import Callable
 import numpy as np
 
 from services.jamming_detector.calibration import (CALIBRATION_SCORE_WINDOW, DEFAULT_ALPHA, DEFAULT_RAKE_SPAN,
-                                                   DEFAULT_SCORE_PATH_MM, DEFAULT_SCORE_PATH_XI, Calibration, CalibrationRun, WarmStart, calibrate)
+                                                   DEFAULT_SCORE_PATH_MM, DEFAULT_SCORE_PATH_XI, Calibration,
+                                                   CalibrationRun, WarmStart, calibrate)
 from services.jamming_detector.core import DEFAULT_MIN_CONSECUTIVE, DetectorConfig, PeriodSizing
 from shared.trajectory import FS_FT_HZ, period_prior_samples, revolution_length_m, speed_m_s
 
