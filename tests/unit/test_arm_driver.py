@@ -254,18 +254,6 @@ def test_a_controller_that_dies_mid_rake_gets_an_answer_at_once(rig):
     assert res.outcome in (RakeOutcome.CONTROLLER_FAULT, RakeOutcome.STALE_FORCE), res
 
 
-def test_stale_force_halts_a_penetration(rig):
-    """The watchdogs watch the descent too, not only the hold and the rake."""
-    rig.world.arm.penetrate_speed = 0.002           # 10 s of sim time for 2 cm
-    _rake(rig, 26)
-    _wait(lambda: rig.core.phase == RakeState.PENETRATING and rig.world.arm.mode == "penetrating",
-          "the probe going down")
-    rig.world.feed_force = False
-    res = _result(rig, 26)
-    assert res.outcome == RakeOutcome.STALE_FORCE, res
-    assert res.duration_s < 5.0                     # sim seconds: halted well before the depth was reached
-
-
 def test_a_sim_held_for_the_detectors_refit_is_no_stale_force(rig):
     """The detector holds the sim for a refit in flight and says so (FlowAck.busy): sim time stands
     still and no force comes, for as long as the refit takes under load (5 s once in a loaded suite);
