@@ -301,13 +301,18 @@ class ArmDriverCore:
             return f"jamming_detector heartbeat older than {self.config.detector_deadline_s:g} s"
         return "jamming_detector is not armed (no calibration loaded?)"
 
-    def _force_stale(self) -> bool:
+    def _force_stale(self, descent: bool = False) -> bool:
         c = self.config
         wall = c.force_deadline_s if c.force_deadline_wall_s is None else c.force_deadline_wall_s
         if self._held_for_detector():
             wall = max(wall, HELD_FORCE_DEADLINE_WALL_S)
-        return FORCE_SERVICE in self.peers_gone or self._expired(
-            self.last_wrench_ns, self.last_wrench_wall_ns, c.force_deadline_s, wall)
+        if FORCE_SERVICE in self.peers_gone:
+            return True
+        if descent and self.clock.is_sim:
+            # The F/T returns from its rest rate (1 in 10) only as the probe starts down, and at max
+            # speed that gap was 1.28 s of sim time in 0.11 s of wall time: the descent is judged in wall time.
+            return self.last_wrench_wall_ns is None or self.wall_ns() - self.last_wrench_wall_ns > wall * 1e9
+        return self._expired(self.last_wrench_ns, self.last_wrench_wall_ns, c.force_deadline_s, wall)
 
     def _halt(self, outcome: RakeOutcome, reason: str) -> None:
         """Halt the arm now; the first abort of a rake names its outcome."""
@@ -326,6 +331,16 @@ class ArmDriverCore:
             return "never seen"
         return (f"last {(self.clock.now_ns() - seen_ns) / 1e9:.2f} s ago on the service clock, "
                 f"{(self.wall_ns() - seen_wall_ns) / 1e9:.2f} s in wall time")
+
+    def _descent_watchdogs(self) -> None:
+        """While the probe goes down: the controller link and the force (the detector scores only the rake)."""
+        if self._abort is not None:
+            return
+        if self.backend.link_down():
+            self._halt(RakeOutcome.CONTROLLER_FAULT, "the arm controller link is down")
+        elif self._force_stale(descent=True):
+            self._halt(RakeOutcome.STALE_FORCE, f"no force sample during the descent "
+                       f"({self._ages(self.last_wrench_ns, self.last_wrench_wall_ns)})")
 
     def _watchdogs(self) -> None:
         c = self.config
@@ -403,9 +418,8 @@ class ArmDriverCore:
             self._abort = None
             self._abort_event.clear()
             self.rake_id = cmd.rake_id
-        # Not watched during the descent: the F/T comes back from its rest rate (1 in 10) only as the
-        # probe starts moving, and at max speed that took 1.28 s of sim time (a stale_force halt)
-        abort_or_stop = _AnyEvent(self._abort_event, stop)
+        # the descent's watchdogs run whenever the penetration's wait polls: no force means a halt there too
+        abort_or_stop = _AnyEvent(self._abort_event, stop, check=self._descent_watchdogs)
         self.clear_the_bed()
         self._set_phase(RakeState.PENETRATING)
         speed = self.config.penetrate_speed_m_s or 0.02
@@ -498,8 +512,10 @@ def _fresher(received_ns: int, stamped_ns: int) -> int:
 class _AnyEvent:
     """`is_set()` of several events (what the backend's waits poll)."""
 
-    def __init__(self, *events: threading.Event):
-        self._events = events
+    def __init__(self, *events: threading.Event, check: Callable[[], None] | None = None):
+        self._events, self._check = events, check
 
     def is_set(self) -> bool:
+        if self._check is not None:
+            self._check()
         return any(e.is_set() for e in self._events)

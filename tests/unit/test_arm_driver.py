@@ -254,6 +254,32 @@ def test_a_controller_that_dies_mid_rake_gets_an_answer_at_once(rig):
     assert res.outcome in (RakeOutcome.CONTROLLER_FAULT, RakeOutcome.STALE_FORCE), res
 
 
+def test_stale_force_halts_a_penetration(rig):
+    """The descent is watched too, not only the hold and the rake."""
+    rig.world.arm.penetrate_speed = 0.002           # 10 s of sim time for 2 cm
+    _rake(rig, 26)
+    _wait(lambda: rig.core.phase == RakeState.PENETRATING and rig.world.arm.mode == "penetrating",
+          "the probe going down")
+    rig.world.feed_force = False
+    res = _result(rig, 26)
+    assert res.outcome == RakeOutcome.STALE_FORCE, res
+    assert "descent" in res.reason
+    assert res.duration_s < 5.0                     # sim seconds: halted well before the depth was reached
+
+
+def test_the_descent_judges_force_in_wall_time_on_a_sim_clock(rig):
+    """The F/T comes back from its rest rate only as the probe starts down: at max speed that gap was
+    1.28 s of sim time in 0.11 s of wall time. The descent judges it in wall time; the rake does not."""
+    _hold(rig)                                      # no sample lands while the ages are set by hand
+    now = rig.world.clock.now_ns()
+    wall = rig.core.wall_ns()
+    rig.core.last_wrench_ns, rig.core.last_wrench_wall_ns = now - int(1.28e9), wall - int(0.11e9)
+    assert not rig.core._force_stale(descent=True)
+    assert rig.core._force_stale()
+    rig.core.last_wrench_wall_ns = wall - int(0.3e9)        # > the 0.25 s deadline in wall time too
+    assert rig.core._force_stale(descent=True)
+
+
 def test_a_sim_held_for_the_detectors_refit_is_no_stale_force(rig):
     """The detector holds the sim for a refit in flight and says so (FlowAck.busy): sim time stands
     still and no force comes, for as long as the refit takes under load (5 s once in a loaded suite);
