@@ -84,6 +84,7 @@ class FlowGate:
         self.sent = 0                   # the last sample the sim has emitted
         self._cond = threading.Condition()
         self.waits = 0
+        self.waited_on = {c: 0 for c in consumers}     # waits that each consumer was behind in: who paces the sim
         self.releases = 0
 
     def on_liveliness(self, consumer: str, alive: bool) -> None:
@@ -150,6 +151,8 @@ class FlowGate:
                 now = self._now()
                 if waited_since is None:
                     waited_since, self.waits = now, self.waits + 1
+                    for c in slow:
+                        self.waited_on[c] += 1
                 for c in slow:
                     if self._busy(c, now):
                         continue

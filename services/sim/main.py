@@ -160,6 +160,10 @@ class Sim(Service):
 
     def close(self) -> None:
         self.stop.set()
+        gate = self.core.gate
+        if gate.waits:
+            log.info("flow control waited %d times, behind each time: %s", gate.waits,
+                     ", ".join(f"{c} {n}" for c, n in gate.waited_on.items()))
         self.canbus.shutdown()          # wakes the reader's recv
         if self._can_reader.is_alive():
             self._can_reader.join(timeout=CAN_RECV_TIMEOUT_S + 1.0)

@@ -48,6 +48,7 @@ def test_the_gate_waits_for_the_slowest_consumer():
     gate.on_ack("logger", 6)
     assert done.wait(5.0)
     th.join(5.0)
+    assert gate.waited_on == {"detector": 0, "logger": 1}   # who held the sim, for the sim's log
 
 
 def test_a_consumer_whose_liveliness_is_gone_no_longer_holds_the_sim():
