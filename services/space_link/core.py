@@ -156,6 +156,10 @@ class Outbox:
         with self._lock:
             return list(self._pending.items())     # seqs only grow: insertion order is seq order
 
+    def has_pending(self) -> bool:
+        with self._lock:
+            return bool(self._pending)
+
     def ack(self, seq: int) -> bool:
         """Mark acknowledged; True if it was pending."""
         with self._lock:
@@ -227,6 +231,12 @@ class SpaceLink:
                     self.retransmissions += 1
                 self._last_tx_end[seq] = self.down.send(payload, now_ns)
         return out
+
+    def quiet(self) -> bool:
+        """Nothing on the air either way and nothing unacknowledged: no step has anything to do
+        until a summary or a ground ack comes in."""
+        with self._lock:
+            return not (self.down.in_flight or self.up.in_flight or self.outbox.has_pending())
 
     def stats(self) -> dict[str, float]:
         d = {f"down_{k}": v for k, v in vars(self.down.stats).items()}

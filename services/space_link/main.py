@@ -9,12 +9,14 @@ subscribes to ground_ack (ground/downlink/ack) and sends each ack back over the 
 
 Time is the service clock: `--clock sim` makes delays, outages and retransmission timers follow the
 simulator (a 22-minute Mars delay passes in 22 sim-minutes, however fast the sim runs); the loop
-polls the protocol core every 10 ms of wall time, which bounds the timing resolution.
+polls the protocol core every 10 ms of wall time while anything is on the air or unacknowledged, which
+bounds the timing resolution, and sleeps until the next input when the link is quiet.
 """
 from __future__ import annotations
 
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -26,6 +28,8 @@ from shared.zenoh_config import DEFAULT_GROUND_PORT, client_config, endpoint
 from services.space_link.core import LinkParams, Outbox, SpaceLink, parse_delay
 
 COUNTERS_S = 0.5
+STEP_S = 0.01          # the protocol's timing resolution while anything is on the air or unacknowledged
+QUIET_STEP_S = 0.2     # a quiet link waits for its next input instead (most of an idle link's CPU was the 10 ms poll)
 DEFAULT_STATE_DIR = Path(os.environ.get("GRAINS_STATE_DIR", Path.home() / ".local" / "state" / "grains"))
 
 
@@ -70,19 +74,28 @@ class SpaceLinkService(Service):
         self.intake_ack = self.bus.publisher("downlink_intake_ack")
         self.ack_rover = self.bus.publisher("link_ack_rover")
         self.bus.subscribe("downlink", self._on_summary)
-        self.ground.subscribe("ground_ack", lambda ack, _k: self.link.ground_ack(ack.model_dump_json().encode(),
-                                                                                 self.clock.now_ns()))
+        self._input = threading.Event()     # a summary or a ground ack came: step now
+        self.ground.subscribe("ground_ack", self._on_ground_ack)
         self.detail = f"epoch {self.outbox.epoch}, delay {params.delay_s:g} s, rto {params.rto:g} s"
+
+    def _on_ground_ack(self, ack: LinkAck, _key):
+        self.link.ground_ack(ack.model_dump_json().encode(), self.clock.now_ns())
+        self._input.set()
 
     def _on_summary(self, summary: DownlinkSummary, _key):
         _seq, status = self.link.offer(summary.model_dump_json().encode())
+        self._input.set()
         if status == "gap":
             return      # an earlier one is missing: the summariser re-offers all in order
         self.intake_ack.put(LinkAck(summary_seq=summary.summary_seq, link_epoch=self.outbox.epoch))
 
     def run(self):
         counted = 0.0
-        while not self.stop.wait(0.01):
+        while not self.stop.is_set():
+            self._input.wait(QUIET_STEP_S if self.link.quiet() else STEP_S)
+            self._input.clear()
+            if self.stop.is_set():
+                break
             out = self.link.step(self.clock.now_ns())
             for payload in out.to_ground:
                 self.to_ground.put_raw(payload)

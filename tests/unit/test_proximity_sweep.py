@@ -60,7 +60,10 @@ def test_rows_file_round_trip(tmp_path):
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     done = _read_rows(path)
     assert set(done) == {_key(r) for r in rows}
-    assert math.isclose(next(iter(done))[-1], 4.5)       # the threshold is part of a rake's identity
+    key = next(iter(done))
+    assert math.isclose(key[4], 4.5)                    # the threshold is part of a rake's identity
+    assert math.isclose(key[5], 0.01)                   # and the spiral radius (rows without one: 1 cm)
+    assert _key(dict(rows[0], cr=0.02)) != _key(rows[0])
 
 
 def test_open_loop_object_free_rows_and_the_evt_prediction():

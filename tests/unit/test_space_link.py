@@ -135,3 +135,21 @@ def test_malformed_summaries_are_rejected():
     assert validate(b'{"header": {}, "summary_seq": 1}')[0] is None
     unsequenced = make_summary(1, 0)             # straight from a summariser: no link epoch
     assert validate(unsequenced) == (None, "no link sequence (not from the space link)")
+
+
+def test_a_link_is_quiet_only_with_nothing_on_the_air_or_unacknowledged():
+    """The service polls a quiet link slowly (it waits for its next input): quiet must mean no step
+    has anything to do."""
+    link = SpaceLink(Outbox(), LinkParams(delay_s=1.0, bandwidth_bps=None, rto_s=5.0), start_ns=0)
+    assert link.quiet()
+    assert link.offer(make_summary(1, 0))[1] == "new"
+    assert not link.quiet()                                 # unacknowledged
+    link.step(0)
+    assert not link.quiet()                                 # on the air
+    arrived = link.step(NS).to_ground
+    assert len(arrived) == 1 and not link.quiet()           # still unacknowledged
+    s = DownlinkSummary.model_validate_json(arrived[0])
+    link.ground_ack(LinkAck(summary_seq=s.summary_seq, link_epoch=s.link_epoch).model_dump_json().encode(), NS)
+    assert not link.quiet()                                 # the ack on the air
+    assert [a.summary_seq for a in link.step(2 * NS).acks_to_rover] == [1]
+    assert link.quiet()

@@ -71,6 +71,9 @@ def bench_proximity_arguments(parser) -> None:
     parser.add_argument("--mvs", nargs="+", default=None, metavar="MV",
                         help="the calibrated MVs to sweep (default: every MV row of the calibration file; "
                              "`star`: MV* only)")
+    parser.add_argument("--cr", type=float, default=ONLINE_CR,
+                        help="spiral radius of the rakes, m (default 0.01, paper Fig. 4; the explorer and the demo "
+                             "rake at the calibration's 0.02)")
     parser.add_argument("--rows", default=None, metavar="FILE.jsonl",
                         help="append every rake's row here as it completes and skip rakes already in it "
                              "(a long run survives an interruption; the figures come from all rows)")
@@ -165,13 +168,14 @@ class Task:
     cal_path: str
     adaptive_ratio: float = math.inf
     record: bool = False
+    cr: float = ONLINE_CR               # the spiral's radius (the product rakes at the calibration's, 2 cm)
 
 
-def _train_advance_m(kind: str, mv: float, samples: int) -> float:
+def _train_advance_m(kind: str, mv: float, samples: int, cr: float = ONLINE_CR) -> float:
     from shared.trajectory import revolution_length_m, speed_m_s
 
     travelled = samples / FS * speed_m_s(mv)
-    return travelled if kind == "linear" else travelled / revolution_length_m(ONLINE_CR, ONLINE_AV) * ONLINE_AV
+    return travelled if kind == "linear" else travelled / revolution_length_m(cr, ONLINE_AV) * ONLINE_AV
 
 
 def _scene(task: Task, overhead: int, rng):
@@ -179,20 +183,20 @@ def _scene(task: Task, overhead: int, rng):
     from services.sim.scene import Bed, Cylinder, Scene
 
     y_axis = BED_WIDTH_M / 2
-    surface_x = START_X_M + _train_advance_m(task.kind, task.mv, overhead) + rng.uniform(*EXTRA_DISTANCE_M)
+    surface_x = START_X_M + _train_advance_m(task.kind, task.mv, overhead, task.cr) + rng.uniform(*EXTRA_DISTANCE_M)
     cyl = Cylinder("cylinder", surface_x + CYL_RADIUS_M, y_axis + rng.uniform(-LATERAL_OFFSET_M, LATERAL_OFFSET_M),
                    CYL_RADIUS_M, CYL_TOP_M)
     goal_x = cyl.x + CYL_RADIUS_M + 0.05
-    bed = Bed(0.0, goal_x + ONLINE_CR + WALL_MARGIN_M, 0.0, BED_WIDTH_M, 0.15)
+    bed = Bed(0.0, goal_x + task.cr + WALL_MARGIN_M, 0.0, BED_WIDTH_M, 0.15)
     scene = Scene(name=f"proximity[{task.material}]", material=get_material(task.material), bed=bed,
                   objects=[cyl] if task.with_object else [])
     if not task.with_object:
         # An object rake is scored until its contact at the latest, which comes before its axis reaches
-        # the cylinder's near surface (the CR 1 cm circle touches it >= 1 cm earlier at any offset
+        # the cylinder's near surface (the CR circle, >= 1 cm, touches it >= 1 cm earlier at any offset
         # within +-1.5 cm): ending the object-free rake there scores it at least as long.
         goal_x = surface_x
     # the spiral sweeps [start_y, start_y + 2 CR]: centre it on the axis
-    start_y = y_axis - (ONLINE_CR if task.kind == "spiral" else 0.0)
+    start_y = y_axis - (task.cr if task.kind == "spiral" else 0.0)
     return scene, (START_X_M, start_y), (goal_x, start_y), cyl
 
 
@@ -202,7 +206,7 @@ def run_task(task: Task) -> dict:
     from services.sim.physics import simulate_trace
 
     cal = Calibration.load(task.cal_path)
-    config = cal.detector_config(ONLINE_CR, ONLINE_AV, task.mv)
+    config = cal.detector_config(task.cr, ONLINE_AV, task.mv)
     from dataclasses import replace
 
     config = replace(config, threshold=task.threshold)
@@ -226,7 +230,7 @@ def run_task(task: Task) -> dict:
 
     t0 = time.perf_counter()
     c0 = time.process_time()
-    tr = simulate_trace(scene, task.kind, start, goal, task.mv, cr=ONLINE_CR, av=ONLINE_AV, depth_m=DEPTH_M,
+    tr = simulate_trace(scene, task.kind, start, goal, task.mv, cr=task.cr, av=ONLINE_AV, depth_m=DEPTH_M,
                         seed=task.seed, fs=FS, stop_when=stop_when, sensor=sensor)
     wall_s = time.perf_counter() - t0
     cpu_s = time.process_time() - c0
@@ -234,7 +238,7 @@ def run_task(task: Task) -> dict:
     contact = bool(tr.contact.any())
     k = len(tr) - 1
     out = {"material": task.material, "method": task.method, "trial": task.trial, "with_object": task.with_object,
-           "mv": task.mv, "threshold": task.threshold, "samples": len(tr), "stopped": stopped, "contact": contact,
+           "mv": task.mv, "cr": task.cr, "threshold": task.threshold, "samples": len(tr), "stopped": stopped, "contact": contact,
            "broken": tr.broken_index is not None, "gap_at_end_m": float(tr.gap_m[k]) if task.with_object else None,
            "jam_at_end": float(tr.jam_intensity[k]), "wall_s": wall_s, "cpu_s": cpu_s, "object_distance_m": cyl.x - CYL_RADIUS_M - start[0],
            "first_scored": overhead}
@@ -242,7 +246,7 @@ def run_task(task: Task) -> dict:
         skipped = method.det.skipped
         if skipped is not None:          # the blind stretch this rake had: skip + first window
             out["blind_samples"] = skipped + config.first_fit
-            out["blind_cm"] = 100 * _train_advance_m(task.kind, task.mv, out["blind_samples"])
+            out["blind_cm"] = 100 * _train_advance_m(task.kind, task.mv, out["blind_samples"], task.cr)
         out["scored_samples"] = method.scored
         out["max_held_score"] = method.max_held if math.isfinite(method.max_held) else None
         out["observe_us"] = method.observe_s / max(method.n, 1) * 1e6
@@ -325,6 +329,10 @@ def _run_all(tasks: list[Task], workers: int) -> list[dict]:
         return pool.map(run_task, tasks, chunksize=1)
 
 
+def _cr(args) -> float:
+    return getattr(args, "cr", None) or ONLINE_CR       # a Namespace built by hand (tests) may not have it
+
+
 def bench_proximity(args) -> dict:
     if getattr(args, "dem", None):      # a Namespace built by hand (tests) may not have it
         from services.tools.dem.judge import bench_dem
@@ -361,7 +369,7 @@ def bench_methods(args) -> dict:
     def task(m, method, trial, with_object, **kw):
         mv, kind, thr = plans[m][method]
         return Task(m, method, trial, with_object, _seed(args.seed, m, trial, with_object), mv, kind, thr,
-                    cals[m][1], **kw)
+                    cals[m][1], cr=_cr(args), **kw)
 
     # Phase 1: everything but the adaptive method's object rakes (its ratio comes from phase 1).
     phase1 = []
@@ -386,11 +394,11 @@ def bench_methods(args) -> dict:
     _log(f"adaptive ratios {ratios}; {len(phase2)} more rakes")
     rows += _run_all(phase2, args.workers)
 
-    result = {"trials": trials, "materials": materials, "cr": ONLINE_CR, "av": ONLINE_AV, "depth_m": DEPTH_M,
+    result = {"trials": trials, "materials": materials, "cr": _cr(args), "av": ONLINE_AV, "depth_m": DEPTH_M,
               "per_material": {}}
     for m in materials:
         cal = cals[m][0]
-        online = cal.detector_config(ONLINE_CR, ONLINE_AV, cal.mv_star)
+        online = cal.detector_config(_cr(args), ONLINE_AV, cal.mv_star)
         per = {"calibration": {"mv_star": cal.mv_star, "threshold": cal.threshold,
                                "train_window": cal.train_window, "horizon": cal.horizon, "sizing": cal.sizing,
                                "online": {"period_samples": online.period_prior_s * online.fs,

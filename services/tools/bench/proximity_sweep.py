@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.tools.bench.proximity import MATERIALS, Task, _log, run_task
+from services.tools.bench.proximity import DEPTH_M, MATERIALS, ONLINE_AV, ONLINE_CR, Task, _log, run_task
 
 PAPER_RANGE_CM = {"sand": 4.2, "cat_litter": 4.5, "cassia_seed": 2.7, "soybean": 1.3}   # Fig. 4G medians
 TARGET_STOP = 0.97
@@ -76,8 +76,10 @@ def _mvs_of(cal, wanted) -> list[float]:
 
 
 def _key(row: dict) -> tuple:
-    """A rake is the same rake only at the same threshold (a recalibrated file reruns its rakes)."""
-    return (row["material"], round(row["mv"], 6), row["trial"], row["with_object"], round(row["threshold"], 9))
+    """A rake is the same rake only at the same threshold (a recalibrated file reruns its rakes) and
+    spiral radius (rows written before the radius was a choice are CR 1 cm)."""
+    return (row["material"], round(row["mv"], 6), row["trial"], row["with_object"], round(row["threshold"], 9),
+            round(row.get("cr", ONLINE_CR), 6))
 
 
 def _read_rows(path: Path | None) -> dict[tuple, dict]:
@@ -201,6 +203,7 @@ def bench_sweep(args) -> dict:
     materials = list(args.materials or (["sand"] if args.quick else MATERIALS))
     trials = args.trials if not args.quick or args.trials != 20 else 3
     wanted = getattr(args, "mvs", None)
+    cr = getattr(args, "cr", None) or ONLINE_CR
     cells = []          # (material, mv, threshold, calibration path)
     cal_info = {}
     for m in materials:
@@ -220,8 +223,8 @@ def bench_sweep(args) -> dict:
             for with_object in (True, False):
                 run_thr = thr if with_object else math.inf        # object-free rakes: open loop
                 t = Task(m, "grains", trial, with_object, cell_seed(args.seed, m, mv, trial, with_object), mv,
-                         "spiral", run_thr, path)
-                if (m, round(mv, 6), trial, with_object, round(run_thr, 9)) not in done:
+                         "spiral", run_thr, path, cr=cr)
+                if (m, round(mv, 6), trial, with_object, round(run_thr, 9), round(cr, 6)) not in done:
                     tasks.append(t)
     if getattr(args, "report_only", False):
         tasks = []
@@ -250,8 +253,8 @@ def bench_sweep(args) -> dict:
         # one row per rake: object rakes at this threshold; object-free rakes open loop, or closed
         # loop at this very threshold (rows of an earlier run) when no open-loop row is there
         picked: dict[tuple, dict] = {}
-        for (rm, rmv, tr, w, rthr), r in rows.items():
-            if rm != m or abs(rmv - mv) > 1e-9 or tr >= trials:
+        for (rm, rmv, tr, w, rthr, rcr), r in rows.items():
+            if rm != m or abs(rmv - mv) > 1e-9 or tr >= trials or abs(rcr - cr) > 1e-9:
                 continue
             if (w or rthr != math.inf) and abs(rthr - thr) > 1e-6:
                 continue
@@ -266,6 +269,6 @@ def bench_sweep(args) -> dict:
                    for k in ("stop_before_contact_ge_97pct", "false_alarms_le_5pct", "median_gap_ge_paper")}
                for m, cells_ in per_material.items()}
     return {"mode": "sweep", "trials": trials, "materials": materials, "seed": args.seed,
-            "geometry": {"cr": 0.01, "av": 0.01, "depth_m": 0.04}, "calibration": cal_info,
+            "geometry": {"cr": cr, "av": ONLINE_AV, "depth_m": DEPTH_M}, "calibration": cal_info,
             "per_material": per_material, "targets": targets, "table": table,
             "rakes_run": len(tasks), "wall_s": time.perf_counter() - t_start}
