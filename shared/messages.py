@@ -386,6 +386,9 @@ class ExploreStatus(Message):
     # outline count. A reader that wants the final map waits for that seq (the two keys race).
     map_seq: int = 0
     outlines: int = 0
+    # Wall seconds the arm waited on the explorer before each rake so far (the previous result, or the
+    # start, to this rake's command: the planner, the map and the status in between).
+    plan_wall_s: list[float] = Field(default_factory=list)
 
 
 class MapSummary(Message):

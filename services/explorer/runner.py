@@ -152,6 +152,8 @@ class ArmWorld:
     def __init__(self, runner: "ExplorerRunner", ex: Explorer, mv: float):
         self.runner, self.ex, self.mv = runner, ex, mv
         self._penetrate_at = None
+        self.plan_wall_s: list[float] = []      # what the arm waited on us before each rake (figures)
+        self._ready_at = time.perf_counter()
 
     def penetrate(self, xy) -> bool:
         self._penetrate_at = xy          # the arm penetrates at the start of the next RakeCommand
@@ -173,10 +175,12 @@ class ArmWorld:
         r.rake_seq += 1
         watch = RakeWatch(r.rake_seq)
         r.watch = watch
+        self.plan_wall_s.append(round(time.perf_counter() - self._ready_at, 4))
         r.out.rake(RakeCommand(rake_id=watch.rake_id, start=start, goal=goal, kind=kind, cr=s.cr, av=s.av,
                                mv=self.mv, depth=s.depth, requester="explorer"))
         r.counters["rakes"] += 1
         self._wait_result(watch, action)
+        self._ready_at = time.perf_counter()
         res = watch.result
         r.watch = None
         if res.outcome == ArmOutcome.PENETRATION_FAILED:
@@ -217,6 +221,7 @@ class ExplorerRunner:
         self.rake_seq = int(time.time()) % 100_000 * 1000   # rake ids unique across restarts
         self.explorer: Explorer | None = None
         self.last_map: MapSummary | None = None
+        self.world: ArmWorld | None = None
         self.detail = ""
 
     # --- bus callbacks (bus threads) -------------------------------------------------------------------
@@ -245,15 +250,15 @@ class ExplorerRunner:
     # --- one exploration (the service's run thread) --------------------------------------------------------
     def explore(self, cmd: ExploreCommand) -> None:
         self.counters["explorations"] += 1
-        self.explorer = self.last_map = None
+        self.explorer = self.last_map = self.world = None
         try:
             self._wait_armed()
             self.explorer = ex = build_explorer(cmd, self.settings, self.calibration)
         except (FailSafe, ValueError) as exc:
             self._status(cmd, "refused", str(exc))
             return
+        self.world = world = ArmWorld(self, ex, cmd.mv or self.settings.mv)
         self._status(cmd, "running", "started")
-        world = ArmWorld(self, ex, cmd.mv or self.settings.mv)
 
         def after_rake(action, outcome, slides_before):
             if ex.slides_done > slides_before:
@@ -285,7 +290,8 @@ class ExplorerRunner:
                                       slides_done=ex.slides_done if ex else 0, slides_budget=cmd.slides,
                                       alarms=len(ex.map.presence_points) if ex else 0,
                                       map_seq=last_map.header.seq if last_map else 0,
-                                      outlines=len(last_map.outlines) if last_map else 0))
+                                      outlines=len(last_map.outlines) if last_map else 0,
+                                      plan_wall_s=list(self.world.plan_wall_s) if self.world else []))
         self.detail = f"explore {cmd.explore_id}: {state} {reason}".strip()
 
     def _publish_slide(self, ex: Explorer, outcome: RakeOutcome) -> None:

@@ -113,6 +113,9 @@ def test_fake_rake_sequence_updates_the_map_with_zeros_every_cm_and_a_seven_at_t
     assert math.dist((sevens[0].x, sevens[0].y), stop) == pytest.approx(0.03, abs=1e-6)
     assert all(c.mv == 0.3 and c.cr == 0.02 and c.requester == "explorer" for c in arm.commands)
     assert len(arm.commands) >= 3
+    # what the arm waited on the explorer, one figure per rake command (the demo reports them)
+    waited = statuses[-1].plan_wall_s
+    assert len(waited) == len(arm.commands) and all(w >= 0 for w in waited)
 
 
 def test_no_unsafe_command_is_ever_published():

@@ -249,6 +249,7 @@ class Mission:
 
     def explore(self) -> dict:
         from services.sim.scene import load_scene
+        from services.tools.bench.planning import percentiles
 
         s, o = self.session, self.opts
         scene_name = "sandbox_square"
@@ -271,7 +272,9 @@ class Mission:
         self.final_map = last
         fig = {"state": final.state, "reason": final.reason, "slides_done": final.slides_done,
                "alarms": final.alarms, "outlines": len(last.outlines) if last else 0,
-               "map_messages": len(s.maps), "slides_budget": slides, "until_outlines": until}
+               "map_messages": len(s.maps), "slides_budget": slides, "until_outlines": until,
+               # what the arm waited on the live explorer before each rake (issue 12: p95 <= 1 s)
+               "plan_wall_s": {"n": len(final.plan_wall_s), **percentiles(final.plan_wall_s)}}
         _say(f"exploration {final.state}: {final.slides_done} slides, {final.alarms} alarm(s), "
              f"{fig['outlines']} outline(s) {final.reason}")
         return fig
