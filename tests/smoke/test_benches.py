@@ -38,11 +38,13 @@ def test_every_bench_has_a_short_mode_here():
 
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("name", sorted(SHORT))
-def test_bench_prints_its_figures_as_json(name):
+def test_bench_prints_its_figures_as_json(name, tmp_path):
     if name not in BENCHES:
         pytest.skip(f"{name} is not a bench of this tree")
     argv, keys = SHORT[name]
-    res = subprocess.run(grains_cmd("bench", name, *argv, "--json"), cwd=str(REPO), env=env(),
+    # the graph benches keep their logs and bags in a temporary folder for the user to read: here
+    # that is the test's own, which pytest cleans up (they were left in /tmp, a few MB per suite run)
+    res = subprocess.run(grains_cmd("bench", name, *argv, "--json"), cwd=str(REPO), env=env(TMPDIR=str(tmp_path)),
                          stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=540)
     assert res.returncode == 0, res.stderr[-3000:]
     figures = json.loads(res.stdout)
