@@ -281,13 +281,15 @@ class ArmDriverCore:
         return lag is not None and lag > self.config.detector_max_lag_samples
 
     def _expired(self, seen_ns: int | None, seen_wall_ns: int | None, deadline_s: float,
-                 wall_deadline_s: float | None, sim_grace_ns: int = SIM_STALE_WALL_GRACE_NS) -> bool:
+                 wall_deadline_s: float | None, sim_grace_ns: int = SIM_STALE_WALL_GRACE_NS,
+                 sim_time: bool = True) -> bool:
+        """`sim_time` False: a sim clock's age is not judged, only the wall time's."""
         if seen_ns is None or seen_wall_ns is None:
             return True
         wall = deadline_s if wall_deadline_s is None else wall_deadline_s
         wall_age = self.wall_ns() - seen_wall_ns
         sim_stale = self.clock.now_ns() - seen_ns > deadline_s * 1e9 and (
-            not self.clock.is_sim or wall_age > sim_grace_ns)
+            not self.clock.is_sim or (sim_time and wall_age > sim_grace_ns))
         return sim_stale or wall_age > wall * 1e9
 
     def _detector_why(self) -> str:
@@ -302,17 +304,16 @@ class ArmDriverCore:
         return "jamming_detector is not armed (no calibration loaded?)"
 
     def _force_stale(self, descent: bool = False) -> bool:
+        """`descent`: the F/T returns from its rest rate (1 in 10) only as the probe starts down, and at
+        max speed that gap was 1.28 s of sim time in 0.11 s of wall time: a descent is judged in wall time."""
+        if FORCE_SERVICE in self.peers_gone:
+            return True
         c = self.config
         wall = c.force_deadline_s if c.force_deadline_wall_s is None else c.force_deadline_wall_s
         if self._held_for_detector():
             wall = max(wall, HELD_FORCE_DEADLINE_WALL_S)
-        if FORCE_SERVICE in self.peers_gone:
-            return True
-        if descent and self.clock.is_sim:
-            # The F/T returns from its rest rate (1 in 10) only as the probe starts down, and at max
-            # speed that gap was 1.28 s of sim time in 0.11 s of wall time: the descent is judged in wall time.
-            return self.last_wrench_wall_ns is None or self.wall_ns() - self.last_wrench_wall_ns > wall * 1e9
-        return self._expired(self.last_wrench_ns, self.last_wrench_wall_ns, c.force_deadline_s, wall)
+        return self._expired(self.last_wrench_ns, self.last_wrench_wall_ns, c.force_deadline_s, wall,
+                             sim_time=not descent)
 
     def _halt(self, outcome: RakeOutcome, reason: str) -> None:
         """Halt the arm now; the first abort of a rake names its outcome."""
@@ -332,24 +333,19 @@ class ArmDriverCore:
         return (f"last {(self.clock.now_ns() - seen_ns) / 1e9:.2f} s ago on the service clock, "
                 f"{(self.wall_ns() - seen_wall_ns) / 1e9:.2f} s in wall time")
 
-    def _descent_watchdogs(self) -> None:
-        """While the probe goes down: the controller link and the force (the detector scores only the rake)."""
-        if self._abort is not None:
-            return
-        if self.backend.link_down():
-            self._halt(RakeOutcome.CONTROLLER_FAULT, "the arm controller link is down")
-        elif self._force_stale(descent=True):
-            self._halt(RakeOutcome.STALE_FORCE, f"no force sample during the descent "
-                       f"({self._ages(self.last_wrench_ns, self.last_wrench_wall_ns)})")
-
-    def _watchdogs(self) -> None:
+    def _watchdogs(self, descent: bool = False) -> None:
+        """`descent`: while the probe goes down only the controller link and the force are watched
+        (the detector scores only the rake)."""
         c = self.config
+        if self._abort is not None:
+            return          # already halting this rake
         if self.backend.link_down():
             self._halt(RakeOutcome.CONTROLLER_FAULT, "the arm controller link is down")
-        elif self._force_stale():
-            self._halt(RakeOutcome.STALE_FORCE, f"no force sample for > {c.force_deadline_s:g} s "
+        elif self._force_stale(descent):
+            when = "during the descent" if descent else f"for > {c.force_deadline_s:g} s"
+            self._halt(RakeOutcome.STALE_FORCE, f"no force sample {when} "
                        f"({self._ages(self.last_wrench_ns, self.last_wrench_wall_ns)})")
-        elif c.require_detector and not self.calibration_rake and self._detector_missing():
+        elif not descent and c.require_detector and not self.calibration_rake and self._detector_missing():
             if self._detector_behind():
                 why = (f"jamming_detector has not scored the last {self.detector_lag()} force samples "
                        f"(> {c.detector_max_lag_samples})")
@@ -419,7 +415,7 @@ class ArmDriverCore:
             self._abort_event.clear()
             self.rake_id = cmd.rake_id
         # the descent's watchdogs run whenever the penetration's wait polls: no force means a halt there too
-        abort_or_stop = _AnyEvent(self._abort_event, stop, check=self._descent_watchdogs)
+        abort_or_stop = _AnyEvent(self._abort_event, stop, check=lambda: self._watchdogs(descent=True))
         self.clear_the_bed()
         self._set_phase(RakeState.PENETRATING)
         speed = self.config.penetrate_speed_m_s or 0.02

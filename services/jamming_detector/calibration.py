@@ -438,12 +438,14 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
             return cfg, zs, held, periods, skipped, n_segments, fitted
 
         cfg, zs, held, periods, skipped, n_segments, fitted = score_runs(window)
+        tail = None             # the fit of `held` as it stands, once known
         if score_path_xi is not None and path_window > window:
             # a heavy tail at this MV: excursions longer than the median removes (soybean at MV 0.2:
             # 3-8 samples, xi 0.58); widen it to the path rule's window, which removes them
-            tail5 = fit_tail(held)
-            if tail5 is not None and tail5["xi"] > score_path_xi:
+            tail = fit_tail(held)
+            if tail is not None and tail["xi"] > score_path_xi:
                 cfg, zs, held, periods, skipped, n_segments, fitted = score_runs(path_window)
+                tail = None
         kernel = _median_kernel(fitted, t_prior / fs)
         if warm_start is not None:
             # score again on the warm-started schedule: the threshold must be that of the rakes' scores
@@ -457,9 +459,11 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
                 score_path_mm=score_path_mm)
             cfg = one_row.detector_config(cr, av, mv)
             zs, held, skipped, n_segments = _score_as_rakes(by_mv[mv], cfg, rake_span, min_consecutive, two_sided)
+            tail = None
         z_all = np.concatenate(zs)
         s_all = np.concatenate(held)
-        tail = fit_tail(held)
+        if tail is None:
+            tail = fit_tail(held)
         thr_evt = evt_threshold(tail, rake_span, alpha) if tail is not None else None
         exceed, n_blocks = block_exceedance(held, rake_span, thr_evt)
         if warm_start is not None and thr_evt is not None:

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.tools.bench.proximity import DEPTH_M, MATERIALS, ONLINE_AV, ONLINE_CR, Task, _log, run_task
+from services.tools.bench.proximity import DEPTH_M, MATERIALS, ONLINE_AV, ONLINE_CR, Task, _cr, _log, run_task
 
 PAPER_RANGE_CM = {"sand": 4.2, "cat_litter": 4.5, "cassia_seed": 2.7, "soybean": 1.3}   # Fig. 4G medians
 TARGET_STOP = 0.97
@@ -203,7 +203,7 @@ def bench_sweep(args) -> dict:
     materials = list(args.materials or (["sand"] if args.quick else MATERIALS))
     trials = args.trials if not args.quick or args.trials != 20 else 3
     wanted = getattr(args, "mvs", None)
-    cr = getattr(args, "cr", None) or ONLINE_CR
+    cr = _cr(args)
     cells = []          # (material, mv, threshold, calibration path)
     cal_info = {}
     for m in materials:
