@@ -31,6 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from bayes_opt import BayesianOptimization, acquisition
+from scipy.linalg import solve_triangular
+from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
 from shared.messages import ABSENCE, PRESENCE   # noqa: F401 (re-exported: the map's observation values)
@@ -188,6 +190,8 @@ class PresenceMap:
                   * RBF(c.length_scale_m, length_scale_bounds="fixed")
                   + WhiteKernel(c.noise_var, noise_level_bounds="fixed"))
         bo.set_gp_params(kernel=kernel, alpha=1e-8, normalize_y=False, optimizer=None)
+        if type(bo._gp) is GaussianProcessRegressor:
+            bo._gp = _LeanGPR(**bo._gp.get_params(deep=False))
         return bo
 
     def update(self) -> None:
@@ -267,6 +271,35 @@ class PresenceMap:
     def in_bounds(self, xy, margin: float = 0.0) -> bool:
         (xmin, xmax), (ymin, ymax) = self.bounds
         return bool(xmin - margin <= xy[0] <= xmax + margin and ymin - margin <= xy[1] <= ymax + margin)
+
+
+class _LeanGPR(GaussianProcessRegressor):
+    """sklearn's GP with the posterior mean / std computed as sklearn 1.9 does, minus its input
+    validation when the input is already a finite float64 (n, d) array: EI's L-BFGS-B in
+    bayes_opt's suggest() predicts one point at a time, and validation (check_array and its
+    dataframe probes) was two thirds of each 0.6 ms call. Same operations, same floats
+    (test_explorer_map compares it with sklearn's predict); anything else goes to sklearn."""
+
+    def predict(self, X, return_std=False, return_cov=False):
+        if (return_cov or not isinstance(X, np.ndarray) or X.dtype != np.float64 or X.ndim != 2
+                or not hasattr(self, "X_train_") or X.shape[1] != getattr(self, "n_features_in_", -1)
+                or not np.isfinite(X).all()):
+            return super().predict(X, return_std=return_std, return_cov=return_cov)
+        k_trans = self.kernel_(X, self.X_train_)
+        y_mean = k_trans @ self.alpha_
+        y_mean = self._y_train_std * y_mean + self._y_train_mean
+        if y_mean.ndim > 1 and y_mean.shape[1] == 1:
+            y_mean = np.squeeze(y_mean, axis=1)
+        if not return_std:
+            return y_mean
+        v = solve_triangular(self.L_, k_trans.T, lower=True, check_finite=False)
+        y_var = self.kernel_.diag(X).copy()
+        y_var -= np.einsum("ij,ji->i", v.T, v)
+        y_var[y_var < 0] = 0.0
+        y_var = np.outer(y_var, self._y_train_std ** 2).reshape(*y_var.shape, -1)
+        if y_var.shape[1] == 1:
+            y_var = np.squeeze(y_var, axis=1)
+        return y_mean, np.sqrt(y_var)
 
 
 def _register_all(bo: BayesianOptimization, pts: np.ndarray, y: np.ndarray) -> None:

@@ -197,3 +197,31 @@ def test_bulk_registration_fills_bayes_opt_as_one_register_per_point():
     a = one.predict([{"x": px, "y": py} for px, py in grid], return_std=True, fit_gp=False)
     b = bulk._gp.predict(grid, return_std=True)
     assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
+def test_the_lean_gp_predicts_the_floats_sklearn_does():
+    """presence_map._LeanGPR skips sklearn's input validation for plain float arrays: its mean and
+    std must be sklearn's own, bit for bit, for one point (bayes_opt's L-BFGS-B), many and the grid;
+    anything else (lists, return_cov) is sklearn's path."""
+    from sklearn.gaussian_process import GaussianProcessRegressor
+
+    from services.explorer.presence_map import _LeanGPR, _register_all
+
+    m = PresenceMap(BOUNDS, MapConfig())
+    rng = np.random.default_rng(2)
+    pts = rng.uniform(-0.02, 0.32, (60, 2))
+    y = np.where(rng.random(len(pts)) < 0.2, 7.0, 0.0)
+    bo = m._optimizer()
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _register_all(bo, pts, y)
+        bo.suggest()
+    gp = bo._gp
+    assert isinstance(gp, _LeanGPR)
+    for q in (rng.uniform(0, 0.3, (1, 2)), rng.uniform(-0.1, 0.4, (7, 2)), m.grid.points()):
+        lean, sk = gp.predict(q, return_std=True), GaussianProcessRegressor.predict(gp, q, return_std=True)
+        assert np.array_equal(lean[0], sk[0]) and np.array_equal(lean[1], sk[1])
+        assert np.array_equal(gp.predict(q), GaussianProcessRegressor.predict(gp, q))
+    assert np.array_equal(gp.predict([[0.1, 0.1]]), GaussianProcessRegressor.predict(gp, np.array([[0.1, 0.1]])))
+    assert gp.predict(q[:3], return_cov=True)[1].shape == (3, 3)
