@@ -19,7 +19,7 @@ log = logging.getLogger("grains.sim")
 
 
 class FlowAcker:
-    def __init__(self, bus, consumer: str, stream: str = "wrench", every: int = 4, idle_s: float = 0.1,
+    def __init__(self, bus, consumer: str, stream: str = "wrench", every: int = 4, idle_s: float = 0.5,
                  keepalive_s: float = 1.0):
         self._pub = bus.publisher("flow_ack", consumer=consumer)
         self.consumer, self.stream, self.every, self.idle_s = consumer, stream, every, idle_s

@@ -118,7 +118,11 @@ class _Beater:
         with self._lock:
             if now_ns < self.next_due and time.monotonic() - self.last_wall < 1.0:
                 return
-            self.next_due = now_ns + self.period_ns
+            if now_ns >= self.next_due:
+                # No drift: due times step by the period, so ticks 0.2 s apart at rest still give
+                # 2 Hz on average (now + period gave one beat per 0.6 s); a beat a period late resets.
+                nxt = self.next_due + self.period_ns
+                self.next_due = nxt if nxt > now_ns else now_ns + self.period_ns
             self.last_wall = time.monotonic()
         try:
             self.pub.put(self.svc.heartbeat())

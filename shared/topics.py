@@ -145,7 +145,7 @@ _TOPICS: list[Topic] = [
           "motion commands and halts to the arm controller (only arm_driver sends them)",
           publishers=("arm_driver",)),
     Topic("arm_hw_state", "rover/hw/arm/state", m.ArmHwState, QoS("data_high", "block", False), 50.0,
-          False, False, "tool pose and controller mode every 10th 500 Hz control tick while moving, 10 Hz at "
+          False, False, "tool pose and controller mode every 10th 500 Hz control tick while moving, 5 Hz at "
           "rest, at once on a halt or mode change (only arm_driver reads it)",
           publishers=("sim",)),
     # detection

@@ -46,7 +46,7 @@ log = logging.getLogger("grains.arm_driver")
 DETECTOR_SERVICE = "jamming_detector"
 FORCE_SERVICE = "ft_reader"
 PROBE_STATE_PERIOD_NS = 20_000_000     # 50 Hz on the public key while the arm moves ...
-PROBE_STATE_REST_NS = 100_000_000      # ... 10 Hz at rest (an idle graph must cost next to nothing)
+PROBE_STATE_REST_NS = 200_000_000      # ... 5 Hz at rest (an idle graph must cost next to nothing)
 MOVING_MODES = ("penetrating", "moving", "retracting")
 # On a sim clock an input is stale only if nothing came for this long in wall time too: ClockTicks
 # can arrive in a burst (1.1 s of sim time in 10 ms) while the samples of that second are still on

@@ -37,7 +37,9 @@ from shared.flow import FlowAcker
 from shared.messages import RakeState, WrenchSample
 
 log = logging.getLogger("grains.ft_reader")
-ACK_IDLE_S = 0.1    # FlowAck at least this often (wall), even without new samples
+# What was processed is acked within this much wall time even short of --ack-every samples. The gate
+# never needs it (--flow-lag > --ack-every): at 0.1 s, the 6.25 Hz rest stream got an ack per sample.
+ACK_IDLE_S = 0.5
 
 
 class FtReader(Service):

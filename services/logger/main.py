@@ -37,10 +37,10 @@ log = logging.getLogger("grains.logger")
 ACK_STREAM = "wrench"
 ACK_FIELD = "sensor_seq"
 # Ack every 4th wrench sample (like ft_reader and the detector, under the sim's --flow-lag 8) and
-# what is written within 0.1 s of wall time in any case: an ack per sample was a quarter of the
-# messages the sim had to read while raking.
+# what is written within 0.5 s of wall time in any case: an ack per sample was a quarter of the
+# messages the sim had to read while raking (and at 0.1 s the 6.25 Hz rest stream still got one).
 ACK_EVERY = 4
-ACK_IDLE_S = 0.1
+ACK_IDLE_S = 0.5
 
 
 class Logger(Service):

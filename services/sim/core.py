@@ -37,19 +37,19 @@ CONTROL_DT_NS = 2_000_000           # 500 Hz controller
 # heartbeats 0.5 s) and stamp their data with it, which at rest (the tare dwell included) was already
 # at this resolution. The sim's own stamps (arm state, CAN frames) keep the 2 ms control tick.
 CLOCK_TICK_NS = 50_000_000
-# At rest every 100 ms: the tick was then the idle graph's biggest stream (15.6 per sim s to ten
-# subscribers); nothing at rest waits on less than 0.5 s, and a command moves the arm, which brings
-# the 50 ms tick back within one tick.
-CLOCK_TICK_REST_NS = 100_000_000
+# At rest every 200 ms: the tick is the idle graph's biggest stream (ten subscribers); nothing at
+# rest waits on less than 0.5 s, and a command moves the arm, whose first moving step sends the next
+# tick at once (50 ms apart from then on).
+CLOCK_TICK_REST_NS = 200_000_000
 CLOCK_TICK_MIN_WALL_S = 0.002
 STATE_MIN_WALL_S = 0.001            # arm state at most 1 kHz wall when faster than real time
 # The arm state goes out every 10th control tick while the arm moves (50 Hz, the arm driver's public
 # probe state; at 500 Hz the state was the graph's biggest stream, and at 100 Hz the two arm states
-# were still half the messages of a rake: docs/graph.md), and at 10 Hz at rest (nothing changes
-# then; the driver's probe state is 10 Hz at rest too): an idle graph must cost next to nothing.
+# were still half the messages of a rake: docs/graph.md), and at 5 Hz at rest (nothing changes
+# then; the driver's probe state is 5 Hz at rest too): an idle graph must cost next to nothing.
 # A halt, a command or a mode change is reported at once all the same.
 STATE_MOVING_NS = 20_000_000
-STATE_REST_NS = 100_000_000
+STATE_REST_NS = 200_000_000
 SCENE_REPEAT_WALL_S = 5.0
 NO_OBJECT_GAP_M = 10.0              # gap reported when no object is in reach (JSON has no inf)
 MAX_SUBSTEP_M = 0.001               # physics substeps of <= 1 mm between sensor samples

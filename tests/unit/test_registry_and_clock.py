@@ -115,3 +115,29 @@ def test_sim_clock_ignores_and_counts_rogue_ticks():
     assert clock.counters == {"clock_jumps_rejected": 1, "clock_backward_ticks": 1}
     clock.on_tick(ClockTick(sim_time_ns=500 * 10**9 + 10**7))     # the sim's next tick is taken
     assert clock.now_ns() == 500 * 10**9 + 10**7
+
+
+def test_heartbeats_keep_their_rate_when_clock_ticks_are_coarser_than_the_period(monkeypatch):
+    """At rest the sim ticks every 0.2 s: a 2 Hz heartbeat due at 0.5 s steps must fire on the due grid
+    (0.6, 1.0, 1.6, 2.0, ... s), 2 Hz on average, not once per 0.6 s as due = now + period made it.
+    Wall time stands still here, so no beat is forced by a wall second without one."""
+    from types import SimpleNamespace
+
+    from shared import lifecycle
+    from shared.bus import FakeNetwork
+    from shared.lifecycle import Service, _Beater
+
+    monkeypatch.setattr(lifecycle, "time", SimpleNamespace(monotonic=lambda: 0.0))
+
+    clock = ManualClock(t_ns=1_000_000_000)
+    net = FakeNetwork()
+    stamps = []
+    net.bus("watcher", clock).subscribe("heartbeat", lambda hb, _k: stamps.append(hb.header.stamp_ns))
+    beater = _Beater(Service(net.bus("svc", clock), threading.Event()))
+    beater.beat_if_due()
+    for _ in range(50):               # 10 s of sim time in 0.2 s ticks
+        clock.tick(0.2)
+        beater.beat_if_due()
+    assert len(stamps) == 21, [t / 1e9 for t in stamps]      # 1.0, 1.6, 2.0, 2.6, ... 11.0 s
+    gaps = [(b - a) / 1e9 for a, b in zip(stamps, stamps[1:])]
+    assert max(gaps) <= 0.6 + 1e-9 and min(gaps) >= 0.4 - 1e-9
