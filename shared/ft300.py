@@ -23,6 +23,7 @@ SEQ_MODULO = 1 << 16
 SENSOR_TIME_MODULO_US = 1 << 32
 TIME_MODULO_US = SENSOR_TIME_MODULO_US
 MAX_RATE_DIVISOR = 255          # FT_CONFIG RateDivisor is 8 bits
+_FULL_SCALE = np.array([FORCE_FULL_SCALE_N] * 3 + [TORQUE_FULL_SCALE_NM] * 3)
 REORDER_WINDOW = 64             # a sample at most this far behind the newest is late (dropped), not a reset
 
 
@@ -37,14 +38,15 @@ class FtCanEncoder:
 
     def frames(self, seq: int, sensor_time_us: int, wrench6) -> list[can.Message]:
         w = np.asarray(wrench6, dtype=float)
-        full = np.array([FORCE_FULL_SCALE_N] * 3 + [TORQUE_FULL_SCALE_NM] * 3)
-        overload = bool(np.any(np.abs(w) > full))
-        w = np.clip(w, -full, full)
+        overload = bool(np.any(np.abs(w) > _FULL_SCALE))
+        # Python floats, and no range check: every value is clipped or wrapped into its DBC range
+        # here, and cantools' checks on numpy scalars were 80 % of the sim's encoding time.
+        fx, fy, fz, tx, ty, tz = np.clip(w, -_FULL_SCALE, _FULL_SCALE).tolist()
         s = seq % SEQ_MODULO
-        f = self.force.encode({"Fx": w[0], "Fy": w[1], "Fz": w[2], "SeqF": s})
-        t = self.torque.encode({"Tx": w[3], "Ty": w[4], "Tz": w[5], "SeqT": s})
+        f = self.force.encode({"Fx": fx, "Fy": fy, "Fz": fz, "SeqF": s}, strict=False)
+        t = self.torque.encode({"Tx": tx, "Ty": ty, "Tz": tz, "SeqT": s}, strict=False)
         st = self.stamp.encode({"SensorTimeUs": sensor_time_us % SENSOR_TIME_MODULO_US, "SeqS": s,
-                                "Overload": int(overload), "Reserved": 0})
+                                "Overload": int(overload), "Reserved": 0}, strict=False)
         return [can.Message(arbitration_id=m.frame_id, data=d, is_extended_id=False)
                 for m, d in ((self.force, f), (self.torque, t), (self.stamp, st))]
 

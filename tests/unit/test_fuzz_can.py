@@ -102,3 +102,22 @@ def test_clean_in_order_samples_all_come_out(samples):
     dec, out = _feed_all([f for s in clean for f in s])
     # each complete sample comes out unless its counter does not move forward (repeats, wraps back)
     assert len(out) + dec.stats.out_of_order == len(clean)     # a reset sample comes out too
+
+
+@given(st.lists(st.floats(-1000.0, 1000.0, allow_nan=False), min_size=6, max_size=6),
+       st.integers(0, 2 ** 40), st.integers(0, 2 ** 40))
+@examples(50)
+def test_the_encoder_writes_what_a_range_checked_encode_of_the_clipped_values_writes(w, seq, t_us):
+    """FtCanEncoder skips cantools' range checks (it clips and wraps every value itself): its frames
+    must be the bytes of a strict encode of the clipped values, overloads and counter wraps included."""
+    from shared.ft300 import FORCE_FULL_SCALE_N, TORQUE_FULL_SCALE_NM, FtCanEncoder
+
+    enc = FtCanEncoder()
+    full = [FORCE_FULL_SCALE_N] * 3 + [TORQUE_FULL_SCALE_NM] * 3
+    c = [min(max(float(v), -f), f) for v, f in zip(w, full)]
+    s = seq % (1 << 16)
+    want = [enc.force.encode({"Fx": c[0], "Fy": c[1], "Fz": c[2], "SeqF": s}),
+            enc.torque.encode({"Tx": c[3], "Ty": c[4], "Tz": c[5], "SeqT": s}),
+            enc.stamp.encode({"SensorTimeUs": t_us % (1 << 32), "SeqS": s,
+                              "Overload": int(any(abs(v) > f for v, f in zip(w, full))), "Reserved": 0})]
+    assert [bytes(m.data) for m in enc.frames(seq, t_us, np.array(w))] == want
