@@ -7,9 +7,9 @@ archives with it too.
 """
 from __future__ import annotations
 
-import queue
 import threading
 import time
+from collections import deque
 
 from shared.mcap_writer import (DEFAULT_CHUNK_BYTES, DEFAULT_FLUSH_S, McapRecorder, RecorderStats,  # noqa: F401 (re-exported)
                                 file_name, header_stamps, schema_bytes)
@@ -20,53 +20,58 @@ class IngestQueue:
 
     `offer` never blocks (a zenoh callback must return quickly): when the queue is full the record
     is dropped and counted. `high_water` is the deepest the queue has been (backpressure).
+    The writer is woken once `wake_batch` records wait (or by its own timeout), not per record: at 1x
+    a rake sends the logger ~250 records per second one by one, and a thread wake-up per record was
+    most of what the writer's loop cost. The sim's flow gate never waits on a smaller backlog than
+    that (it holds the sim once 8 samples, >= 16 records, are unacknowledged), so nothing stalls.
     """
 
-    def __init__(self, maxsize: int = 100_000):
+    def __init__(self, maxsize: int = 100_000, wake_batch: int = 8):
         self.maxsize = maxsize
-        self._q: queue.Queue[tuple[str, bytes, int]] = queue.Queue(maxsize)
+        self.wake_batch = max(1, int(wake_batch))
+        self._items: deque[tuple[str, bytes, int]] = deque()
+        self._cond = threading.Condition()
         self.dropped = 0
         self.offered = 0
         self.high_water = 0
-        self._lock = threading.Lock()
 
     def offer(self, key: str, payload: bytes, log_time_ns: int | None = None) -> bool:
         item = (key, payload, time.time_ns() if log_time_ns is None else log_time_ns)
-        try:
-            self._q.put_nowait(item)
-        except queue.Full:
-            with self._lock:
+        with self._cond:
+            depth = len(self._items)
+            if depth >= self.maxsize:
                 self.dropped += 1
-            return False
-        with self._lock:
+                return False
+            self._items.append(item)
             self.offered += 1
-            depth = self._q.qsize()
+            depth += 1
             if depth > self.high_water:
                 self.high_water = depth
+            if depth == self.wake_batch:
+                self._cond.notify()
         return True
 
     def depth(self) -> int:
-        return self._q.qsize()
+        return len(self._items)
 
     def drain_into(self, recorder: McapRecorder, timeout_s: float = 0.05, max_items: int = 10_000) -> int:
-        """Write what is queued (waiting up to `timeout_s` for the first record), then tick the
+        """Write what is queued (waiting up to `timeout_s` for `wake_batch` records), then tick the
         recorder's time-bound flush. Returns how many records were taken."""
-        taken = 0
-        try:
-            item = self._q.get(timeout=timeout_s)
-        except queue.Empty:
-            item = None
-        while item is not None:
-            recorder.write(*item)
-            taken += 1
-            if taken >= max_items:
-                break
+        with self._cond:
+            if len(self._items) < self.wake_batch and timeout_s > 0:
+                self._cond.wait(timeout_s)
+            n = min(len(self._items), max_items)
+            batch = [self._items.popleft() for _ in range(n)]
+        for i, item in enumerate(batch):
             try:
-                item = self._q.get_nowait()
-            except queue.Empty:
-                item = None
+                recorder.write(*item)
+            except BaseException:
+                # the failing record is the caller's to count; the rest go back, first in line
+                with self._cond:
+                    self._items.extendleft(reversed(batch[i + 1:]))
+                raise
         recorder.tick(time.time_ns())
-        return taken
+        return n
 
 
 class Discard:

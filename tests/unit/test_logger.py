@@ -248,3 +248,32 @@ def test_a_full_disk_is_reported_the_file_stays_readable_and_acks_go_on(tmp_path
     assert svc.counters["written"] + hb.counters["dropped_disk_full"] >= 400
     [path] = svc.recorder.paths
     assert bag.recover(path, tmp_path / "rec.mcap").messages > 0      # what reached the disk is readable
+
+
+def test_ingest_queue_hands_records_over_in_order_and_keeps_them_when_a_write_fails():
+    """Batched hand-off (one wake-up per wake_batch records): every record comes out once and in
+    order, and a write that raises leaves the records after it queued, first in line."""
+    class Flaky:
+        def __init__(self):
+            self.got, self.fail_at = [], 5
+
+        def write(self, key, payload, t):
+            if len(self.got) == self.fail_at:
+                self.fail_at = None
+                raise OSError("disk")
+            self.got.append(t)
+
+        def tick(self, _now):
+            pass
+
+    q = IngestQueue(maxsize=100, wake_batch=8)
+    for i in range(12):
+        q.offer("k", b"x", i)
+    rec = Flaky()
+    try:
+        q.drain_into(rec, timeout_s=0.0)
+    except OSError:
+        pass
+    assert rec.got == [0, 1, 2, 3, 4] and q.depth() == 6      # record 5 failed, 6..11 kept
+    assert q.drain_into(rec, timeout_s=0.0) == 6 and rec.got == [0, 1, 2, 3, 4, 6, 7, 8, 9, 10, 11]
+    assert q.drain_into(rec, timeout_s=0.0) == 0
