@@ -42,10 +42,10 @@ class FtCanEncoder:
         # Python floats, and no range check: every value is clipped or wrapped into its DBC range
         # here, and cantools' checks on numpy scalars were 80 % of the sim's encoding time.
         fx, fy, fz, tx, ty, tz = np.clip(w, -_FULL_SCALE, _FULL_SCALE).tolist()
-        s = seq % SEQ_MODULO
+        s = int(seq) % SEQ_MODULO                 # Python ints too: cantools mistakes a numpy int
         f = self.force.encode({"Fx": fx, "Fy": fy, "Fz": fz, "SeqF": s}, strict=False)
         t = self.torque.encode({"Tx": tx, "Ty": ty, "Tz": tz, "SeqT": s}, strict=False)
-        st = self.stamp.encode({"SensorTimeUs": sensor_time_us % SENSOR_TIME_MODULO_US, "SeqS": s,
+        st = self.stamp.encode({"SensorTimeUs": int(sensor_time_us) % SENSOR_TIME_MODULO_US, "SeqS": s,
                                 "Overload": int(overload), "Reserved": 0}, strict=False)
         return [can.Message(arbitration_id=m.frame_id, data=d, is_extended_id=False)
                 for m, d in ((self.force, f), (self.torque, t), (self.stamp, st))]

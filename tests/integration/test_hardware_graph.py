@@ -17,11 +17,16 @@ from tests.helpers import (children_of, free_port, free_port_pair, grains_cmd, p
 pytestmark = pytest.mark.integration
 
 def processes(can: str) -> list[dict]:
+    # The sim waits for the arm driver as in deploy/processes.toml (--flow-lag 8 < its 0.25 s force
+    # deadline): with ft_reader alone gating it, a loaded suite let the sim run 0.31 s of sim time
+    # ahead of the samples the driver had seen, and the driver rightly called the force stale.
     return [
         {"name": "sim", "args": ["--scene", "sandbox_square", "--speed", "2", "--can-channel", can,
-                                 "--flow-consumers", "ft_reader", "--penetrate-speed", "0.05"]},
+                                 "--flow-consumers", "ft_reader,arm_driver", "--flow-lag", "8",
+                                 "--penetrate-speed", "0.05"]},
         {"name": "ft_reader", "args": ["--can-interface", "grains_loopback", "--can-channel", can, "--flow-ack"]},
-        {"name": "arm_driver", "args": ["--backend", "sim", "--require-detector", "true", "--penetrate-speed", "0.05"]},
+        {"name": "arm_driver", "args": ["--backend", "sim", "--require-detector", "true", "--penetrate-speed", "0.05",
+                                        "--flow-ack"]},
     ]
 
 
