@@ -23,10 +23,11 @@ class IngestQueue:
     The writer is woken once `wake_batch` records wait (or by its own timeout), not per record: at 1x
     a rake sends the logger ~250 records per second one by one, and a thread wake-up per record was
     most of what the writer's loop cost. The sim's flow gate never waits on a smaller backlog than
-    that (it holds the sim once 8 samples, >= 16 records, are unacknowledged), so nothing stalls.
+    that (it holds the sim once 8 samples, >= 16 records, are unacknowledged), so nothing stalls;
+    4 rather than 8 keeps the logger's acks close behind at max speed (docs/graph.md).
     """
 
-    def __init__(self, maxsize: int = 100_000, wake_batch: int = 8):
+    def __init__(self, maxsize: int = 100_000, wake_batch: int = 4):
         self.maxsize = maxsize
         self.wake_batch = max(1, int(wake_batch))
         self._items: deque[tuple[str, bytes, int]] = deque()
