@@ -18,8 +18,13 @@ from shared.messages import FlowAck
 log = logging.getLogger("grains.sim")
 
 
+# What a consumer processed is acked within this much wall time even short of `every` samples. The
+# gate never needs it (its lag > every): at 0.1 s the 6.25 Hz rest stream got an ack per sample.
+ACK_IDLE_S = 0.5
+
+
 class FlowAcker:
-    def __init__(self, bus, consumer: str, stream: str = "wrench", every: int = 4, idle_s: float = 0.5,
+    def __init__(self, bus, consumer: str, stream: str = "wrench", every: int = 4, idle_s: float = ACK_IDLE_S,
                  keepalive_s: float = 1.0):
         self._pub = bus.publisher("flow_ack", consumer=consumer)
         self.consumer, self.stream, self.every, self.idle_s = consumer, stream, every, idle_s

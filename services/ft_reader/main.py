@@ -37,9 +37,6 @@ from shared.flow import FlowAcker
 from shared.messages import RakeState, WrenchSample
 
 log = logging.getLogger("grains.ft_reader")
-# What was processed is acked within this much wall time even short of --ack-every samples. The gate
-# never needs it (--flow-lag > --ack-every): at 0.1 s, the 6.25 Hz rest stream got an ack per sample.
-ACK_IDLE_S = 0.5
 
 
 class FtReader(Service):
@@ -81,7 +78,7 @@ class FtReader(Service):
         self._raking = False
         self.last_seq = 0
         self.pub_wrench = self.bus.publisher("wrench")
-        self.acker = FlowAcker(self.bus, self.name, every=a.ack_every, idle_s=ACK_IDLE_S) if a.flow_ack else None
+        self.acker = FlowAcker(self.bus, self.name, every=a.ack_every) if a.flow_ack else None
         self.canbus = can.Bus(interface=a.can_interface, channel=a.can_channel)
         self.bus.subscribe("probe_state", self._on_probe_state)     # after the bus: it may send FT_CONFIG
         self.ready = False

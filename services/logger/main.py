@@ -27,6 +27,7 @@ import sys
 import time
 
 from shared import topics as T
+from shared.flow import ACK_IDLE_S
 from shared.lifecycle import Service, run_service
 from shared.messages import FlowAck
 from services.logger import foxglove
@@ -37,10 +38,9 @@ log = logging.getLogger("grains.logger")
 ACK_STREAM = "wrench"
 ACK_FIELD = "sensor_seq"
 # Ack every 4th wrench sample (like ft_reader and the detector, under the sim's --flow-lag 8) and
-# what is written within 0.5 s of wall time in any case: an ack per sample was a quarter of the
-# messages the sim had to read while raking (and at 0.1 s the 6.25 Hz rest stream still got one).
+# what is written within shared.flow's ACK_IDLE_S in any case: an ack per sample was a quarter of the
+# messages the sim had to read while raking.
 ACK_EVERY = 4
-ACK_IDLE_S = 0.5
 
 
 class Logger(Service):
