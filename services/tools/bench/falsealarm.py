@@ -22,7 +22,7 @@ loaded machine; the arm reports it as stopped_by_detector too, the reason tells 
 force_limit, the dead-man, ... The live side also replays its recorded rakes through a synchronous
 Detector (`live.synchronous_replay`): on the same traces, how many decisions the service's
 asynchronous refit schedule changed.
-`--quick` (cmd_bench.QUICK_ARGS): 1 rake of 12 cm per side (CI size; says nothing about the rates).
+`--quick` (cmd_bench.QUICK_ARGS): 1 rake of 8 cm per side (CI size; says nothing about the rates).
 """
 from __future__ import annotations
 

@@ -288,9 +288,19 @@ def run_round(rig: FaultRig, fault: str) -> dict:
     if kind == "disk_full":
         out.update(_disk_full_after(rig, out))
     rig.operator_stop(rec)
+    # A killed arm driver takes its rake's result with it: once its successor is back and idle,
+    # no result will come (waiting the 20 s out was a third of the round).
+    orphaned = kind == "kill" and name == "arm_driver"
+
+    def ended() -> bool:
+        st = s.last_probe
+        return rec.done.is_set() or (orphaned and out.get("back_s") is not None and st is not None
+                                     and st.state.value == "idle")
     try:
-        s.wait(rec.done.is_set, None, f"rake {rec.cmd.rake_id}'s result", wall_s=20.0)
+        s.wait(ended, None, f"rake {rec.cmd.rake_id}'s result", wall_s=20.0)
     except Exception:       # the driver that ran the rake died with it: no result ever comes
+        pass
+    if not rec.done.is_set():
         out["no_result"] = True
     out["outcome"] = rec.result.outcome.value if rec.result else None
     out["reason"] = rec.result.reason[:90] if rec.result else None

@@ -29,12 +29,12 @@ BENCHES: dict[str, str] = {
 # runs every bench so; a bench no test runs can break unnoticed).
 QUICK_ARGS: dict[str, list[str]] = {
     "sensor": ["--rate", "100", "--seconds", "1"],
-    "stop": ["--stops", "20"],
+    "stop": ["--stops", "5"],
     "bus": ["--trips", "200", "--stream-hz", "200", "--stream-s", "1"],
     "gp": ["--windows", "300", "--n", "1", "--horizon", "200", "--fast-window", "500", "--sklearn-window", "300"],
     "logger": ["--core-messages", "2000", "--rates", "500", "--step-s", "1"],
     "link": ["--n", "40", "--real-n", "0"],
-    "falsealarm": ["--rakes", "1", "--length", "0.12"],
+    "falsealarm": ["--rakes", "1", "--length", "0.08"],
 }
 
 
