@@ -31,9 +31,11 @@ from dataclasses import dataclass
 
 import numpy as np
 from bayes_opt import BayesianOptimization, acquisition
+from bayes_opt.parameter import FloatParameter
 from scipy.linalg import solve_triangular
+from scipy.spatial.distance import cdist
 from sklearn.gaussian_process import GaussianProcessRegressor
-from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Product, Sum, WhiteKernel
 
 from shared.messages import ABSENCE, PRESENCE   # noqa: F401 (re-exported: the map's observation values)
 
@@ -192,6 +194,10 @@ class PresenceMap:
         bo.set_gp_params(kernel=kernel, alpha=1e-8, normalize_y=False, optimizer=None)
         if type(bo._gp) is GaussianProcessRegressor:
             bo._gp = _LeanGPR(**bo._gp.get_params(deep=False))
+            # bayes_opt wraps the kernel in its parameters' kernel_transform: the identity (values
+            # unchanged) when every parameter is a float, as x and y are here
+            configs = getattr(getattr(bo, "_space", None), "_params_config", None) or {}
+            bo._gp.identity_transform = bool(configs) and all(type(p) is FloatParameter for p in configs.values())
         return bo
 
     def update(self) -> None:
@@ -285,7 +291,15 @@ class _LeanGPR(GaussianProcessRegressor):
                 or not hasattr(self, "X_train_") or X.shape[1] != getattr(self, "n_features_in_", -1)
                 or not np.isfinite(X).all()):
             return super().predict(X, return_std=return_std, return_cov=return_cov)
-        k_trans = self.kernel_(X, self.X_train_)
+        lean = self._lean_parts()
+        if lean is None:
+            k_trans = self.kernel_(X, self.X_train_)
+        else:   # C * RBF + White of (X, X_train_), sklearn's operations in its order
+            c, scale, train_scaled = lean
+            k_trans = (np.full((X.shape[0], train_scaled.shape[0]), c.constant_value,
+                               dtype=np.array(c.constant_value).dtype)
+                       * np.exp(-0.5 * cdist(X / scale, train_scaled, metric="sqeuclidean"))
+                       + np.zeros((X.shape[0], train_scaled.shape[0])))
         y_mean = k_trans @ self.alpha_
         y_mean = self._y_train_std * y_mean + self._y_train_mean
         if y_mean.ndim > 1 and y_mean.shape[1] == 1:
@@ -300,6 +314,21 @@ class _LeanGPR(GaussianProcessRegressor):
         if y_var.shape[1] == 1:
             y_var = np.squeeze(y_var, axis=1)
         return y_mean, np.sqrt(y_var)
+
+    def _lean_parts(self):
+        """(ConstantKernel, length scale, X_train_ / length scale) when kernel_ is exactly
+        C * RBF(isotropic) + White, else None. The scaled training points are kept per fit:
+        sklearn divides them again on every call (one point per call in EI's search)."""
+        k = self.kernel_
+        if not (isinstance(k, Sum) and (type(k) is Sum or getattr(self, "identity_transform", False))
+                and type(k.k1) is Product and type(k.k1.k1) is ConstantKernel
+                and type(k.k1.k2) is RBF and type(k.k2) is WhiteKernel and np.ndim(k.k1.k2.length_scale) == 0):
+            return None
+        scale = np.squeeze(k.k1.k2.length_scale).astype(float)      # as sklearn's _check_length_scale
+        cached = getattr(self, "_lean_cache", None)
+        if cached is None or cached[0] is not self.X_train_ or cached[1] != scale:
+            cached = self._lean_cache = (self.X_train_, scale, self.X_train_ / scale)
+        return k.k1.k1, scale, cached[2]
 
 
 def _register_all(bo: BayesianOptimization, pts: np.ndarray, y: np.ndarray) -> None:

@@ -225,3 +225,10 @@ def test_the_lean_gp_predicts_the_floats_sklearn_does():
         assert np.array_equal(gp.predict(q), GaussianProcessRegressor.predict(gp, q))
     assert np.array_equal(gp.predict([[0.1, 0.1]]), GaussianProcessRegressor.predict(gp, np.array([[0.1, 0.1]])))
     assert gp.predict(q[:3], return_cov=True)[1].shape == (3, 3)
+    # the map's kernel takes the lean kernel path, and a refit (new training points) is not
+    # served the previous fit's scaled points
+    assert gp._lean_parts() is not None
+    gp.fit(pts[:30], y[:30])
+    q = rng.uniform(0, 0.3, (5, 2))
+    lean, sk = gp.predict(q, return_std=True), GaussianProcessRegressor.predict(gp, q, return_std=True)
+    assert np.array_equal(lean[0], sk[0]) and np.array_equal(lean[1], sk[1])
