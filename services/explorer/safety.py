@@ -337,33 +337,32 @@ class SafetyPolicy:
             return out
         axis, hit, offsets = self._swept_many(s, goals, kind, cr)
         blind = blind_rule and self.blind_m > 0
-        ends, pending = [], []
-        for r in range(len(goals)):
-            o, n = int(offsets[r]), int(offsets[r + 1] - offsets[r])
-            h = hit[o:o + n]
-            k = 0
-            if h[0]:
-                free = np.flatnonzero(~h)
-                if len(free) == 0 or free[0] * self.axis_step_m > self.sensing_radius:
-                    continue
-                k = int(free[0])
-            entering = np.flatnonzero(h[k:])
-            last = n - 1 if len(entering) == 0 else k + int(entering[0]) - 1
-            if last < 0:
-                continue
-            end = axis[o + last]
-            length = float(np.hypot(*(end - axis[o])))
-            if length < self.min_rake_m:
-                continue
-            if blind:
-                if length < self.blind_m + self.min_rake_m:
-                    continue
-                ends.append(end)
-                pending.append(r)
-            out[r] = (float(end[0]), float(end[1]))
-        if pending:
-            for r, ok in zip(pending, self._blind_free_many(axis[0], np.asarray(ends), kind, cr)):
-                if not ok:
+        # Per rake (all at once: a Python loop per goal was most of a restart's clip time): a rake
+        # starting on a hit may step off it within the sensing radius (k = its first free point);
+        # it then runs to the point before its first hit from k on (or to its goal).
+        first, n = offsets[:-1], np.diff(offsets)
+        rake = np.repeat(np.arange(len(goals)), n)
+        pos = np.arange(len(hit)) - first[rake]
+        big = np.iinfo(np.int64).max
+        first_free = np.minimum.reduceat(np.where(hit, big, pos), first)
+        starts_hit = hit[first]
+        denied = starts_hit & ((first_free == big) | (first_free * self.axis_step_m > self.sensing_radius))
+        k = np.where(starts_hit & ~denied, first_free, 0)
+        entering = np.minimum.reduceat(np.where(hit & (pos >= k[rake]), pos, big), first)
+        last = np.where(entering == big, n - 1, entering - 1)
+        ok = ~denied & (last >= 0)
+        end = axis[first + np.where(ok, last, 0)]
+        d = end - axis[first]
+        length = np.hypot(d[:, 0], d[:, 1])
+        ok &= ~(length < self.min_rake_m)
+        if blind:
+            ok &= ~(length < self.blind_m + self.min_rake_m)
+        for r in np.flatnonzero(ok):
+            out[r] = (float(end[r, 0]), float(end[r, 1]))
+        pending = np.flatnonzero(ok) if blind else np.zeros(0, dtype=int)
+        if len(pending):
+            for r, free in zip(pending, self._blind_free_many(axis[0], end[pending], kind, cr)):
+                if not free:
                     out[r] = None
         return out
 
