@@ -30,9 +30,9 @@ DEFAULT_GROUND_PORT = DEFAULT_ROVER_PORT + GROUND_PORT_OFFSET
 
 # Zenoh's own threads (ZENOH_RUNTIME, RON; read once, when a process first opens a session): the
 # receive, accept and network tasks run on the application runtime's one worker instead of four
-# more threads, so a message wakes one thread, not a chain of them (1x rake 0.57 -> 0.42-0.46 cores,
-# idle 0.15 -> 0.10-0.12; docs/graph.md). The transmit runtime stays apart: a blocking put from a
-# callback must not wait on the thread that would flush it. A ZENOH_RUNTIME already set wins.
+# more threads, so a message wakes one thread, not a chain of them (figures: docs/graph.md). The
+# transmit runtime stays apart: a blocking put from a callback must not wait on the thread that
+# would flush it. A ZENOH_RUNTIME already set wins.
 ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app))"
 
 _LOOPBACK_ENDPOINT = re.compile(r"^(tcp|tls|quic)/(127\.\d+\.\d+\.\d+|localhost|\[::1\]):\d+(#.*)?$|^unix-sock(stream)?/.+")

@@ -337,9 +337,9 @@ class SafetyPolicy:
             return out
         axis, hit, offsets = self._swept_many(s, goals, kind, cr)
         blind = blind_rule and self.blind_m > 0
-        # Per rake (all at once: a Python loop per goal was most of a restart's clip time): a rake
-        # starting on a hit may step off it within the sensing radius (k = its first free point);
-        # it then runs to the point before its first hit from k on (or to its goal).
+        # Every rake at once (segment reductions, not a Python loop per goal): a rake starting on a
+        # hit may step off it within the sensing radius (k = its first free point); it then runs to
+        # the point before its first hit from k on (or to its goal).
         first, n = offsets[:-1], np.diff(offsets)
         rake = np.repeat(np.arange(len(goals)), n)
         pos = np.arange(len(hit)) - first[rake]

@@ -4,7 +4,6 @@ ZENOH_RUNTIME the user set is left alone. Each case is a fresh process (zenoh re
 when its runtimes start): a router and a client on loopback, a message through them, then the
 process lists its threads' names (tokio names them after their runtime: rx-0, app-0, ...)."""
 import json
-import os
 import subprocess
 import sys
 
