@@ -44,6 +44,7 @@ def test_one_rake_through_the_real_graph(tmp_path, procs):
                          stdout=out, stderr=subprocess.STDOUT)
     ep = endpoint(port)
     stop_hb = threading.Event()
+    beater = None
     bus = ZenohBus("test_detector", client_config(ep), retry_s=20.0)
     try:
         truth, heartbeats = [], {}
@@ -54,7 +55,8 @@ def test_one_rake_through_the_real_graph(tmp_path, procs):
         def detector_heartbeat():       # a fake armed detector, on the wall clock at 10 Hz
             while not stop_hb.wait(0.1):
                 pub.put(Heartbeat(service="jamming_detector", pid=0, uptime_s=0.0, ready=True))
-        threading.Thread(target=detector_heartbeat, daemon=True).start()
+        beater = threading.Thread(target=detector_heartbeat, daemon=True)
+        beater.start()
         try:
             wait_until(lambda: heartbeats.get("ft_reader") and heartbeats["ft_reader"].ready
                        and heartbeats.get("arm_driver") and heartbeats["arm_driver"].ready, 90.0,
@@ -78,6 +80,8 @@ def test_one_rake_through_the_real_graph(tmp_path, procs):
         assert heartbeats["ft_reader"].counters["lost"] == 0
     finally:
         stop_hb.set()
+        if beater is not None:
+            beater.join(5.0)        # its last put must not race the bus closing under it
         bus.close()
     kids = children_of(up.pid)
     assert len(kids) == 4          # router + three services
