@@ -50,6 +50,13 @@ class FlowAcker:
             self._last_wall = time.monotonic()
             self._pub.put(FlowAck(consumer=self.consumer, stream=self.stream, last_seq=self.last_seq))
 
+    def flush(self) -> None:
+        """Ack what was processed since the last ack, if anything (at shutdown)."""
+        with self._lock:
+            pending = self.last_seq != self._acked
+        if pending:
+            self.ack()
+
     def tick(self) -> None:
         with self._lock:
             pending = self.last_seq != self._acked

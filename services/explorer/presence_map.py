@@ -317,18 +317,21 @@ class _LeanGPR(GaussianProcessRegressor):
 
     def _lean_parts(self):
         """(ConstantKernel, length scale, X_train_ / length scale) when kernel_ is exactly
-        C * RBF(isotropic) + White, else None. The scaled training points are kept per fit:
-        sklearn divides them again on every call (one point per call in EI's search)."""
+        C * RBF(isotropic) + White, else None; worked out once per fit (a fit makes a new kernel_ and
+        X_train_), where sklearn divides the training points again on every call (one point per
+        call in EI's search)."""
         k = self.kernel_
-        if not (isinstance(k, Sum) and (type(k) is Sum or getattr(self, "identity_transform", False))
+        cached = getattr(self, "_lean_cache", None)
+        if cached is not None and cached[0] is k and cached[1] is self.X_train_:
+            return cached[2]
+        parts = None
+        if (isinstance(k, Sum) and (type(k) is Sum or getattr(self, "identity_transform", False))
                 and type(k.k1) is Product and type(k.k1.k1) is ConstantKernel
                 and type(k.k1.k2) is RBF and type(k.k2) is WhiteKernel and np.ndim(k.k1.k2.length_scale) == 0):
-            return None
-        scale = np.squeeze(k.k1.k2.length_scale).astype(float)      # as sklearn's _check_length_scale
-        cached = getattr(self, "_lean_cache", None)
-        if cached is None or cached[0] is not self.X_train_ or cached[1] != scale:
-            cached = self._lean_cache = (self.X_train_, scale, self.X_train_ / scale)
-        return k.k1.k1, scale, cached[2]
+            scale = np.squeeze(k.k1.k2.length_scale).astype(float)      # as sklearn's _check_length_scale
+            parts = (k.k1.k1, scale, self.X_train_ / scale)
+        self._lean_cache = (k, self.X_train_, parts)
+        return parts
 
 
 def _register_all(bo: BayesianOptimization, pts: np.ndarray, y: np.ndarray) -> None:

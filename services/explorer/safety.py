@@ -357,13 +357,11 @@ class SafetyPolicy:
         ok &= ~(length < self.min_rake_m)
         if blind:
             ok &= ~(length < self.blind_m + self.min_rake_m)
-        for r in np.flatnonzero(ok):
-            out[r] = (float(end[r, 0]), float(end[r, 1]))
-        pending = np.flatnonzero(ok) if blind else np.zeros(0, dtype=int)
-        if len(pending):
-            for r, free in zip(pending, self._blind_free_many(axis[0], end[pending], kind, cr)):
-                if not free:
-                    out[r] = None
+        kept = np.flatnonzero(ok)
+        free = self._blind_free_many(axis[0], end[kept], kind, cr) if blind and len(kept) else np.ones(len(kept), bool)
+        for r, f in zip(kept, free):
+            if f:
+                out[r] = (float(end[r, 0]), float(end[r, 1]))
         return out
 
 

@@ -23,13 +23,13 @@ Files: `--out DIR/grains_<start>_<NNN>.mcap` (see services/logger/core.py for th
 from __future__ import annotations
 
 import logging
+import math
 import sys
 import time
 
 from shared import topics as T
-from shared.flow import ACK_IDLE_S
+from shared.flow import FlowAcker
 from shared.lifecycle import Service, run_service
-from shared.messages import FlowAck
 from services.logger import foxglove
 from services.logger.core import DEFAULT_CHUNK_BYTES, DEFAULT_FLUSH_S, Discard, IngestQueue, McapRecorder
 
@@ -37,9 +37,9 @@ log = logging.getLogger("grains.logger")
 
 ACK_STREAM = "wrench"
 ACK_FIELD = "sensor_seq"
-# Ack every 4th wrench sample (like ft_reader and the detector, under the sim's --flow-lag 8) and
-# what is written within shared.flow's ACK_IDLE_S in any case: an ack per sample was a quarter of the
-# messages the sim had to read while raking.
+# Ack every 4th wrench sample written (like ft_reader and the detector, under the sim's --flow-lag 8)
+# and what is written within shared.flow's ACK_IDLE_S in any case: an ack per sample was a quarter of
+# the messages the sim had to read while raking. No keepalive: the logger acks only progress.
 ACK_EVERY = 4
 
 
@@ -69,9 +69,7 @@ class Logger(Service):
         self.ingest = IngestQueue(a.queue)
         self.discard = Discard(self.recorder)    # stands in for the recorder while the disk is full
         self._subs = [self.bus.subscribe_raw(t.pattern, self.ingest.offer) for t in self.recorder.topics]
-        self._ack = self.bus.publisher("flow_ack", consumer=self.name)
-        self._acked_seq = 0
-        self._last_ack = 0.0
+        self.acker = FlowAcker(self.bus, self.name, stream=ACK_STREAM, every=ACK_EVERY, keepalive_s=math.inf)
         self.write_errors = 0
         self.dropped_disk_full = 0
         self._disk_error: str | None = None
@@ -102,12 +100,12 @@ class Logger(Service):
 
     def _maybe_ack(self, force: bool = False) -> None:
         seq = self.recorder.stats.progress.get(ACK_STREAM, 0)
-        if seq == self._acked_seq:
-            return
-        now = time.monotonic()
-        if force or seq - self._acked_seq >= ACK_EVERY or now - self._last_ack >= ACK_IDLE_S:
-            self._ack.put(FlowAck(consumer=self.name, stream=ACK_STREAM, last_seq=seq))
-            self._acked_seq, self._last_ack = seq, now
+        if seq != self.acker.last_seq:
+            self.acker.processed(seq)
+        if force:
+            self.acker.flush()
+        else:
+            self.acker.tick()
 
     def _update_counters(self) -> None:
         st, q = self.recorder.stats, self.ingest

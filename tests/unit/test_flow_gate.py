@@ -146,3 +146,28 @@ def test_a_busy_consumer_that_moves_on_is_an_ordinary_one_again():
     wall.t += 3.5
     assert done.wait(5.0) and gate.releases == 1
     th.join(5.0)
+
+
+def test_an_acker_acks_every_nth_sample_and_flushes_only_what_is_pending():
+    """FlowAcker (ft_reader, arm_driver, logger): every `every` samples, and flush() at shutdown acks
+    what came after the last ack, once. No wall time: the idle and keepalive periods are infinite."""
+    import math
+
+    from shared.flow import FlowAcker
+
+    class Bus:
+        def __init__(self):
+            self.puts = []
+
+        def publisher(self, key, **fields):
+            return type("Pub", (), {"put": lambda _self, msg: self.puts.append(msg.last_seq)})()
+
+    bus = Bus()
+    acker = FlowAcker(bus, "logger", every=4, idle_s=math.inf, keepalive_s=math.inf)
+    for seq in range(1, 7):
+        acker.processed(seq)
+        acker.tick()
+    assert bus.puts == [4]
+    acker.flush()
+    acker.flush()
+    assert bus.puts == [4, 6]
