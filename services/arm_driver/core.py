@@ -52,6 +52,7 @@ MOVING_MODES = ("penetrating", "moving", "retracting")
 # can arrive in a burst (1.1 s of sim time in 10 ms) while the samples of that second are still on
 # their way, and two fresh-clone runs halted rakes so. Dead sources are caught by liveliness at once.
 SIM_STALE_WALL_GRACE_NS = 50_000_000
+STAMP_AHEAD_MAX_NS = 2_000_000_000     # an input's stamp further ahead of our clock is not trusted (yet)
 # A detector that holds its acks for a refit in flight says so (FlowAck.busy, >= 1 per wall second) and
 # the sim's gate then waits up to 60 s (shared/flow.py busy_max_s): sim time stands still, nothing in
 # the sim moves and no force comes. The wall force dead-man gives that hold as long, so long as the
@@ -144,6 +145,7 @@ class ArmDriverCore:
         self.last_wrench_ns: int | None = None
         self.detector_seen_ns: int | None = None
         self.last_wrench_wall_ns: int | None = None
+        self.last_wrench_stamp_ns: int | None = None    # its own stamp (sample_ns), see _wrench_seen_ns
         self.detector_seen_wall_ns: int | None = None
         self.last_wrench_seq: int | None = None
         self.detector_acked_seq: int | None = None   # the last wrench sample the detector scored
@@ -213,6 +215,7 @@ class ArmDriverCore:
         self.last_wrench_seq = w.sensor_seq
         if w.header.valid:
             self.last_wrench_ns = _fresher(self.clock.now_ns(), w.sample_ns)
+            self.last_wrench_stamp_ns = w.sample_ns
             self.last_wrench_wall_ns = self.wall_ns()
         else:
             self.counters["invalid_force"] += 1
@@ -312,8 +315,19 @@ class ArmDriverCore:
         wall = c.force_deadline_s if c.force_deadline_wall_s is None else c.force_deadline_wall_s
         if self._held_for_detector():
             wall = max(wall, HELD_FORCE_DEADLINE_WALL_S)
-        return self._expired(self.last_wrench_ns, self.last_wrench_wall_ns, c.force_deadline_s, wall,
+        return self._expired(self._wrench_seen_ns(), self.last_wrench_wall_ns, c.force_deadline_s, wall,
                              sim_time=not descent)
+
+    def _wrench_seen_ns(self) -> int | None:
+        """How new the last sample is on the service clock, judged now: its own stamp counts once our
+        clock is within STAMP_AHEAD_MAX_NS of it (what _fresher trusts at receipt). A sim clock whose
+        ClockTicks come late stands still while the samples of those seconds arrive (a suite run: the
+        sim's publications held up 0.43 s of wall time at 10x, our clock 4 s behind the samples'
+        stamps, then the ticks in one burst): judged at receipt only, they read 4 s old at once."""
+        seen, stamp = self.last_wrench_ns, self.last_wrench_stamp_ns
+        if seen is None or stamp is None or stamp > self.clock.now_ns() + STAMP_AHEAD_MAX_NS:
+            return seen
+        return max(seen, stamp)
 
     def _halt(self, outcome: RakeOutcome, reason: str) -> None:
         """Halt the arm now; the first abort of a rake names its outcome."""
@@ -344,7 +358,7 @@ class ArmDriverCore:
         elif self._force_stale(descent):
             when = "during the descent" if descent else f"for > {c.force_deadline_s:g} s"
             self._halt(RakeOutcome.STALE_FORCE, f"no force sample {when} "
-                       f"({self._ages(self.last_wrench_ns, self.last_wrench_wall_ns)})")
+                       f"({self._ages(self._wrench_seen_ns(), self.last_wrench_wall_ns)})")
         elif not descent and c.require_detector and not self.calibration_rake and self._detector_missing():
             if self._detector_behind():
                 why = (f"jamming_detector has not scored the last {self.detector_lag()} force samples "
@@ -500,7 +514,7 @@ def _fresher(received_ns: int, stamped_ns: int) -> int:
     receipt (a sim clock follows ClockTicks, which can arrive in a burst after the data they precede:
     judging by the receipt time then calls a sample 1.6 s stale that is 20 ms old). A stamp far
     ahead of our clock is not trusted."""
-    if received_ns < stamped_ns <= received_ns + 2_000_000_000:
+    if received_ns < stamped_ns <= received_ns + STAMP_AHEAD_MAX_NS:
         return stamped_ns
     return received_ns
 

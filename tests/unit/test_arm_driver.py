@@ -274,10 +274,41 @@ def test_the_descent_judges_force_in_wall_time_on_a_sim_clock(rig):
     now = rig.world.clock.now_ns()
     wall = rig.core.wall_ns()
     rig.core.last_wrench_ns, rig.core.last_wrench_wall_ns = now - int(1.28e9), wall - int(0.11e9)
+    rig.core.last_wrench_stamp_ns = rig.core.last_wrench_ns     # that sample's own stamp
     assert not rig.core._force_stale(descent=True)
     assert rig.core._force_stale()
     rig.core.last_wrench_wall_ns = wall - int(0.3e9)        # > the 0.25 s deadline in wall time too
     assert rig.core._force_stale(descent=True)
+
+
+def test_samples_stamped_ahead_of_late_clock_ticks_are_fresh_once_the_clock_catches_up(rig):
+    """A suite run: the sim's ClockTicks reached the driver 0.43 s of wall time late (4 s of sim time
+    at 10x) while ft_reader's samples, stamped from the sensor's own clock, kept coming; the ticks then
+    came in one burst and the last sample, stamped 4 s after our clock at its receipt, read 4 s old."""
+    _rake(rig, 28)
+    _wait_raking(rig, 28)
+    _hold(rig)
+    now = rig.world.clock.now_ns()
+    rig.core.on_wrench(WrenchSample(fx=1, fy=0, fz=0, tx=0, ty=0, tz=0, f_xy=1.0, sample_ns=now + int(3.9e9),
+                                    sensor_seq=rig.world.seq + 1, tared=True))
+    rig.world.clock.tick(4.03)                      # the burst of late ticks ...
+    rig.world.wall_offset_ns -= int(4.03e9) - int(0.06e9)     # ... 60 ms of wall time after the sample
+    assert not rig.core._force_stale()
+    rig.world.clock.tick(1.2)                       # then nothing for 1.2 s of sim, 0.1 s of wall time
+    rig.world.wall_offset_ns -= int(1.2e9) - int(0.1e9)
+    assert rig.core._force_stale()
+
+
+def test_a_stamp_far_ahead_of_the_clock_does_not_keep_the_force_fresh(rig):
+    _rake(rig, 29)
+    _wait_raking(rig, 29)
+    _hold(rig)
+    now = rig.world.clock.now_ns()
+    rig.core.on_wrench(WrenchSample(fx=1, fy=0, fz=0, tx=0, ty=0, tz=0, f_xy=1.0, sample_ns=now + int(100e9),
+                                    sensor_seq=rig.world.seq + 1, tared=True))
+    rig.world.clock.tick(1.2)
+    rig.world.wall_offset_ns -= int(1.2e9) - int(0.1e9)
+    assert rig.core._force_stale()
 
 
 def test_a_sim_held_for_the_detectors_refit_is_no_stale_force(rig):
