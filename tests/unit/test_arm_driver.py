@@ -281,33 +281,36 @@ def test_the_descent_judges_force_in_wall_time_on_a_sim_clock(rig):
     assert rig.core._force_stale(descent=True)
 
 
+def _sample_stamped_ahead(rig, rake_id, ahead_s):
+    """A held world mid-rake, and one force sample stamped `ahead_s` after the driver's clock."""
+    _rake(rig, rake_id)
+    _wait_raking(rig, rake_id)
+    _hold(rig)
+    stamp = rig.world.clock.now_ns() + int(ahead_s * 1e9)
+    rig.core.on_wrench(WrenchSample(fx=1, fy=0, fz=0, tx=0, ty=0, tz=0, f_xy=1.0, sample_ns=stamp,
+                                    sensor_seq=rig.world.seq + 1, tared=True))
+
+
+def _advance(rig, *, sim_s, wall_s):
+    """The driver's sim clock moves sim_s on while its wall clock moves wall_s."""
+    rig.world.clock.tick(sim_s)
+    rig.world.wall_offset_ns -= int(sim_s * 1e9) - int(wall_s * 1e9)
+
+
 def test_samples_stamped_ahead_of_late_clock_ticks_are_fresh_once_the_clock_catches_up(rig):
     """A suite run: the sim's ClockTicks reached the driver 0.43 s of wall time late (4 s of sim time
     at 10x) while ft_reader's samples, stamped from the sensor's own clock, kept coming; the ticks then
     came in one burst and the last sample, stamped 4 s after our clock at its receipt, read 4 s old."""
-    _rake(rig, 28)
-    _wait_raking(rig, 28)
-    _hold(rig)
-    now = rig.world.clock.now_ns()
-    rig.core.on_wrench(WrenchSample(fx=1, fy=0, fz=0, tx=0, ty=0, tz=0, f_xy=1.0, sample_ns=now + int(3.9e9),
-                                    sensor_seq=rig.world.seq + 1, tared=True))
-    rig.world.clock.tick(4.03)                      # the burst of late ticks ...
-    rig.world.wall_offset_ns -= int(4.03e9) - int(0.06e9)     # ... 60 ms of wall time after the sample
+    _sample_stamped_ahead(rig, 28, 3.9)
+    _advance(rig, sim_s=4.03, wall_s=0.06)          # the burst of late ticks, 60 ms after the sample
     assert not rig.core._force_stale()
-    rig.world.clock.tick(1.2)                       # then nothing for 1.2 s of sim, 0.1 s of wall time
-    rig.world.wall_offset_ns -= int(1.2e9) - int(0.1e9)
+    _advance(rig, sim_s=1.2, wall_s=0.1)            # then nothing for 1.2 s of sim time
     assert rig.core._force_stale()
 
 
 def test_a_stamp_far_ahead_of_the_clock_does_not_keep_the_force_fresh(rig):
-    _rake(rig, 29)
-    _wait_raking(rig, 29)
-    _hold(rig)
-    now = rig.world.clock.now_ns()
-    rig.core.on_wrench(WrenchSample(fx=1, fy=0, fz=0, tx=0, ty=0, tz=0, f_xy=1.0, sample_ns=now + int(100e9),
-                                    sensor_seq=rig.world.seq + 1, tared=True))
-    rig.world.clock.tick(1.2)
-    rig.world.wall_offset_ns -= int(1.2e9) - int(0.1e9)
+    _sample_stamped_ahead(rig, 29, 100.0)
+    _advance(rig, sim_s=1.2, wall_s=0.1)
     assert rig.core._force_stale()
 
 
