@@ -320,10 +320,8 @@ class ArmDriverCore:
 
     def _wrench_seen_ns(self) -> int | None:
         """How new the last sample is on the service clock, judged now: its own stamp counts once our
-        clock is within STAMP_AHEAD_MAX_NS of it (what _fresher trusts at receipt). A sim clock whose
-        ClockTicks come late stands still while the samples of those seconds arrive (a suite run: the
-        sim's publications held up 0.43 s of wall time at 10x, our clock 4 s behind the samples'
-        stamps, then the ticks in one burst): judged at receipt only, they read 4 s old at once."""
+        clock is within STAMP_AHEAD_MAX_NS of it. Late ClockTicks can leave our clock 4 s behind the
+        samples' stamps, then catch up in one burst (docs/graph.md, "Stamps when ClockTicks come late")."""
         seen, stamp = self.last_wrench_ns, self.last_wrench_stamp_ns
         if seen is None or stamp is None or stamp > self.clock.now_ns() + STAMP_AHEAD_MAX_NS:
             return seen
