@@ -142,7 +142,7 @@ class ArmDriverCore:
         self.rake_id: int | None = None
         self._abort: tuple[RakeOutcome, str, int, int] | None = None   # outcome, reason, halt id, mono ns
         self._abort_event = threading.Event()
-        self.last_wrench_ns: int | None = None
+        self.last_wrench_ns: int | None = None          # our clock when the last valid sample came
         self.detector_seen_ns: int | None = None
         self.last_wrench_wall_ns: int | None = None
         self.last_wrench_stamp_ns: int | None = None    # its own stamp (sample_ns), see _wrench_seen_ns
@@ -214,7 +214,7 @@ class ArmDriverCore:
         # sensor: it does not refresh the stale-force deadline; the cap still applies to it.
         self.last_wrench_seq = w.sensor_seq
         if w.header.valid:
-            self.last_wrench_ns = _fresher(self.clock.now_ns(), w.sample_ns)
+            self.last_wrench_ns = self.clock.now_ns()
             self.last_wrench_stamp_ns = w.sample_ns
             self.last_wrench_wall_ns = self.wall_ns()
         else:
@@ -322,10 +322,9 @@ class ArmDriverCore:
         """How new the last sample is on the service clock, judged now: its own stamp counts once our
         clock is within STAMP_AHEAD_MAX_NS of it. Late ClockTicks can leave our clock 4 s behind the
         samples' stamps, then catch up in one burst (docs/graph.md, "Stamps when ClockTicks come late")."""
-        seen, stamp = self.last_wrench_ns, self.last_wrench_stamp_ns
-        if seen is None or stamp is None or stamp > self.clock.now_ns() + STAMP_AHEAD_MAX_NS:
-            return seen
-        return max(seen, stamp)
+        if self.last_wrench_ns is None or self.last_wrench_stamp_ns is None:
+            return self.last_wrench_ns
+        return _fresher(self.last_wrench_ns, self.last_wrench_stamp_ns, self.clock.now_ns())
 
     def _halt(self, outcome: RakeOutcome, reason: str) -> None:
         """Halt the arm now; the first abort of a rake names its outcome."""
@@ -507,12 +506,13 @@ class ArmDriverCore:
                                         start=tuple(cmd.start), **extra))
 
 
-def _fresher(received_ns: int, stamped_ns: int) -> int:
+def _fresher(received_ns: int, stamped_ns: int, now_ns: int | None = None) -> int:
     """How new an input is, on the service clock: its own stamp when that is later than our clock at
     receipt (a sim clock follows ClockTicks, which can arrive in a burst after the data they precede:
-    judging by the receipt time then calls a sample 1.6 s stale that is 20 ms old). A stamp far
-    ahead of our clock is not trusted."""
-    if received_ns < stamped_ns <= received_ns + STAMP_AHEAD_MAX_NS:
+    judging by the receipt time then calls a sample 1.6 s stale that is 20 ms old). A stamp more than
+    STAMP_AHEAD_MAX_NS ahead of our clock `now_ns` (default: at receipt) is not trusted."""
+    now_ns = received_ns if now_ns is None else now_ns
+    if received_ns < stamped_ns <= now_ns + STAMP_AHEAD_MAX_NS:
         return stamped_ns
     return received_ns
 

@@ -1,7 +1,8 @@
 """The sim's flow gate: back-pressure that no dead, hung or restarted consumer can hold forever."""
+import math
 import threading
 
-from shared.flow import FlowGate
+from shared.flow import FlowAcker, FlowGate
 
 
 class FakeWall:
@@ -151,10 +152,6 @@ def test_a_busy_consumer_that_moves_on_is_an_ordinary_one_again():
 def test_an_acker_acks_every_nth_sample_and_flushes_only_what_is_pending():
     """FlowAcker (ft_reader, arm_driver, logger): every `every` samples, and flush() at shutdown acks
     what came after the last ack, once. No wall time: the idle and keepalive periods are infinite."""
-    import math
-
-    from shared.flow import FlowAcker
-
     class Bus:
         def __init__(self):
             self.puts = []
