@@ -415,7 +415,13 @@ class Detector:
             del buf[0]
         if len(buf) < m:
             return math.nan
-        return float(np.median(buf))
+        if any(v != v for v in buf):             # a NaN: numpy's answer (NaN), sorted() has none
+            return float(np.median(buf))
+        # sorted() on a handful of floats is ~50x cheaper than np.median per sample, same value
+        # (the mean of the middle two for even m)
+        s = sorted(buf)
+        h = m // 2
+        return s[h] if m % 2 else 0.5 * (s[h - 1] + s[h])
 
     def update(self, x: float, t: float | None = None) -> Decision:
         """observe + synchronous refit when due (offline / bench / tests)."""

@@ -223,6 +223,22 @@ def test_median_score_ignores_impulsive_spikes_but_not_a_ramp():
     assert a_raw is not None and a_med is not None and 0 <= a_med - a_raw <= 30
 
 
+@pytest.mark.parametrize("m", [3, 4, 5, 17])
+def test_median_score_is_numpys_median_of_the_last_m(m):
+    # the hot path's median is hand-rolled; it must be np.median's value, NaN included
+    rng = np.random.default_rng(m)
+    det = Detector(config(score_window=m))
+    z = list(rng.standard_normal(400) * rng.uniform(0.1, 50.0, 400))
+    z[200] = math.nan
+    for i, v in enumerate(z):
+        got = det._score(v)
+        if i + 1 < m:
+            assert math.isnan(got)
+        else:
+            want = float(np.median(z[i + 1 - m:i + 1]))
+            assert got == want or (math.isnan(got) and math.isnan(want))
+
+
 def test_fit_guard_refits_a_bad_warm_start_from_the_prior():
     from services.jamming_detector.core import TrainingWindow
     from services.jamming_detector.engines import Hyper
