@@ -40,6 +40,7 @@ def bench_gp(args) -> dict:
     """sklearn vs fast Fourier-feature GP engine: fit/predict times, posterior agreement."""
     import numpy as np
 
+    from services.jamming_detector.calibration import CALIBRATION_SCORE_WINDOW
     from services.jamming_detector.core import Detector, DetectorConfig
     from services.jamming_detector.engines import FourierPeriodicEngine, HyperBounds, SklearnEngine, initial_hyper
     from services.jamming_detector.synthetic import synthetic_trace
@@ -111,14 +112,20 @@ def bench_gp(args) -> dict:
     hyper_fs, t_fs = _timed(fast_s.fit, ts_, ys_, init, bounds=bs)
     _log(f"sklearn full fit {t_skl:.2f} s vs fast {t_fs:.3f} s (same start, no period scan)")
 
-    # Hot path: observe() against an installed prediction.
-    cfg = DetectorConfig(threshold=1e9, period_prior_s=prior / fs, fs=fs, train_window=args.fast_window,
-                         horizon=args.horizon, refit_every=args.horizon)
-    det = Detector(cfg)
-    n_hot = cfg.skip + cfg.train_window + args.horizon
-    for i in range(cfg.skip + cfg.train_window):
-        det.update(y_all[i], t_all[i])
-    _, t_hot = _timed(lambda: [det.observe(y_all[i], t_all[i]) for i in range(cfg.skip + cfg.train_window, n_hot)])
+    # Hot path: observe() against an installed prediction, raw z (the paper) and the calibrations'
+    # median-of-m score (what the deployed detector runs).
+    def hot_path_s(score_window: int) -> float:
+        cfg = DetectorConfig(threshold=1e9, period_prior_s=prior / fs, fs=fs, train_window=args.fast_window,
+                             horizon=args.horizon, refit_every=args.horizon, score_window=score_window)
+        det = Detector(cfg)
+        n_hot = cfg.skip + cfg.train_window + args.horizon
+        for i in range(cfg.skip + cfg.train_window):
+            det.update(y_all[i], t_all[i])
+        return _timed(lambda: [det.observe(y_all[i], t_all[i])
+                               for i in range(cfg.skip + cfg.train_window, n_hot)])[1]
+
+    t_hot = hot_path_s(1)
+    t_hot_m = hot_path_s(CALIBRATION_SCORE_WINDOW)
 
     return {
         "period_prior_samples": prior,
@@ -131,4 +138,6 @@ def bench_gp(args) -> dict:
         "fast_full_fit_same_window": {"window": args.sklearn_window, "fit_s": t_fs, "lml": fast_s.lml_,
                                       "period_samples": hyper_fs.period_s * fs},
         "observe_us_per_sample": t_hot / args.horizon * 1e6,
+        "observe_us_per_sample_median_score": t_hot_m / args.horizon * 1e6,
+        "median_score_window": CALIBRATION_SCORE_WINDOW,
     }
