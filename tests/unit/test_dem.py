@@ -147,3 +147,24 @@ def test_cli_module_writes_a_deck(tmp_path, capsys):
     assert args.func(args) == 0
     assert (tmp_path / "deck" / "in.rake").exists() and (tmp_path / "deck" / "object.stl").exists()
     assert "in.rake" in capsys.readouterr().out
+
+
+def test_bench_proximity_dem_passes_its_options_to_the_judge(tmp_path):
+    # `grains bench proximity --dem DIR --warm-start --dem-groups G`: the options reach the judge
+    # (a group without calibration rakes is reported, not calibrated; other groups are left out)
+    import argparse
+
+    from services.tools.bench.proximity import bench_proximity, bench_proximity_arguments
+
+    man = json.loads((FIXTURES / "manifest.json").read_text())
+    keep = {n: info for n, info in man["traces"].items() if info["role"] == "heldout"
+            and info["group"] in ("d5.5_cr1", "d7_cr2")}
+    for info in keep.values():
+        shutil.copy(FIXTURES / info["file"], tmp_path / info["file"])
+    (tmp_path / "manifest.json").write_text(json.dumps({**man, "traces": keep}))
+    parser = argparse.ArgumentParser()
+    bench_proximity_arguments(parser)
+    args = parser.parse_args(["--dem", str(tmp_path), "--warm-start", "--dem-groups", "d7_cr2"])
+    out = bench_proximity(args)
+    assert out["warm_start"] is True
+    assert out["groups"] == {"d7_cr2": {"error": "no calibration rakes"}}

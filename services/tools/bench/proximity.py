@@ -61,6 +61,10 @@ def bench_proximity_arguments(parser) -> None:
     parser.add_argument("--dem", default=None, metavar="DIR",
                         help="instead: the detector and the ratio baseline on a DEM validation set "
                              "(tests/fixtures/dem, services/tools/dem)")
+    parser.add_argument("--warm-start", action="store_true",
+                        help="with --dem: calibrate each DEM group with a warm start (scored from the third revolution)")
+    parser.add_argument("--dem-groups", nargs="+", default=None, metavar="GROUP",
+                        help="with --dem: only these groups of the set's manifest (default: all)")
     parser.add_argument("--plots", default=None, metavar="DIR", help="write one PNG per material here")
     parser.add_argument("--calibration-dir", default="deploy/calibration")
     parser.add_argument("--seed", type=int, default=1000, help="base seed (calibration used 0)")
@@ -336,7 +340,8 @@ def _cr(args) -> float:
 def bench_proximity(args) -> dict:
     if getattr(args, "dem", None):      # a Namespace built by hand (tests) may not have it
         from services.tools.dem.judge import bench_dem
-        return bench_dem(args.dem, progress=_log)
+        return bench_dem(args.dem, progress=_log, warm_start=getattr(args, "warm_start", False),
+                         groups=getattr(args, "dem_groups", None))
     if getattr(args, "compare", True):
         return bench_methods(args)
     from services.tools.bench.proximity_sweep import bench_sweep

@@ -62,8 +62,9 @@ def first_run_above(stat: np.ndarray, thr: float, run: int) -> int | None:
     return int(hit[0] + run - 1) if len(hit) else None
 
 
-def _calibrate_group(names, traces, man, progress=None):
-    from services.jamming_detector.calibration import CalibrationRun, calibrate, evt_threshold, fit_tail, held_statistic
+def _calibrate_group(names, traces, man, progress=None, warm_start: bool = False):
+    from services.jamming_detector.calibration import (CalibrationRun, WarmStart, calibrate, evt_threshold, fit_tail,
+                                                       held_statistic)
     from services.jamming_detector.core import DEFAULT_MIN_CONSECUTIVE
 
     sc0 = man["traces"][names[0]]["scene"]
@@ -73,7 +74,8 @@ def _calibrate_group(names, traces, man, progress=None):
     cal = calibrate(runs, sc0["cr"], sc0["av"], fs=man.get("fs_hz", 62.5), train_window=None, horizon=None,
                     refit_every=None, min_consecutive=DEFAULT_MIN_CONSECUTIVE, two_sided=False,
                     threshold_margin=0.0, trend=True, material="dem", engine="fast", progress=progress,
-                    threshold_rule="evt", mv_rule="tied_slowest")
+                    threshold_rule="evt", mv_rule="tied_slowest",
+                    warm_start=WarmStart() if warm_start else None)   # `grains calibrate --csv ... --warm-start`
     cfg = cal.detector_config(sc0["cr"], sc0["av"], sc0["mv"])
     first = cfg.blind_samples
     held = [held_statistic(adaptive_ratio(traces[n].f_xy_N, cfg.train_window, first), cal.min_consecutive)
@@ -132,22 +134,26 @@ def _summary(rows: list[dict], key: str) -> dict:
             "false_alarm_rakes": [r["name"] for r in fa]}
 
 
-def bench_dem(directory, progress=None) -> dict:
-    """The figures of the detector and the adaptive-ratio baseline on a DEM set (see module docstring)."""
+def bench_dem(directory, progress=None, warm_start: bool = False, groups: list[str] | None = None) -> dict:
+    """The figures of the detector and the adaptive-ratio baseline on a DEM set (see module docstring).
+    warm_start: each group calibrated as `grains calibrate --warm-start` (scored from the third
+    revolution, docs/blind_stretch.md); groups: only these (default every group of the manifest)."""
     d = Path(directory)
     man, traces = _load(d)
-    groups: dict[str, list[str]] = {}
+    by_group: dict[str, list[str]] = {}
     for name, info in man["traces"].items():
         info["name"] = name
-        groups.setdefault(info["group"], []).append(name)
+        by_group.setdefault(info["group"], []).append(name)
     rows, per_group = [], {}
-    for g, names in sorted(groups.items()):
+    for g, names in sorted(by_group.items()):
+        if groups and g not in groups:
+            continue
         cal_names = sorted(n for n in names if man["traces"][n]["role"] == "calibration")
         if not cal_names:
             per_group[g] = {"error": "no calibration rakes"}
             continue
         try:
-            cal, ratio_thr = _calibrate_group(cal_names, traces, man, progress)
+            cal, ratio_thr = _calibrate_group(cal_names, traces, man, progress, warm_start)
         except ValueError as exc:
             per_group[g] = {"error": f"calibration failed: {exc}"}
             continue
@@ -168,7 +174,7 @@ def bench_dem(directory, progress=None) -> dict:
                         "calibration_block_exceed": row0.block_exceed, "calibration_blocks": row0.n_blocks,
                         "ratio_threshold": ratio_thr, "calibration_rakes": cal_names,
                         "grains": _summary(g_rows, "grains"), "adaptive": _summary(g_rows, "adaptive")}
-    return {"dem_dir": str(d), "liggghts": man.get("liggghts"), "traces": len(man["traces"]),
+    return {"dem_dir": str(d), "warm_start": warm_start, "liggghts": man.get("liggghts"), "traces": len(man["traces"]),
             "grains": _summary(rows, "grains"), "adaptive": _summary(rows, "adaptive"),
             "groups": per_group, "unscorable": {r["name"]: r["unscorable"] for r in rows if "unscorable" in r},
             "rakes": rows}
@@ -180,8 +186,11 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(description="the detector on a DEM set (JSON on stdout)")
     ap.add_argument("dir", nargs="?", default="tests/fixtures/dem")
+    ap.add_argument("--warm-start", action="store_true", help="calibrate each group with a warm start")
+    ap.add_argument("--groups", nargs="+", default=None, help="only these groups (manifest 'group')")
     args = ap.parse_args(argv)
-    out = bench_dem(args.dir, progress=lambda m: print(f"[dem judge] {m}", file=sys.stderr, flush=True))
+    out = bench_dem(args.dir, progress=lambda m: print(f"[dem judge] {m}", file=sys.stderr, flush=True),
+                    warm_start=args.warm_start, groups=args.groups)
     print(json.dumps(out, indent=1, default=lambda o: None if isinstance(o, float) and not math.isfinite(o) else o))
     return 0
 
