@@ -168,3 +168,23 @@ def test_bench_proximity_dem_passes_its_options_to_the_judge(tmp_path):
     out = bench_proximity(args)
     assert out["warm_start"] is True
     assert out["groups"] == {"d7_cr2": {"error": "no calibration rakes"}}
+
+
+def test_every_free_rake_of_a_group_pours_its_own_bed():
+    # the old 16-prime table gave seeds s and s + 6 the same primes, so the same bed; the first two
+    # batches keep their decks (the manifest's hashes), the rest have primes of their own
+    from services.tools.dem.dataset import plan
+    from services.tools.dem.deck import OWN_PRIMES_FROM_SEED, _is_prime, _seeds, deck_hash
+
+    assert _seeds(1) == _seeds(7)                      # the legacy table, as the first batches used it
+    own = [_seeds(OWN_PRIMES_FROM_SEED + k) for k in range(40)]
+    assert len({tuple(p) for p in own}) == 40 and all(_is_prime(p) for ps in own for p in ps)
+    assert all(_is_prime(n) == (n > 1 and all(n % d for d in range(2, int(n ** 0.5) + 1))) for n in range(3000))
+    man = json.loads((FIXTURES / "manifest.json").read_text())
+    beds: dict[str, set] = {}
+    for name, group, scene in plan():
+        if name in man["traces"]:
+            assert man["traces"][name]["deck_sha256_16"] == deck_hash(scene), name
+        if "_free" in name:
+            beds.setdefault(group, set()).add(tuple(_seeds(scene.seed)))
+    assert all(len(b) == 15 for b in beds.values())

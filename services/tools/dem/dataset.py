@@ -2,7 +2,7 @@
 
 Groups: grain diameter 5.5 / 7 mm x CR 0.01 / 0.02 m (the paper's online and calibration spirals;
 AV 0.01 m, probe 1 cm, 3 cm deep in a 4 cm bed; MV 0.05 on CR 0.01 and 0.1 on CR 0.02).
-Per group, object-free rakes (half calibrate, half are held out for false alarms) and object rakes
+Per group, object-free rakes (3 calibrate, 12 are held out for false alarms) and object rakes
 with a 2.5 cm vertical cylinder (top 5 mm under the surface) at lateral offsets from the spiral's
 centre line. The MVs are those of the CSV's probe time (deck.py: the DEM itself runs at 0.5 m/s):
 881 / 877 samples per revolution, so the detector's default blind stretch (start skip 500 + window
@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.tools.dem.deck import DECK_VERSION, DemObject, DemScene, deck_hash
+from services.tools.dem.deck import DECK_VERSION, OWN_PRIMES_FROM_SEED, DemObject, DemScene, deck_hash
 
 GRAIN_D_M = (0.0055, 0.007)
 CRS = (0.01, 0.02)
@@ -41,7 +41,10 @@ CRS = (0.01, 0.02)
 # (2000 samples) spans ~2.2 revolutions on both and the blind stretch costs the DEM the least path.
 MV_BY_CR = {0.01: 0.05, 0.02: 0.1}
 AV, DEPTH_M, BED_HEIGHT_M = 0.01, 0.03, 0.04
-FREE_PER_GROUP = 6             # the first half calibrate, the rest are held out
+FREE_PER_GROUP = 15            # the first CALIBRATION_FREE calibrate, the rest are held out
+# Three calibrate, as `grains calibrate --csv` would on a few rakes of a new material; the first
+# batch held out 3 per group (12 in all: 0 of 12 cannot tell 5 % from 20 %), the second 9 more.
+CALIBRATION_FREE = 3
 OBJECT_OFFSETS_M = (0.0, 0.01, 0.02, -0.01)
 # A second batch (its own random draws, so the first batch's scenes stay as they were generated).
 EXTRA_OBJECT_OFFSETS_M = (0.005, 0.015)
@@ -97,7 +100,10 @@ def plan() -> list[tuple[str, str, DemScene]]:
             g = group_name(d, cr)
             jobs = []
             seed0 = 100 * (2 * gi + ci) + 1
-            free = [(f"{g}_free{i}", g, base_scene(d, cr, seed0 + i)) for i in range(FREE_PER_GROUP)]
+            # the first two batches' free rakes keep their seeds (deck.OWN_PRIMES_FROM_SEED: seeds s and
+            # s + 6 poured the same bed there); the third batch's own primes pour beds of their own
+            free = [(f"{g}_free{i}", g, base_scene(d, cr, seed0 + i if i < 6 else OWN_PRIMES_FROM_SEED + seed0 + i))
+                    for i in range(FREE_PER_GROUP)]
             objs = []
             for j, off in enumerate(OBJECT_OFFSETS_M + EXTRA_OBJECT_OFFSETS_M):
                 r = rng if j < len(OBJECT_OFFSETS_M) else np.random.default_rng([16, gi, ci, j])
@@ -107,7 +113,8 @@ def plan() -> list[tuple[str, str, DemScene]]:
             # first batch: free0, free1, then held-out and object rakes alternating; then the second batch
             n1 = len(OBJECT_OFFSETS_M)
             order = free[:2] + [x for pair in zip(objs[:n1], free[2:4] + [None] * n1) for x in pair if x]
-            order += free[4:] + objs[n1:]      # held-out rakes first: a cut-short run keeps them
+            order += free[4:6] + objs[n1:]     # held-out rakes first: a cut-short run keeps them
+            order += free[6:]                   # the third batch: held-out rakes only
             jobs.extend(order)
             per_group.append(jobs)
     out = []
@@ -116,16 +123,16 @@ def plan() -> list[tuple[str, str, DemScene]]:
     return out
 
 
-CALIBRATION_SPLIT = (f"free0..free{FREE_PER_GROUP // 2 - 1} of each group calibrate; "
-                     f"free{FREE_PER_GROUP // 2}..free{FREE_PER_GROUP - 1} are held out")
+CALIBRATION_SPLIT = (f"free0..free{CALIBRATION_FREE - 1} of each group calibrate; "
+                     f"free{CALIBRATION_FREE}..free{FREE_PER_GROUP - 1} are held out")
 
 
 def role_of(name: str) -> str:
-    """calibration / heldout / object, from the rake's name (the first half of the free rakes calibrate)."""
+    """calibration / heldout / object, from the rake's name (the first CALIBRATION_FREE free rakes calibrate)."""
     tail = name.rsplit("_", 1)[-1]
     if not tail.startswith("free"):
         return "object"
-    return "calibration" if int(tail[4:]) < FREE_PER_GROUP // 2 else "heldout"
+    return "calibration" if int(tail[4:]) < CALIBRATION_FREE else "heldout"
 
 
 def load_manifest(path: Path) -> dict:

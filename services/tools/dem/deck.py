@@ -231,8 +231,44 @@ def cylinder_stl(name: str, radius: float, z0: float, z1: float, cx: float = 0.0
 
 
 # ---- deck -----------------------------------------------------------------------------------------
+# Scene seeds below this one map onto a 16-prime table, which has only 6 distinct windows (seeds
+# s and s + 6 pour the same bed); the decks of the set's first batches used it, so it stays theirs.
+# From here on every seed has primes of its own.
+OWN_PRIMES_FROM_SEED = 1000
+
+
+def _is_prime(n: int) -> bool:
+    """Deterministic Miller-Rabin for n < 3.2e9 (bases 2, 3, 5, 7)."""
+    if n < 2:
+        return False
+    for p in (2, 3, 5, 7):
+        if n % p == 0:
+            return n == p
+    d, r = n - 1, 0
+    while d % 2 == 0:
+        d, r = d // 2, r + 1
+    for a in (2, 3, 5, 7):
+        x = pow(a, d, n)
+        if x in (1, n - 1):
+            continue
+        for _ in range(r - 1):
+            x = x * x % n
+            if x == n - 1:
+                break
+        else:
+            return False
+    return True
+
+
 def _seeds(seed: int) -> list[int]:
-    """LIGGGHTS wants large primes as seeds; pick distinct ones per scene seed."""
+    """LIGGGHTS wants large primes as seeds: five per scene seed."""
+    if seed >= OWN_PRIMES_FROM_SEED:
+        out, n = [], 200_000_000 + 10_007 * (seed - OWN_PRIMES_FROM_SEED)   # 10 007 apart: >= 5 primes each
+        while len(out) < 5:
+            n += 1
+            if _is_prime(n):
+                out.append(n)
+        return out
     primes = [15485863, 15485867, 32452843, 32452867, 49979687, 49979693, 67867967, 67867979,
               86028121, 86028157, 104395301, 104395303, 122949823, 122949829, 141650939, 141650963]
     k = (2 * seed) % (len(primes) - 4)
