@@ -245,7 +245,7 @@ def run_task(task: Task) -> dict:
            "mv": task.mv, "cr": task.cr, "threshold": task.threshold, "samples": len(tr), "stopped": stopped, "contact": contact,
            "broken": tr.broken_index is not None, "gap_at_end_m": float(tr.gap_m[k]) if task.with_object else None,
            "jam_at_end": float(tr.jam_intensity[k]), "wall_s": wall_s, "cpu_s": cpu_s, "object_distance_m": cyl.x - CYL_RADIUS_M - start[0],
-           "first_scored": overhead}
+           "first_scored": overhead, "score_window": config.score_window}
     if isinstance(method, GrainsMethod):
         skipped = method.det.skipped
         if skipped is not None:          # the blind stretch this rake had: skip + first window

@@ -75,11 +75,19 @@ def _mvs_of(cal, wanted) -> list[float]:
     return sorted(set(out))
 
 
+# Rows written before rows recorded their score window all scored a median of 5 (every calibration
+# row did until the heavy-tail path rule).
+LEGACY_SCORE_WINDOW = 5
+
+
 def _key(row: dict) -> tuple:
-    """A rake is the same rake only at the same threshold (a recalibrated file reruns its rakes) and
-    spiral radius (rows written before the radius was a choice are CR 1 cm)."""
+    """A rake is the same rake only at the same threshold (a recalibrated file reruns its rakes),
+    spiral radius (rows written before the radius was a choice are CR 1 cm), score window and blind
+    stretch: an object-free rake runs open loop (threshold inf), so without the last two a
+    recalibrated row with a wider median or a warm start would reuse the old rows' scores."""
     return (row["material"], round(row["mv"], 6), row["trial"], row["with_object"], round(row["threshold"], 9),
-            round(row.get("cr", ONLINE_CR), 6))
+            round(row.get("cr", ONLINE_CR), 6), int(row.get("score_window", LEGACY_SCORE_WINDOW)),
+            int(row["first_scored"]))
 
 
 def _read_rows(path: Path | None) -> dict[tuple, dict]:
@@ -214,17 +222,19 @@ def bench_sweep(args) -> dict:
         mvs = _mvs_of(cal, wanted) if wanted or not args.quick else sorted({cal.mv_star, min(r.mv for r in cal.rows)})
         cal_info[m] = {"mv_star": cal.mv_star, "threshold_rule": cal.threshold_rule, "alpha": cal.alpha,
                        "rake_span": cal.rake_span, "file": str(path)}
-        cells += [(m, mv, cal.threshold_for(mv), str(path)) for mv in mvs]
+        for mv in mvs:
+            cfg = cal.detector_config(cr, ONLINE_AV, mv)
+            cells.append((m, mv, cal.threshold_for(mv), str(path), cfg.score_window, cfg.blind_samples))
     rows_path = Path(args.rows) if getattr(args, "rows", None) else None
     done = _read_rows(rows_path)
     tasks = []
     for trial in range(trials):
-        for m, mv, thr, path in cells:
+        for m, mv, thr, path, window, blind in cells:
             for with_object in (True, False):
                 run_thr = thr if with_object else math.inf        # object-free rakes: open loop
                 t = Task(m, "grains", trial, with_object, cell_seed(args.seed, m, mv, trial, with_object), mv,
                          "spiral", run_thr, path, cr=cr)
-                if (m, round(mv, 6), trial, with_object, round(run_thr, 9), round(cr, 6)) not in done:
+                if (m, round(mv, 6), trial, with_object, round(run_thr, 9), round(cr, 6), window, blind) not in done:
                     tasks.append(t)
     if getattr(args, "report_only", False):
         tasks = []
@@ -249,12 +259,14 @@ def bench_sweep(args) -> dict:
         if sink_file is not None:
             sink_file.close()
     per_material: dict = {}
-    for m, mv, thr, p in cells:
+    for m, mv, thr, p, window, blind in cells:
         # one row per rake: object rakes at this threshold; object-free rakes open loop, or closed
         # loop at this very threshold (rows of an earlier run) when no open-loop row is there
         picked: dict[tuple, dict] = {}
-        for (rm, rmv, tr, w, rthr, rcr), r in rows.items():
+        for (rm, rmv, tr, w, rthr, rcr, rwin, rblind), r in rows.items():
             if rm != m or abs(rmv - mv) > 1e-9 or tr >= trials or abs(rcr - cr) > 1e-9:
+                continue
+            if rwin != window or rblind != blind:
                 continue
             if (w or rthr != math.inf) and abs(rthr - thr) > 1e-6:
                 continue
