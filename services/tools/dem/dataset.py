@@ -42,9 +42,10 @@ CRS = (0.01, 0.02)
 MV_BY_CR = {0.01: 0.05, 0.02: 0.1}
 AV, DEPTH_M, BED_HEIGHT_M = 0.01, 0.03, 0.04
 FREE_PER_GROUP = 15            # the first CALIBRATION_FREE calibrate, the rest are held out
-# Three calibrate, as `grains calibrate --csv` would on a few rakes of a new material; the first
-# batch held out 3 per group (12 in all: 0 of 12 cannot tell 5 % from 20 %), the second 9 more.
+# Three calibrate, as `grains calibrate --csv` would on a few rakes of a new material; the first two
+# batches held out 3 per group (12 in all: 0 of 12 cannot tell 5 % from 20 %), the third 9 more.
 CALIBRATION_FREE = 3
+FIRST_BATCHES_FREE = 6          # free rakes of the first two batches (the deck's legacy seed table)
 OBJECT_OFFSETS_M = (0.0, 0.01, 0.02, -0.01)
 # A second batch (its own random draws, so the first batch's scenes stay as they were generated).
 EXTRA_OBJECT_OFFSETS_M = (0.005, 0.015)
@@ -102,7 +103,8 @@ def plan() -> list[tuple[str, str, DemScene]]:
             seed0 = 100 * (2 * gi + ci) + 1
             # the first two batches' free rakes keep their seeds (deck.OWN_PRIMES_FROM_SEED: seeds s and
             # s + 6 poured the same bed there); the third batch's own primes pour beds of their own
-            free = [(f"{g}_free{i}", g, base_scene(d, cr, seed0 + i if i < 6 else OWN_PRIMES_FROM_SEED + seed0 + i))
+            free = [(f"{g}_free{i}", g, base_scene(d, cr, seed0 + i if i < FIRST_BATCHES_FREE
+                                                   else OWN_PRIMES_FROM_SEED + seed0 + i))
                     for i in range(FREE_PER_GROUP)]
             objs = []
             for j, off in enumerate(OBJECT_OFFSETS_M + EXTRA_OBJECT_OFFSETS_M):
@@ -113,8 +115,8 @@ def plan() -> list[tuple[str, str, DemScene]]:
             # first batch: free0, free1, then held-out and object rakes alternating; then the second batch
             n1 = len(OBJECT_OFFSETS_M)
             order = free[:2] + [x for pair in zip(objs[:n1], free[2:4] + [None] * n1) for x in pair if x]
-            order += free[4:6] + objs[n1:]     # held-out rakes first: a cut-short run keeps them
-            order += free[6:]                   # the third batch: held-out rakes only
+            order += free[4:FIRST_BATCHES_FREE] + objs[n1:]     # held-out rakes first: a cut-short run keeps them
+            order += free[FIRST_BATCHES_FREE:]                  # the third batch: held-out rakes only
             jobs.extend(order)
             per_group.append(jobs)
     out = []
