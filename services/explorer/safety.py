@@ -21,7 +21,7 @@ Rule (onboard autonomy must never hit what it looks for):
   travel. Rakes shorter than `min_rake_m` after clipping are denied.
 - Blind stretch: the GRAINS detector scores nothing before its first training window is full
   (start skip + window samples: 40 s, i.e. `blind_m` of axis advance, 8.6 cm for a CR 2 cm,
-  AV 1 cm spiral at MV 0.3; a warm-started calibration: 2 revolutions, 2 cm). A rake may therefore only begin on ground already known free: the
+  AV 1 cm spiral at MV 0.3; a warm-started calibration: 3 revolutions, 3 cm). A rake may therefore only begin on ground already known free: the
   band its first `blind_m` sweeps must be explored (GP variance below `explored_var_fraction` of
   the prior) and not on a likely object (next to one is fine: the rod only occupies its band), and
   the rake must reach `min_rake_m` past the blind

@@ -82,8 +82,10 @@ def path_score_window(path_mm: float, mv: float, fs: float, least: int = 1, most
 @dataclass(frozen=True)
 class WarmStart:
     """Blind stretch of a warm-started rake in revolutions of its own prior period: `skip` not used
-    (the start transient), then `first` trained on before the first fit with the calibration's kernel."""
-    skip: float = 1.0
+    (the start transient), then `first` trained on before the first fit with the calibration's kernel.
+    Two revolutions of skip: with one (scoring from the third), online rakes at MV 0.2 false-alarmed
+    on 36-49 of 100 object-free rakes in sand and cassia seed (docs/blind_stretch.md)."""
+    skip: float = 2.0
     first: float = 1.0
 
     def __post_init__(self):

@@ -239,27 +239,27 @@ def test_a_longer_rake_gets_the_threshold_of_its_length_and_a_short_one_the_file
         cal.threshold_for(cal.mv_star, rake_span=long_))
 
 
-def test_warm_start_scores_from_the_third_revolution_with_the_calibrated_kernel(tmp_path):
+def test_warm_start_scores_from_the_fourth_revolution_with_the_calibrated_kernel(tmp_path):
     from services.jamming_detector.calibration import WarmStart
 
     runs = [object_free_run(mv, seed=i, clean=True) for i, mv in enumerate((0.3, 0.6))]
     warm = calibrate(runs, CR, AV, train_window=N, horizon=M, warm_start=WarmStart(), material="synthetic sand")
-    assert warm.blind_periods == 2.0 and warm.skip_cap_periods is None
+    assert warm.blind_periods == 3.0 and warm.skip_cap_periods is None
     for r in warm.rows:
         assert set(r.hyper) == {"signal_var", "length_scale", "noise_var", "const_var", "period_ratio"}
         assert 0.95 < r.hyper["period_ratio"] < 1.02               # synthetic: 0.99 of the prior
-        assert r.skipped == [int(round(r.t_prior))] * 1
+        assert r.skipped == [int(round(2 * r.t_prior))] * 1
         assert r.n_segments > 4                                     # growing windows: more fits
     warm.save(tmp_path / "w.json")
     back = Calibration.load(tmp_path / "w.json")
     assert back == warm
     own = period_prior_samples(2 * CR, AV, 0.6)
     cfg = back.detector_config(2 * CR, AV, 0.6)                     # another spiral: its own revolutions
-    assert (cfg.skip, cfg.first_window) == (round(own), round(own)) and not cfg.optimize
+    assert (cfg.skip, cfg.first_window) == (round(2 * own), round(own)) and not cfg.optimize
     assert cfg.init_hyper.period_s == pytest.approx(warm.rows[1].hyper["period_ratio"] * own / 62.5)
-    assert back.blind_samples(2 * CR, AV, 0.6) == 2 * round(own)
+    assert back.blind_samples(2 * CR, AV, 0.6) == round(2 * own) + round(own)
     assert back.detector_config(CR, AV, 0.4).init_hyper.length_scale == warm.rows[0].hyper["length_scale"]
-    assert back.info().blind_periods == 2.0
+    assert back.info().blind_periods == 3.0
     # silent on its own calibration run, alarms on the same rake continued into a jamming ramp
     mv = warm.mv_star
     cfg = warm.detector_config(CR, AV, mv)

@@ -17,7 +17,7 @@ sample the method alarms on. Methods:
 Online rakes use CR 0.01 m, AV 0.01 m, 4 cm deep (paper Fig. 4); calibration was at CR 0.02.
 Geometry: the detector needs start skip + window samples before it scores (the blind stretch; with
 the paper's 2500 samples 11 cm at MV 0.2, 39 cm at MV 0.7 on this CR 1 cm spiral; a period-sized
-calibration, docs/blind_stretch.md, ~10-14 cm at any MV; a warm-started one 2 revolutions, 2 cm): the cylinder's
+calibration, docs/blind_stretch.md, ~10-14 cm at any MV; a warm-started one 3 revolutions, 3 cm): the cylinder's
 near surface is placed the longest blind stretch (capped skip + first fit) + U(8, 16) cm from the start, the goal 5 cm past its far side, on a bed
 long enough to keep >= 12 cm from the walls (the simulator's wedge feels walls as obstacles).
 The F/T sensor is tared at the start of each rake, as ft_reader does.
@@ -62,7 +62,7 @@ def bench_proximity_arguments(parser) -> None:
                         help="instead: the detector and the ratio baseline on a DEM validation set "
                              "(tests/fixtures/dem, services/tools/dem)")
     parser.add_argument("--warm-start", action="store_true",
-                        help="with --dem: calibrate each DEM group with a warm start (scored from the third revolution)")
+                        help="with --dem: calibrate each DEM group with a warm start (scored after 3 revolutions)")
     parser.add_argument("--dem-groups", nargs="+", default=None, metavar="GROUP",
                         help="with --dem: only these groups of the set's manifest (default: all)")
     parser.add_argument("--plots", default=None, metavar="DIR", help="write one PNG per material here")

@@ -19,7 +19,7 @@ def register(sub) -> None:
     p.add_argument("--port", type=int, default=None, help="rover router port (default: a free one)")
     p.add_argument("--quick", action="store_true", help="short version (CI): the deployed calibration, exploration of a 20 x 20 cm patch done at its first outline")
     p.add_argument("--warm-start", action="store_true",
-                   help="calibrate for warm-started rakes: scored from the third revolution (docs/blind_stretch.md)")
+                   help="calibrate for warm-started rakes: scored after 3 revolutions, 3 cm at AV 1 cm (docs/blind_stretch.md)")
     p.set_defaults(func=run)
 
 

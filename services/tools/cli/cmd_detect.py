@@ -61,8 +61,8 @@ def register(sub) -> None:
                         "MV 0.2) and a data-driven start skip, instead of the paper's sample counts at every MV "
                         "(shorter blind stretch; see docs/blind_stretch.md)")
     p.add_argument("--warm-start", action="store_true",
-                   help="rakes reuse each MV's fitted kernel, skip 1 revolution, fit level and phase on the next "
-                        "and score from the third revolution on (threshold calibrated on that schedule; "
+                   help="rakes reuse each MV's fitted kernel, skip 2 revolutions, fit level and phase on the third "
+                        "and score from the fourth on, 3 cm at AV 1 cm (threshold calibrated on that schedule; "
                         "docs/blind_stretch.md)")
     p.add_argument("--out", default=None,
                    help="calibration JSON to write (simulator: default deploy/calibration/MATERIAL.json)")

@@ -64,7 +64,7 @@ class DemoOptions:
     quick: bool = False                # the CI version: the deployed calibration, done at the first outline
     out: Path = Path("runs")
     calibration: Path | None = None    # use this calibration instead of calibrating
-    warm_start: bool = False           # calibrate for warm-started rakes (blind 2 revolutions; docs/blind_stretch.md)
+    warm_start: bool = False           # calibrate for warm-started rakes (blind 3 revolutions; docs/blind_stretch.md)
     port: int | None = None
 
 
