@@ -30,15 +30,3 @@ def test_tiny_proximity_bench_completes_with_all_fields(tmp_path):
                                           "fixed_collides_where_grains_does_not",
                                           "grains_warns_earlier_than_adaptive"}
 
-
-def test_sweep_rows_are_the_same_rake_only_with_the_same_score_window_and_blind_stretch():
-    # object-free rakes run open loop (threshold inf): a recalibrated row with a wider median (the
-    # heavy-tail rule) or a warm start must not reuse the old rows' held scores
-    from services.tools.bench.proximity_sweep import LEGACY_SCORE_WINDOW, _key
-
-    row = {"material": "soybean", "mv": 0.2, "trial": 3, "with_object": False, "threshold": float("inf"),
-           "cr": 0.01, "first_scored": 2500}
-    legacy = _key(row)
-    assert _key({**row, "score_window": LEGACY_SCORE_WINDOW}) == legacy      # rows before the field: median of 5
-    assert _key({**row, "score_window": 17}) != legacy
-    assert _key({**row, "first_scored": 220}) != legacy                       # a warm start's blind stretch

@@ -25,7 +25,7 @@ def test_wilson_interval_known_values():
 def _row(with_object, stopped, contact=False, gap=None, jam=0.0, trial=0, held=2.0):
     return {"material": "sand", "mv": 0.4, "trial": trial, "with_object": with_object, "threshold": 4.5,
             "stopped": stopped, "contact": contact, "broken": False, "gap_at_end_m": gap, "jam_at_end": jam,
-            "scored_samples": 1500, "max_held_score": held, "blind_cm": 11.0, "cpu_s": 1.0}
+            "scored_samples": 1500, "max_held_score": held, "blind_cm": 11.0, "cpu_s": 1.0, "first_scored": 2500}
 
 
 def test_cell_summary_counts_and_targets():
@@ -64,6 +64,18 @@ def test_rows_file_round_trip(tmp_path):
     assert math.isclose(key[4], 4.5)                    # the threshold is part of a rake's identity
     assert math.isclose(key[5], 0.01)                   # and the spiral radius (rows without one: 1 cm)
     assert _key(dict(rows[0], cr=0.02)) != _key(rows[0])
+
+
+def test_rows_are_the_same_rake_only_with_the_same_score_window_and_blind_stretch():
+    # object-free rakes run open loop (threshold inf): a recalibrated row with a wider median (the
+    # heavy-tail rule) or a warm start must not reuse the old rows' held scores
+    from services.tools.bench.proximity_sweep import LEGACY_SCORE_WINDOW
+
+    row = dict(_row(False, False), threshold=math.inf)
+    legacy = _key(row)
+    assert _key({**row, "score_window": LEGACY_SCORE_WINDOW}) == legacy      # rows before the field: median of 5
+    assert _key({**row, "score_window": 17}) != legacy
+    assert _key({**row, "first_scored": 220}) != legacy                       # a warm start's blind stretch
 
 
 def test_open_loop_object_free_rows_and_the_evt_prediction():
