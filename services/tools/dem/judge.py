@@ -63,8 +63,8 @@ def first_run_above(stat: np.ndarray, thr: float, run: int) -> int | None:
 
 
 def _calibrate_group(names, traces, man, progress=None, warm_start: bool = False):
-    from services.jamming_detector.calibration import (CalibrationRun, WarmStart, calibrate, evt_threshold, fit_tail,
-                                                       held_statistic)
+    from services.jamming_detector.calibration import (DEFAULT_WARM_START, CalibrationRun, calibrate, evt_threshold,
+                                                       fit_tail, held_statistic)
     from services.jamming_detector.core import DEFAULT_MIN_CONSECUTIVE
 
     sc0 = man["traces"][names[0]]["scene"]
@@ -75,7 +75,7 @@ def _calibrate_group(names, traces, man, progress=None, warm_start: bool = False
                     refit_every=None, min_consecutive=DEFAULT_MIN_CONSECUTIVE, two_sided=False,
                     threshold_margin=0.0, trend=True, material="dem", engine="fast", progress=progress,
                     threshold_rule="evt", mv_rule="tied_slowest",
-                    warm_start=WarmStart() if warm_start else None)   # `grains calibrate --csv ... --warm-start`
+                    warm_start=DEFAULT_WARM_START if warm_start else None)   # `grains calibrate --csv ... --warm-start`
     cfg = cal.detector_config(sc0["cr"], sc0["av"], sc0["mv"])
     first = cfg.blind_samples
     held = [held_statistic(adaptive_ratio(traces[n].f_xy_N, cfg.train_window, first), cal.min_consecutive)
@@ -136,8 +136,8 @@ def _summary(rows: list[dict], key: str) -> dict:
 
 def bench_dem(directory, progress=None, warm_start: bool = False, groups: list[str] | None = None) -> dict:
     """The figures of the detector and the adaptive-ratio baseline on a DEM set (see module docstring).
-    warm_start: each group calibrated as `grains calibrate --warm-start` (scored from the third
-    revolution, docs/blind_stretch.md); groups: only these (default every group of the manifest)."""
+    warm_start: each group calibrated as `grains calibrate --warm-start` (scored after 3 revolutions,
+    docs/blind_stretch.md); groups: only these (default every group of the manifest)."""
     d = Path(directory)
     man, traces = _load(d)
     by_group: dict[str, list[str]] = {}
