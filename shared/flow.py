@@ -50,16 +50,17 @@ class FlowAcker:
             self._last_wall = time.monotonic()
             self._pub.put(FlowAck(consumer=self.consumer, stream=self.stream, last_seq=self.last_seq))
 
+    def _pending(self) -> bool:
+        with self._lock:
+            return self.last_seq != self._acked
+
     def flush(self) -> None:
         """Ack what was processed since the last ack, if anything (at shutdown)."""
-        with self._lock:
-            pending = self.last_seq != self._acked
-        if pending:
+        if self._pending():
             self.ack()
 
     def tick(self) -> None:
-        with self._lock:
-            pending = self.last_seq != self._acked
+        pending = self._pending()
         if time.monotonic() - self._last_wall >= (self.idle_s if pending else self.keepalive_s):
             self.ack()
 

@@ -85,9 +85,14 @@ def _key(row: dict) -> tuple:
     spiral radius (rows written before the radius was a choice are CR 1 cm), score window and blind
     stretch: an object-free rake runs open loop (threshold inf), so without the last two a
     recalibrated row with a wider median or a warm start would reuse the old rows' scores."""
-    return (row["material"], round(row["mv"], 6), row["trial"], row["with_object"], round(row["threshold"], 9),
-            round(row.get("cr", ONLINE_CR), 6), int(row.get("score_window", LEGACY_SCORE_WINDOW)),
-            int(row["first_scored"]))
+    return _rake_key(row["material"], row["mv"], row["trial"], row["with_object"], row["threshold"],
+                     row.get("cr", ONLINE_CR), row.get("score_window", LEGACY_SCORE_WINDOW), row["first_scored"])
+
+
+def _rake_key(material: str, mv: float, trial: int, with_object: bool, threshold: float, cr: float,
+              score_window: int, first_scored: int) -> tuple:
+    return (material, round(mv, 6), trial, with_object, round(threshold, 9), round(cr, 6), int(score_window),
+            int(first_scored))
 
 
 def _read_rows(path: Path | None) -> dict[tuple, dict]:
@@ -234,7 +239,7 @@ def bench_sweep(args) -> dict:
                 run_thr = thr if with_object else math.inf        # object-free rakes: open loop
                 t = Task(m, "grains", trial, with_object, cell_seed(args.seed, m, mv, trial, with_object), mv,
                          "spiral", run_thr, path, cr=cr)
-                if (m, round(mv, 6), trial, with_object, round(run_thr, 9), round(cr, 6), window, blind) not in done:
+                if _rake_key(m, mv, trial, with_object, run_thr, cr, window, blind) not in done:
                     tasks.append(t)
     if getattr(args, "report_only", False):
         tasks = []
