@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import queue as _queue
 import threading
 import time
 from collections import defaultdict
@@ -101,7 +102,7 @@ class Bus:
     def _declare_publisher(self, key: str, qos: T.QoS) -> tuple[Callable[[bytes], None], object]:
         raise NotImplementedError
 
-    def _declare_subscriber(self, pattern: str, cb: RawCallback) -> object:
+    def _declare_subscriber(self, pattern: str, cb: RawCallback, ordered: str | None = None) -> object:
         raise NotImplementedError
 
     def _matching(self, handle: object) -> bool | None:
@@ -117,12 +118,18 @@ class Bus:
         sink, handle = self._declare_publisher(key, qos)
         return Publisher(self, t, key, sink, handle)
 
-    def subscribe(self, topic: T.Topic | str, callback: MessageCallback, **parts: str) -> object:
-        """Subscribe to a topic (all instances of a templated key unless `parts` pin them)."""
+    def subscribe(self, topic: T.Topic | str, callback: MessageCallback, *, ordered: str | None = None,
+                  **parts: str) -> object:
+        """Subscribe to a topic (all instances of a templated key unless `parts` pin them).
+
+        `ordered`: subscriptions given the same name are delivered by one thread, in the order this
+        session received their messages. Otherwise each subscription has a thread of its own and
+        nothing orders one's messages against another's (docs/graph.md, "One thread per subscriber")."""
         t = _as_topic(topic)
         pattern = t.key(**parts) if parts else t.pattern
         self._check_ground_truth(pattern)
-        return self._declare_subscriber(pattern, lambda key, payload: self._deliver(t, key, payload, callback))
+        return self._declare_subscriber(pattern, lambda key, payload: self._deliver(t, key, payload, callback),
+                                        ordered)
 
     def subscribe_raw(self, pattern: str, callback: RawCallback) -> object:
         """Undecoded payloads (logger, `grains topic echo`)."""
@@ -239,6 +246,7 @@ class ZenohBus(Bus):
         super().__init__(source, clock)
         self.session = open_session(cfg, retry_s)
         self._entities: list = []
+        self._ordered: dict[str, tuple[_queue.SimpleQueue, threading.Thread]] = {}
         self._lock = threading.Lock()
 
     def _keep(self, entity):
@@ -253,10 +261,29 @@ class ZenohBus(Bus):
     def _matching(self, handle: object) -> bool | None:
         return handle.matching_status.matching if handle is not None else None
 
-    def _declare_subscriber(self, pattern: str, cb: RawCallback):
-        def on_sample(sample):
-            cb(str(sample.key_expr), sample.payload.to_bytes())
-        return self._keep(self.session.declare_subscriber(pattern, on_sample))
+    def _declare_subscriber(self, pattern: str, cb: RawCallback, ordered: str | None = None):
+        if ordered is None:
+            def on_sample(sample):
+                cb(str(sample.key_expr), sample.payload.to_bytes())
+            return self._keep(self.session.declare_subscriber(pattern, on_sample))
+        import zenoh
+        queue = self._ordered_queue(ordered)
+
+        # Runs on zenoh's receive thread, which hands a link's messages over in the order they came:
+        # it only enqueues, so that thread never waits on a callback (one thread delivers the group).
+        def enqueue(sample):
+            queue.put((cb, str(sample.key_expr), sample.payload.to_bytes()))
+        return self._keep(self.session.declare_subscriber(pattern, zenoh.handlers.Callback(enqueue, indirect=False)))
+
+    def _ordered_queue(self, name: str) -> "_queue.SimpleQueue":
+        with self._lock:
+            if name not in self._ordered:
+                q: _queue.SimpleQueue = _queue.SimpleQueue()
+                worker = threading.Thread(target=_deliver_in_order, args=(q,), name=f"bus-ordered-{name}",
+                                          daemon=True)
+                self._ordered[name] = (q, worker)
+                worker.start()
+            return self._ordered[name][0]
 
     def queryable(self, key: str, handler: Callable[[bytes | None], bytes]) -> object:
         def on_query(query):
@@ -299,7 +326,19 @@ class ZenohBus(Bus):
                 e.undeclare()
             except Exception:
                 pass
+        with self._lock:
+            ordered, self._ordered = list(self._ordered.values()), {}
+        for q, _worker in ordered:       # what was received before the undeclare is still delivered
+            q.put(None)
+        for _q, worker in ordered:
+            worker.join(timeout=2.0)
         self.session.close()
+
+
+def _deliver_in_order(q: "_queue.SimpleQueue") -> None:
+    while (item := q.get()) is not None:
+        cb, key, payload = item
+        cb(key, payload)        # _deliver: a failing callback is counted and logged there
 
 
 # --- the in-memory bus for unit tests ------------------------------------------------------------
@@ -336,8 +375,8 @@ class FakeBus(Bus):
     def _declare_publisher(self, key: str, qos: T.QoS):
         return (lambda payload: self.net.put(key, payload)), None
 
-    def _declare_subscriber(self, pattern: str, cb: RawCallback):
-        entry = (pattern, cb, self)
+    def _declare_subscriber(self, pattern: str, cb: RawCallback, ordered: str | None = None):
+        entry = (pattern, cb, self)     # delivery is synchronous: every subscription is in order
         with self.net._lock:
             self.net._subs.append(entry)
         return entry

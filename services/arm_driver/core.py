@@ -156,7 +156,10 @@ class ArmDriverCore:
         self._last_state_t_ns: int | None = None
         self._state_lock = threading.Lock()
         self._stop = threading.Event()        # the worker's stop (set at shutdown)
-        self.counters = {"rakes": 0, "refused": 0, "stops": 0, "aborts": 0, "halts": 0, "invalid_force": 0}
+        # detector_lag_max: the most force samples the detector trailed by at a rake's watchdog check
+        # (what the dead-man compares with detector_max_lag_samples), so a bag shows how close it came.
+        self.counters = {"rakes": 0, "refused": 0, "stops": 0, "aborts": 0, "halts": 0, "invalid_force": 0,
+                         "detector_lag_max": 0}
         backend.on_status(self._on_arm_status)
 
     # --- inputs (bus threads) ---------------------------------------------------------------------
@@ -350,6 +353,10 @@ class ArmDriverCore:
         c = self.config
         if self._abort is not None:
             return          # already halting this rake
+        if not descent and not self.calibration_rake:
+            lag = self.detector_lag()
+            if lag is not None and lag > self.counters["detector_lag_max"]:
+                self.counters["detector_lag_max"] = lag
         if self.backend.link_down():
             self._halt(RakeOutcome.CONTROLLER_FAULT, "the arm controller link is down")
         elif self._force_stale(descent):

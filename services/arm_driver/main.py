@@ -95,11 +95,14 @@ class ArmDriver(Service):
             self.core.on_wrench(msg)
             if self.acker is not None:
                 self.acker.processed(msg.sensor_seq)
-        self.bus.subscribe("wrench", on_wrench)
+        # The detector's progress on the force stream: the dead-man that counts samples, not seconds.
+        # Its acks and the samples come in one ordered delivery: on threads of their own the samples
+        # ran up to 42 ahead of acks already received (97 halted a demo; docs/graph.md).
+        self.bus.subscribe("wrench", on_wrench, ordered="force")
+        self.bus.subscribe("flow_ack", lambda msg, _k: self.core.on_detector_ack(msg), ordered="force",
+                           consumer=DETECTOR_SERVICE)
         self.bus.subscribe("heartbeat", lambda msg, _k: self.core.on_detector_heartbeat(msg),
                            service=DETECTOR_SERVICE)
-        # the detector's progress on the force stream: the dead-man that counts samples, not seconds
-        self.bus.subscribe("flow_ack", lambda msg, _k: self.core.on_detector_ack(msg), consumer=DETECTOR_SERVICE)
         self.bus.subscribe("rake_cmd", lambda msg, _k: self.core.on_rake_cmd(msg))
         for peer in (FORCE_SERVICE, DETECTOR_SERVICE):   # a dead source halts the rake at once
             key = f"{LIVELINESS_PREFIX}/{peer}"

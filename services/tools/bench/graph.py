@@ -122,8 +122,11 @@ def _run_graph(speed: float, idle_s: float, rake_s: float, goal=RAKE_GOAL) -> di
             s.wait(rec.done.is_set, 600.0, "the rake's result", wall_s=600.0)
             out["rake"]["outcome"] = rec.result.outcome.value if rec.result else None
             s.wait(lambda: all(s.heartbeats.get(n) and s.heartbeats[n].header.stamp_ns > rec.result.header.stamp_ns
-                               for n in LOSS_COUNTERS), 10.0, "fresh counters", wall_s=30.0)
+                               for n in (*LOSS_COUNTERS, "arm_driver")), 10.0, "fresh counters", wall_s=30.0)
             after = _losses(s)
+            driver = s.heartbeats.get("arm_driver")
+            # how far the detector trailed the force stream at the driver's dead-man checks (its limit: 94)
+            out["rake"]["driver_detector_lag_max"] = driver.counters.get("detector_lag_max") if driver else None
             out["lost_during_rake"] = {k: after[k] - before.get(k, 0) for k in after}
             out["lost_total"] = after
     finally:
