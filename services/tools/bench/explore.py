@@ -23,6 +23,7 @@ BPES and of the raster, BPES's worst seed, whether BPES is ahead, the collisions
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -57,6 +58,8 @@ def bench_explore_arguments(parser) -> None:
     parser.add_argument("--trace", action="store_true", help="per-rake ground-truth rows in each run (development)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--calibration-dir", default="deploy/calibration")
+    parser.add_argument("--max-rake-m", type=float, default=None,
+                        help="the explorer's longest rake (default: ExplorerConfig.max_rake_m)")
     parser.add_argument("--mv", type=float, default=MV,
                         help=f"rake motion velocity (default {MV}; a calibrated row of the material's file)")
     parser.add_argument("--rows", default=None, metavar="FILE.jsonl",
@@ -147,6 +150,8 @@ def build_job(job: dict):
                             cr=CR, seed=job["seed"], presence_offset_m=PRESENCE_OFFSET_M.get(scene.material.name, 0.0),
                             map=MapConfig(max_zero_obs=300),
                             container=((scene.bed.x_min, scene.bed.x_max), (scene.bed.y_min, scene.bed.y_max)))
+    if job.get("max_rake_m") is not None:
+        config = dataclasses.replace(config, max_rake_m=job["max_rake_m"])
     planner = (Explorer if job["planner"] == "bpes" else RasterPlanner)(config, safety)
     return scene, world, config, planner
 
@@ -190,6 +195,7 @@ def run_job(job: dict) -> dict:
                   for r in world.records if r.alarm]
     mask = planner.object_mask()
     return {"scene": job["scene"], "seed": job["seed"], "planner": job["planner"], "budget": budget, "slides": planner.slides_done,
+            "max_rake_m": config.max_rake_m,
             "iou": {str(k): v for k, v in sorted(ious.items())}, "collisions": world.collisions,
             "first_alarm_slide": first_alarm, "alarms": len(planner.map.presence_points), "done": done,
             "outline_area_cm2": round(float(planner.object_mask().sum()) * (planner.map.grid.dx * 100) ** 2, 1),
@@ -245,6 +251,8 @@ def bench_explore(args) -> dict:
     for seed in seeds:
         base = {"seed": seed, "calibration_dir": args.calibration_dir, "plots": args.plots, "mv": args.mv,
                 "trace": args.trace}
+        if getattr(args, "max_rake_m", None) is not None:
+            base["max_rake_m"] = args.max_rake_m
         for sc in scenes:
             jobs.append({**base, "scene": sc, "planner": "bpes", "checkpoints": checkpoints})
             for n in (checkpoints if sc != EMPTY and not args.no_raster else []):
@@ -300,7 +308,10 @@ def bench_explore(args) -> dict:
 def _job_key(job: dict) -> list:
     """What makes a run the same run: seed, scene, planner, slide budget, calibration folder and MV."""
     budget = max(job["checkpoints"]) if "checkpoints" in job else job["budget"]
-    return [job["seed"], job["scene"], job["planner"], int(budget), str(job["calibration_dir"]), round(job["mv"], 6)]
+    key = [job["seed"], job["scene"], job["planner"], int(budget), str(job["calibration_dir"]), round(job["mv"], 6)]
+    if job.get("max_rake_m") is not None:       # rows without it ran the default
+        key.append(round(job["max_rake_m"], 4))
+    return key
 
 
 def _read_runs(path: str | None, jobs: list[dict]) -> dict[str, dict]:
