@@ -152,12 +152,17 @@ class Mission:
         """Calibration rakes in the sample container, through the graph, then Table 2."""
         from services.tools.worlds import sim_calibration as sc
         from services.jamming_detector.calibration import CalibrationRun, calibrate
+        from services.jamming_detector.core import DEFAULT_HORIZON, DEFAULT_TRAIN_WINDOW, DetectorConfig
 
         s, o = self.session, self.opts
         mvs = sc.CALIBRATION_MVS
+        skip = DetectorConfig(threshold=1.0, period_prior_s=1.0, train_window=DEFAULT_TRAIN_WINDOW,
+                              horizon=DEFAULT_HORIZON).skip
+        overhead = skip + DEFAULT_TRAIN_WINDOW
+        needed = 4 * DEFAULT_HORIZON
         runs = []
         for i, mv in enumerate(mvs):
-            passes, length = sc.default_plan(mv)     # the size of `grains calibrate`'s, so the same tails
+            passes, length = sc.plan_passes(mv, needed, overhead)
             # a freshly filled container per MV, as the in-process calibration does
             s.switch_world(sc.SCENE, material=o.material, seed=o.seed * 100 + i)
             for k in range(passes):

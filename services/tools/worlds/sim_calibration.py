@@ -106,12 +106,6 @@ def calibration_overhead(mv: float, *, sizing: PeriodSizing | None = None, train
     return cfg.max_skip + cfg.train_window
 
 
-def default_plan(mv: float, fs: float = FS_FT_HZ) -> tuple[int, float]:
-    """(passes, lane length) of `grains calibrate`'s default calibration at this MV: what the demo's
-    calibration through the graph rakes too (4000 scored samples per MV put thresholds 0.6-0.7 lower)."""
-    return plan_passes(mv, CALIBRATION_RAKE_SPANS * DEFAULT_RAKE_SPAN, calibration_overhead(mv, fs=fs), fs)
-
-
 def calibrate_in_sim(material: str, planet: str | float = "earth", seed: int = 0, *,
                      train_window: int | None = None, horizon: int | None = None,
                      sizing: PeriodSizing | None = None, warm_start: WarmStart | None = None,
