@@ -32,6 +32,7 @@ A slide is one penetrated rake, start to stop/goal; `max_slides` bounds them, an
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Literal
 
@@ -42,6 +43,9 @@ from .safety import SafetyPolicy
 from .actions import Action, Done, Rake, RakeOutcome, XY
 from .config import ExplorerConfig
 from .planner import MIN_PATH_EI, N_EDGE_DIRECTIONS, RESTART_SCAN, _Planner, _dist, _xy
+
+# A settled goal's own clip stays this close (m): within the runner's re-check tolerance (1 cm).
+SETTLE_TOLERANCE_M = 0.005
 
 
 class Explorer(_Planner):
@@ -269,6 +273,36 @@ class Explorer(_Planner):
             if far > n:
                 out.append(_xy(np.asarray(start) + far * u))
         return out
+
+    def _settle(self, action: Action) -> Action:
+        """A rake whose goal its own clip keeps. The arm's runner re-checks every rake with the clip of
+        the goal it is sent (runner.check_safe), and a clipped goal need not survive that: the shorter
+        rake samples its swept band at other points and can meet a likely cell the longer one stepped
+        over (a demo's exploration failed so at slide 13). Re-clipped until it stays; a rake the re-check
+        denies becomes a restart (itself settled once), then Done: never a rake the runner refuses."""
+        for attempt in range(2):
+            if not isinstance(action, Rake):
+                return action
+            goal = self._settled_goal(action)
+            if goal is not None:
+                return action if goal == action.goal else dataclasses.replace(action, goal=goal)
+            if attempt == 0:
+                action = self._restart(f"the re-check of the rake {action.start} -> {action.goal} denied it")
+        return Done("no rake passes the safety re-check")
+
+    def _settled_goal(self, action: Rake) -> XY | None:
+        c = self.config
+        blind = not (self.slides_done == 0 and action.start == c.x_init)    # as runner.check_safe
+        goal = action.goal
+        for _ in range(4):          # bounded: each pass can only shorten the rake
+            again = self.safety.clip_rake(action.start, goal, action.kind, c.cr, blind_rule=blind)
+            if again is None:
+                return None
+            if _dist(again, goal) <= 1e-9:
+                return goal
+            goal = _xy(again)
+        again = self.safety.clip_rake(action.start, goal, action.kind, c.cr, blind_rule=blind)
+        return goal if again is not None and _dist(again, goal) <= SETTLE_TOLERANCE_M else None
 
     def _clip(self, start, goal, kind: str, cr: float, blind_rule: bool = True) -> XY | None:
         """The safety clip of start->goal, the goal first brought within max_rake_m of start."""

@@ -83,8 +83,12 @@ class _Planner:
         elif self.actions_done >= self.max_actions:
             self._pending = Done("action budget used")
         elif self._pending is None:
-            self._pending = self._plan_first()
+            self._pending = self._settle(self._plan_first())
         return self._pending
+
+    def _settle(self, action: Action) -> Action:
+        """The planned action as it will be sent (the BPES explorer re-checks its rakes' goals)."""
+        return action
 
     def _record(self, action: Rake, outcome: RakeOutcome) -> None:
         """Observations of a penetrated rake: 0 every ~1 cm raked, 7 at an alarm stop."""
@@ -163,14 +167,14 @@ class _Planner:
         if not outcome.penetrated:   # a continuation re-penetrates at its start on an arm that retracts
             self.failed_penetrations.append(_xy(action.penetrate_at if action.penetrate_at is not None
                                                 else action.start))
-            self._pending = self._after_failed_penetration(action)
+            self._pending = self._settle(self._after_failed_penetration(action))
             return
         self._record(action, outcome)
         n = self.config.until_outlines
         if n > 0 and len(self.outlines()) >= n:
             self._pending = Done(f"outlined: {n} outline(s) after {self.slides_done} slide(s)")
             return
-        self._pending = self._after_rake(action, outcome)
+        self._pending = self._settle(self._after_rake(action, outcome))
 
     # -- estimate and serialisation -----------------------------------------------------------
     def wall_distance(self, xy) -> float:
