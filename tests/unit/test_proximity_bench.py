@@ -29,4 +29,3 @@ def test_tiny_proximity_bench_completes_with_all_fields(tmp_path):
     assert set(out["targets"]["sand"]) == {"grains_stop_before_contact_ge_95pct", "grains_false_alarms_le_5pct",
                                           "fixed_collides_where_grains_does_not",
                                           "grains_warns_earlier_than_adaptive"}
-

@@ -269,9 +269,8 @@ def bench_sweep(args) -> dict:
         # loop at this very threshold (rows of an earlier run) when no open-loop row is there
         picked: dict[tuple, dict] = {}
         for (rm, rmv, tr, w, rthr, rcr, rwin, rblind), r in rows.items():
-            if rm != m or abs(rmv - mv) > 1e-9 or tr >= trials or abs(rcr - cr) > 1e-9:
-                continue
-            if rwin != window or rblind != blind:
+            if (rm != m or abs(rmv - mv) > 1e-9 or tr >= trials or abs(rcr - cr) > 1e-9
+                    or rwin != window or rblind != blind):
                 continue
             if (w or rthr != math.inf) and abs(rthr - thr) > 1e-6:
                 continue

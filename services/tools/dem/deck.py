@@ -238,26 +238,10 @@ OWN_PRIMES_FROM_SEED = 1000
 
 
 def _is_prime(n: int) -> bool:
-    """Deterministic Miller-Rabin for n < 3.2e9 (bases 2, 3, 5, 7)."""
-    if n < 2:
-        return False
-    for p in (2, 3, 5, 7):
-        if n % p == 0:
-            return n == p
-    d, r = n - 1, 0
-    while d % 2 == 0:
-        d, r = d // 2, r + 1
-    for a in (2, 3, 5, 7):
-        x = pow(a, d, n)
-        if x in (1, n - 1):
-            continue
-        for _ in range(r - 1):
-            x = x * x % n
-            if x == n - 1:
-                break
-        else:
-            return False
-    return True
+    """Trial division: the candidates are ~2e8, so ~7000 odd divisors each, a few ms per deck."""
+    if n < 2 or n % 2 == 0:
+        return n == 2
+    return all(n % d for d in range(3, math.isqrt(n) + 1, 2))
 
 
 def _seeds(seed: int) -> list[int]:
