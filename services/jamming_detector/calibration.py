@@ -444,7 +444,7 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
         if score_path_xi is not None and path_window > window:
             # a heavy tail at this MV: excursions longer than the median removes (soybean at MV 0.2:
             # 3-8 samples, xi 0.58); widen it to the path rule's window, which removes them
-            tail = fit_tail(held)
+            tail = fit_tail(held, run=cfg.score_window)
             if tail is not None and tail["xi"] > score_path_xi:
                 cfg, zs, held, periods, skipped, n_segments, fitted = score_runs(path_window)
                 tail = None
@@ -465,7 +465,7 @@ def calibrate(runs: list[CalibrationRun], cr: float, av: float, *, fs: float = 6
         z_all = np.concatenate(zs)
         s_all = np.concatenate(held)
         if tail is None:
-            tail = fit_tail(held)
+            tail = fit_tail(held, run=cfg.score_window)
         thr_evt = evt_threshold(tail, rake_span, alpha) if tail is not None else None
         exceed, n_blocks = block_exceedance(held, rake_span, thr_evt)
         if warm_start is not None and thr_evt is not None:
@@ -569,12 +569,40 @@ def extremal_index(exceed_positions: list[np.ndarray]) -> float:
     return float(min(max(theta, 1.0 / len(gaps)), 1.0))
 
 
-def fit_tail(series: list[np.ndarray], tail_fraction: float = DEFAULT_TAIL_FRACTION) -> dict | None:
-    """Peaks-over-threshold model of the pooled series (each array one run, in time order):
-    u, zeta = P(s > u), generalised Pareto (sigma, xi >= 0) of s - u, extremal index theta.
-    None when there are too few exceedances (< 10) to fit."""
+def cluster_peaks(series: list[np.ndarray], u: float, run: int) -> np.ndarray:
+    """Runs declustering: per run, exceedances of u closer than `run` samples are one excursion;
+    the largest value of each excursion."""
+    peaks: list[float] = []
+    for x in series:
+        x = np.asarray(x, dtype=float)
+        idx = np.flatnonzero(x > u)
+        if not len(idx):
+            continue
+        cut = np.flatnonzero(np.diff(idx) > run) + 1
+        for part in np.split(idx, cut):
+            peaks.append(float(np.max(x[part[0]:part[-1] + 1])))
+    return np.array(peaks)
+
+
+def _gpd_fit(exc: np.ndarray) -> tuple[float, float]:
+    """(sigma, xi) of a generalised Pareto with xi in [0, 0.9] (an exponential where xi < 0)."""
     from scipy.stats import genpareto
 
+    xi, _, sigma = genpareto.fit(exc, floc=0.0)
+    if not (math.isfinite(xi) and math.isfinite(sigma) and sigma > 0) or xi < 0:
+        xi, sigma = 0.0, float(np.mean(exc))          # exponential tail (MLE)
+    return float(sigma), float(min(xi, 0.9))
+
+
+def fit_tail(series: list[np.ndarray], tail_fraction: float = DEFAULT_TAIL_FRACTION,
+             run: int = 1) -> dict | None:
+    """Peaks-over-threshold model of the pooled series (each array one run, in time order).
+
+    The threshold comes from its excursions: `rate` = excursions above u per sample (runs
+    declustering: exceedances closer than `run` samples are one excursion), their peaks generalised
+    Pareto (`peak_sigma`, `peak_xi`). Also kept: zeta = P(s > u), the GPD (sigma, xi) of every
+    exceedance (the heavy-tail rule reads this xi) and the intervals extremal index theta, which
+    files written before the excursion model used. None when there are too few exceedances (< 10)."""
     pooled = np.concatenate([np.asarray(x, dtype=float) for x in series]) if series else np.array([])
     pooled = pooled[np.isfinite(pooled)]
     if len(pooled) == 0:
@@ -583,24 +611,50 @@ def fit_tail(series: list[np.ndarray], tail_fraction: float = DEFAULT_TAIL_FRACT
     exc = pooled[pooled > u] - u
     if len(exc) < 10:
         return None
-    xi, _, sigma = genpareto.fit(exc, floc=0.0)
-    if not (math.isfinite(xi) and math.isfinite(sigma) and sigma > 0) or xi < 0:
-        xi, sigma = 0.0, float(np.mean(exc))          # exponential tail (MLE)
-    xi = float(min(xi, 0.9))
+    sigma, xi = _gpd_fit(exc)
     theta = extremal_index([np.flatnonzero(np.asarray(x) > u) for x in series])
-    return {"u": u, "zeta": len(exc) / len(pooled), "sigma": float(sigma), "xi": xi, "theta": theta,
-            "n_exceed": int(len(exc)), "n": int(len(pooled))}
+    peaks = cluster_peaks([np.where(np.isfinite(x), x, -np.inf) for x in series], u, run)
+    peak_sigma, peak_xi = _gpd_fit(peaks - u)
+    return {"u": u, "zeta": len(exc) / len(pooled), "sigma": sigma, "xi": xi, "theta": theta,
+            "n_exceed": int(len(exc)), "n": int(len(pooled)), "run": int(run),
+            "rate": len(peaks) / len(pooled), "peak_sigma": peak_sigma, "peak_xi": peak_xi,
+            "n_peaks": int(len(peaks))}
+
+
+def _gpd_isf(q: float, sigma: float, xi: float) -> float:
+    """x - u with P(peak - u > x) = q under the GPD."""
+    return sigma * math.log(1.0 / q) if xi < 1e-9 else sigma / xi * (q ** (-xi) - 1.0)
+
+
+def _gpd_sf(x: float, sigma: float, xi: float) -> float:
+    return math.exp(-x / sigma) if xi < 1e-9 else (1.0 + xi * x / sigma) ** (-1.0 / xi)
 
 
 def evt_threshold(tail: dict, rake_span: int, alpha: float) -> float:
-    """x with P(max of s over rake_span samples > x) = alpha under the tail model."""
-    p = -math.expm1(math.log1p(-alpha) / (tail["theta"] * rake_span))     # per-sample exceedance prob
-    u, zeta, sigma, xi = tail["u"], tail["zeta"], tail["sigma"], tail["xi"]
-    if p >= zeta:
-        return u          # below the fitted tail: rake_span too short for the tail model to matter
-    if xi < 1e-9:
-        return u + sigma * math.log(zeta / p)
-    return u + sigma / xi * ((p / zeta) ** (-xi) - 1.0)
+    """x with P(max of s over rake_span samples > x) = alpha under the tail model: excursions above
+    x come as a Poisson stream of rate * P(peak > x) per sample."""
+    u = tail["u"]
+    if "rate" not in tail:          # a file from before the excursion model: per-sample tail and theta
+        p = -math.expm1(math.log1p(-alpha) / (tail["theta"] * rake_span))
+        if p >= tail["zeta"]:
+            return u          # below the fitted tail: rake_span too short for the tail model to matter
+        return u + _gpd_isf(p / tail["zeta"], tail["sigma"], tail["xi"])
+    q = -math.log1p(-alpha) / (tail["rate"] * rake_span)     # P(an excursion's peak > x)
+    if q >= 1.0:
+        return u              # fewer excursions above u per rake than alpha allows: u itself
+    return u + _gpd_isf(q, tail["peak_sigma"], tail["peak_xi"])
+
+
+def rake_alarm_probability(tail: dict, threshold: float, scored: int) -> float:
+    """P(max of s over `scored` samples > threshold) under the tail model (evt_threshold inverted);
+    NaN at or below u, where the model says nothing."""
+    u = tail["u"]
+    if threshold <= u:
+        return float("nan")
+    if "rate" not in tail:
+        tail_p = tail["zeta"] * _gpd_sf(threshold - u, tail["sigma"], tail["xi"])
+        return -math.expm1(tail["theta"] * scored * math.log1p(-tail_p))
+    return -math.expm1(-tail["rate"] * scored * _gpd_sf(threshold - u, tail["peak_sigma"], tail["peak_xi"]))
 
 
 def block_exceedance(series: list[np.ndarray], block: int, threshold: float | None) -> tuple[float | None, int]:

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from services.jamming_detector.calibration import (Calibration, CalibrationRow, CalibrationRun, block_exceedance,
-                                                   calibrate, choose_mv_star, evt_threshold, extremal_index,
-                                                   fit_tail, format_table, path_score_window)
+                                                   calibrate, choose_mv_star, cluster_peaks, evt_threshold, extremal_index,
+                                                   fit_tail, format_table, path_score_window,
+                                                   rake_alarm_probability)
 from services.jamming_detector.core import run_trace
 from services.jamming_detector.synthetic import synthetic_trace
 from shared.trajectory import period_prior_samples
@@ -112,6 +113,40 @@ def test_evt_threshold_controls_the_per_rake_false_alarm_rate():
     assert evt_threshold(tail, 2000, 0.01) > thr and evt_threshold(tail, 200, 0.05) < thr
     exceed, blocks = block_exceedance([rng.standard_normal(10000)], 2000, thr)
     assert blocks == 5 and 0.0 <= exceed <= 1.0
+
+
+def _bumps(rng, n: int, rate: float = 0.004, scale: float = 0.8) -> np.ndarray:
+    """Low noise with triangular excursions (Poisson `rate` per sample) 3-30 samples wide, their
+    peaks 1 + Exp(scale): the max over n samples exceeds x > 1 with 1 - exp(-rate n e^-(x-1)/scale)."""
+    x = 0.3 * rng.standard_normal(n)
+    k = rng.poisson(rate * n)
+    for p, h, w in zip(rng.integers(0, n, k), 1.0 + rng.exponential(scale, k), rng.integers(3, 31, k)):
+        a, b = max(0, p - w // 2), min(n, p + w // 2 + 1)
+        x[a:b] = np.maximum(x[a:b], h * (1 - np.abs(np.arange(a, b) - p) / (w / 2 + 1)))
+    return x
+
+
+def test_evt_threshold_counts_excursions_not_samples():
+    # A wide excursion holds many samples above u but far fewer above a high level: the per-sample
+    # tail falls faster than the peaks' tail, so a threshold from it (theta at u) alarms too often.
+    # The excursion model holds alpha; the exact threshold here is 1 + 0.8 ln(4 / -ln 0.95) = 4.49.
+    rng = np.random.default_rng(5)
+    tail = fit_tail([_bumps(rng, 12000) for _ in range(8)], run=5)
+    thr = evt_threshold(tail, 1000, 0.05)
+    assert 4.1 < thr < 4.9
+    maxima = np.array([_bumps(rng, 1000).max() for _ in range(2000)])
+    assert 0.025 <= float(np.mean(maxima > thr)) <= 0.08
+    per_sample = {k: v for k, v in tail.items() if k != "rate"}      # a file from before the excursion model
+    assert float(np.mean(maxima > evt_threshold(per_sample, 1000, 0.05))) > 0.1
+    assert rake_alarm_probability(tail, thr, 1000) == pytest.approx(0.05)
+
+
+def test_cluster_peaks_join_exceedances_closer_than_the_run():
+    x = np.array([0, 3, 0, 4, 0, 0, 0, 5, 0, 0, 0, 0, 0, 0, 2.5, 0])
+    assert cluster_peaks([x], 2.0, 1).tolist() == [3, 4, 5, 2.5]
+    assert cluster_peaks([x], 2.0, 3).tolist() == [4, 5, 2.5]       # 3 and 4 are 2 apart, 4 and 5 four
+    assert cluster_peaks([x], 2.0, 4).tolist() == [5, 2.5]
+    assert cluster_peaks([x, x], 2.0, 10).tolist() == [5, 5]        # never across runs
 
 
 def test_extremal_index_sees_clusters():

@@ -126,13 +126,10 @@ def free_alarmed(row: dict, threshold: float) -> bool:
 
 
 def evt_rake_alarm_probability(tail: dict, threshold: float, scored: int) -> float:
-    """P(max of the held statistic over `scored` samples > threshold) under the row's tail model
-    (calibration.evt_threshold inverted)."""
-    u, zeta, sigma, xi, theta = tail["u"], tail["zeta"], tail["sigma"], tail["xi"], tail["theta"]
-    if threshold <= u:
-        return float("nan")
-    tail_p = zeta * (math.exp(-(threshold - u) / sigma) if xi < 1e-9 else (1 + xi * (threshold - u) / sigma) ** (-1 / xi))
-    return -math.expm1(theta * scored * math.log1p(-tail_p))
+    """P(max of the held statistic over `scored` samples > threshold) under the row's tail model."""
+    from services.jamming_detector.calibration import rake_alarm_probability
+
+    return rake_alarm_probability(tail, threshold, scored)
 
 
 def summarise_cell(rows: list[dict], material: str, threshold: float | None = None, tail: dict | None = None) -> dict:

@@ -68,6 +68,8 @@ def register(sub) -> None:
                    help="calibration JSON to write (simulator: default deploy/calibration/MATERIAL.json)")
     p.add_argument("--planet", default="earth", help="simulator gravity preset (without --csv)")
     p.add_argument("--seed", type=int, default=0, help="simulator seed (without --csv)")
+    p.add_argument("--fills", type=int, default=None,
+                   help="without --csv: fresh fills of the sample container per MV (default 8)")
     p.add_argument("--json", action="store_true", help="print the calibration as JSON instead of the table")
     p.set_defaults(func=run_calibrate)
 
@@ -137,12 +139,15 @@ def run_calibrate(args) -> int:
         except ImportError:
             raise CliError("sim calibration not available (services.tools.worlds.sim_calibration missing); "
                            "use --csv PATH:MV") from None
+        if args.fills is not None and args.fills < 1:
+            raise CliError("--fills must be >= 1")
         try:
             cal = calibrate_in_sim(args.material, planet=args.planet, seed=args.seed, train_window=args.train_window,
                                    horizon=args.horizon, refit_every=args.refit_every,
                                    min_consecutive=args.min_consecutive or 2, two_sided=args.two_sided,
                                    threshold_margin=args.margin, trend=args.trend, engine=args.engine,
-                                   fs=args.fs, progress=_progress, **_rule_kwargs(args))
+                                   fs=args.fs, progress=_progress, **_rule_kwargs(args),
+                                   **({"fills": args.fills} if args.fills else {}))
         except ValueError as exc:
             raise CliError(str(exc)) from None
         args.out = args.out or f"deploy/calibration/{args.material}.json"

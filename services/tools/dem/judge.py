@@ -80,7 +80,7 @@ def _calibrate_group(names, traces, man, progress=None, warm_start: bool = False
     first = cfg.blind_samples
     held = [held_statistic(adaptive_ratio(traces[n].f_xy_N, cfg.train_window, first), cal.min_consecutive)
             for n in names]
-    tail = fit_tail(held)
+    tail = fit_tail(held, run=ADAPTIVE_SHORT)      # one excursion per moving-mean window
     ratio_thr = (evt_threshold(tail, cal.rake_span, cal.alpha) if tail is not None
                  else float(max(np.max(h) for h in held)))
     return cal, ratio_thr

@@ -6,15 +6,17 @@ with the simulator library, and hands the traces to `calibration.calibrate` (the
 calibrates recorded CSV rakes). Pure: no zenoh, no processes.
 
 Rake lengths (the scene's own suggested rakes are ~70 s each, too short for a 2000-sample window
-at low MV): every MV gets at least `min_scored` scored samples (default CALIBRATION_RAKE_SPANS = 6
+at low MV): every MV gets at least `min_scored` scored samples (default CALIBRATION_RAKE_SPANS = 24
 online rake spans of 2000 samples: the threshold is an extreme quantile of the max over a rake, and
-its tail model needs a few dozen exceedance clusters). A pass along one lane may be at most
+its tail model needs a few hundred excursions), spread over CALIBRATION_FILLS = 8 fills of the
+container: beds differ more than one bed's lanes do, and a threshold from one fill does not hold on
+the next (docs/falsealarm.md, seventeenth session). A pass along one lane may be at most
 `MAX_LANE_M` long (the container keeps >= 10 cm between a spiral and its walls, because the
 simulator's failure wedge feels walls like objects); when one pass cannot give enough samples, the
 MV gets several passes in parallel lanes, each a separate run with its own start transient (pooled
 by `calibrate`), and when one container's MAX_LANES lanes are not enough, the container is
-refilled (a fresh bed) for the next lanes. Each MV rakes a freshly prepared container (its own
-bed seed), like re-filling the sample container between MVs, so one MV's wake never disturbs
+refilled (a fresh bed) for the next lanes. Each MV rakes its own freshly prepared containers (their
+own bed seeds), like re-filling the sample container between MVs, so one MV's wake never disturbs
 another's. Calibration time is a one-off on the rover, cheap in the sim. The F/T sensor is tared at the start of every pass (offset of the held rod), as
 ft_reader does on the rover.
 """
@@ -41,7 +43,8 @@ MAX_LANE_M = 0.36         # ... and end >= 10 cm before x_max (bed 0.62 m, spira
 LANE_Y0_M = 0.10
 LANE_PITCH_M = 0.075      # a CR 0.02 spiral sweeps 4 cm sideways; its loosened band ~1 cm more
 MAX_LANES = 6             # y 0.10 .. 0.475 (+4 cm sweep): >= 10 cm from the y_max wall
-CALIBRATION_RAKE_SPANS = 6
+CALIBRATION_RAKE_SPANS = 24
+CALIBRATION_FILLS = 8
 
 
 def rake_samples(length_m: float, mv: float, cr: float = CAL_CR_M, av: float = CAL_AV_M,
@@ -50,13 +53,15 @@ def rake_samples(length_m: float, mv: float, cr: float = CAL_CR_M, av: float = C
     return int(length_m / av * revolution_length_m(cr, av) / speed_m_s(mv) * fs)
 
 
-def plan_passes(mv: float, needed_per_mv: int, overhead: int, fs: float = FS_FT_HZ) -> tuple[int, float]:
-    """(number of passes, lane length) giving >= needed_per_mv scored samples at this MV."""
+def plan_passes(mv: float, needed_per_mv: int, overhead: int, fs: float = FS_FT_HZ,
+                min_passes: int = 1) -> tuple[int, float]:
+    """(number of passes, lane length) giving >= needed_per_mv scored samples at this MV,
+    in at least min_passes passes."""
     full = rake_samples(MAX_LANE_M, mv, fs=fs) - overhead
     if full <= 0:
         raise ValueError(f"MV {mv:g}: a {MAX_LANE_M} m pass is shorter than the {overhead}-sample "
                          f"start skip + training window")
-    passes = max(1, math.ceil(needed_per_mv / full))
+    passes = max(1, min_passes, math.ceil(needed_per_mv / full))
     per_pass = math.ceil(needed_per_mv / passes) + overhead + 50      # a little slack for the end stop
     length = MAX_LANE_M
     while length > 0.01 and rake_samples(length - 0.005, mv, fs=fs) >= per_pass:
@@ -65,21 +70,25 @@ def plan_passes(mv: float, needed_per_mv: int, overhead: int, fs: float = FS_FT_
 
 
 def rake_container(material: str, mv: float, *, passes: int, length_m: float, planet: str | float = "earth",
-                   seed: int = 0, fs: float = FS_FT_HZ) -> list[CalibrationRun]:
-    """Object-free spiral passes at one MV in freshly prepared containers of `material`
-    (MAX_LANES lanes per fill; the first fill's seed is the one earlier versions used)."""
+                   seed: int = 0, fs: float = FS_FT_HZ, fills: int = 1) -> list[CalibrationRun]:
+    """Object-free spiral passes at one MV in freshly prepared containers of `material`: the passes
+    go round `fills` fills (more when a fill would need over MAX_LANES lanes), lane by lane; the
+    first fill's seed is the one earlier versions used."""
     from services.sim.ft_model import FTSensorModel
     from services.sim.physics import GranularBed, simulate_trace
     from services.sim.scene import load_scene
 
     scene = load_scene(SCENE).with_material(material)
+    fills = max(1, fills, math.ceil(passes / MAX_LANES))
+    beds: dict[int, tuple[int, object]] = {}
     runs = []
     for k in range(passes):
-        fill, lane = divmod(k, MAX_LANES)
-        if lane == 0:
+        lane, fill = divmod(k, fills)
+        if fill not in beds:
             key = [seed, int(round(mv * 1000))] + ([fill] if fill else [])
             bed_seed = int(np.random.SeedSequence(key).generate_state(1)[0])
-            bed = GranularBed(scene, seed=bed_seed, planet=planet)
+            beds[fill] = (bed_seed, GranularBed(scene, seed=bed_seed, planet=planet))
+        bed_seed, bed = beds[fill]
         y = LANE_Y0_M + lane * LANE_PITCH_M
         sensor = FTSensorModel(rate_hz=fs, seed=bed_seed + 7919 + lane)
         tare = sensor.offset.copy()
@@ -116,7 +125,7 @@ def calibrate_in_sim(material: str, planet: str | float = "earth", seed: int = 0
                      score_path_mm: float | None = DEFAULT_SCORE_PATH_MM,
                      score_path_xi: float | None = DEFAULT_SCORE_PATH_XI,
                      threshold_rule: str = "evt", mv_rule: str = "tied_slowest", alpha: float = DEFAULT_ALPHA,
-                     rake_span: int = DEFAULT_RAKE_SPAN,
+                     rake_span: int = DEFAULT_RAKE_SPAN, fills: int = CALIBRATION_FILLS,
                      progress: Callable[[str], None] | None = None) -> Calibration:
     """Table 2 for `material` from simulated object-free rakes (see the module docstring)."""
     from services.sim.materials import get_material
@@ -127,11 +136,12 @@ def calibrate_in_sim(material: str, planet: str | float = "earth", seed: int = 0
     for mv in mvs:
         overhead = calibration_overhead(mv, sizing=sizing, train_window=train_window, horizon=horizon,
                                         refit_every=refit_every, fs=fs)
-        passes, length = plan_passes(mv, needed, overhead, fs)
+        passes, length = plan_passes(mv, needed, overhead, fs, min_passes=fills)
         if progress:
             progress(f"{material} MV {mv:g}: raking {passes} pass(es) of {length:g} m "
-                     f"(~{rake_samples(length, mv, fs=fs)} samples each)")
-        runs += rake_container(material, mv, passes=passes, length_m=length, planet=planet, seed=seed, fs=fs)
+                     f"(~{rake_samples(length, mv, fs=fs)} samples each) in {max(1, min(fills, passes))} fill(s)")
+        runs += rake_container(material, mv, passes=passes, length_m=length, planet=planet, seed=seed, fs=fs,
+                               fills=fills)
     return calibrate(runs, CAL_CR_M, CAL_AV_M, fs=fs, train_window=train_window, horizon=horizon,
                      refit_every=refit_every, sizing=sizing, warm_start=warm_start, min_consecutive=min_consecutive, two_sided=two_sided,
                      threshold_margin=threshold_margin, trend=trend, material=material, engine=engine,
