@@ -228,10 +228,13 @@ def _consistency(live: LiveRake, cfg: DetectorConfig) -> list[str]:
                 notes.append(f"rake command {name} {getattr(cmd, name):g} != detector's {getattr(live.start, name):g}")
     cal = live.calibration
     if cal is not None:
-        for name, value in (("threshold", cfg.threshold), ("train_window", cfg.train_window),
-                            ("horizon", cfg.horizon)):
+        for name, value in (("train_window", cfg.train_window), ("horizon", cfg.horizon)):
             if not math.isclose(getattr(cal, name), value, rel_tol=1e-12):
                 notes.append(f"calibration {name} {getattr(cal, name)} != the rake's {value}")
+        # a rake longer than the calibration's rake span gets its MV row's threshold for its length
+        # (Calibration.detector_config): at least the file's, never below it
+        if cfg.threshold < cal.threshold * (1 - 1e-12):
+            notes.append(f"calibration threshold {cal.threshold} > the rake's {cfg.threshold}")
     return notes
 
 
