@@ -246,6 +246,9 @@ class CalibrationRow(BaseModel):
     rmse: float
     max_z: float
     n_segments: int = 0
+    # the row's threshold at the calibration's rake span (None: no tail model): a rake at this MV is
+    # scored at it, or higher for a longer rake
+    threshold: float | None = None
 
 
 class CalibrationInfo(Message):

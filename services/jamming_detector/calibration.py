@@ -243,16 +243,20 @@ class Calibration:
         window sample counts are those calibration scored this MV with (its spiral's period), the
         transient rule uses this rake's own period.
 
-        `scored_span` (the samples this rake will score, see `scored_span()`): the threshold keeps the
-        per-rake false-alarm rate alpha for a rake longer than the calibration's rake_span, from the
-        EVT tail of the rake's MV row (of MV* if that MV was not calibrated). Measured: on 30 cm
-        object-free sandbox rakes at MV 0.3 (6853 scored samples) the file's threshold for 2000
-        scored samples alarmed on 3 of 6. Shorter rakes keep the file's threshold. None: the file's
-        threshold (of MV*), whatever the rake."""
+        The threshold is that of the rake's MV row, which was calibrated on that MV's own scores (its
+        score window too), at rake_span scored samples or `scored_span` (the samples this rake will
+        score, see `scored_span()`) when longer: the per-rake false-alarm rate stays alpha. Measured: on
+        30 cm object-free sandbox rakes at MV 0.3 (6853 scored samples) the file's threshold for 2000
+        scored samples alarmed on 3 of 6. An MV without a row of its own gets the file's threshold
+        (MV*'s), raised by MV*'s tail for a long rake."""
         base = self.threshold
-        if scored_span is not None and scored_span > self.rake_span and self.threshold_rule != "paper":
-            row_mv = mv if any(abs(r.mv - mv) < 1e-9 and r.tail for r in self.rows) else self.mv_star
-            base = max(base, self.threshold_for(row_mv, rake_span=int(scored_span)))
+        own = next((r for r in self.rows if abs(r.mv - mv) < 1e-9 and r.tail), None)
+        if self.threshold_rule != "paper":
+            span = max(int(scored_span or 0), self.rake_span)
+            if own is not None:
+                base = self.threshold_for(own.mv, rake_span=span)
+            elif span > self.rake_span:
+                base = max(base, self.threshold_for(self.mv_star, rake_span=span))
         return self._detector_config(base, cr, av, mv, fs=fs, train_window=train_window, horizon=horizon,
                                      refit_every=refit_every, engine=engine)
 
@@ -358,7 +362,7 @@ DEFAULT_SIZING = PeriodSizing()
 # CalibrationInfo field -> Calibration attribute (same names but the rows); the rows' renames: the
 # message names the period prior and the sustained max z as the detector reports them.
 INFO_FIELDS = tuple(f for f in messages.CalibrationInfo.model_fields if f not in ("header", "rows"))
-_ROW_RENAMES = {"period_prior": "t_prior", "max_z": "max_z_sustained"}
+_ROW_RENAMES = {"period_prior": "t_prior", "max_z": "max_z_sustained", "threshold": "threshold_evt"}
 INFO_ROW_FIELDS = {f: _ROW_RENAMES.get(f, f) for f in messages.CalibrationRow.model_fields}
 
 

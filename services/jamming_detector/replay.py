@@ -231,10 +231,13 @@ def _consistency(live: LiveRake, cfg: DetectorConfig) -> list[str]:
         for name, value in (("train_window", cfg.train_window), ("horizon", cfg.horizon)):
             if not math.isclose(getattr(cal, name), value, rel_tol=1e-12):
                 notes.append(f"calibration {name} {getattr(cal, name)} != the rake's {value}")
-        # a rake longer than the calibration's rake span gets its MV row's threshold for its length
-        # (Calibration.detector_config): at least the file's, never below it
-        if cfg.threshold < cal.threshold * (1 - 1e-12):
-            notes.append(f"calibration threshold {cal.threshold} > the rake's {cfg.threshold}")
+        # a rake gets its MV row's threshold, raised for a rake longer than the rake span
+        # (Calibration.detector_config): never below the row's (the file's for an uncalibrated MV)
+        mv = live.start.mv
+        row = next((r for r in cal.rows if abs(r.mv - mv) < 1e-9 and r.threshold is not None), None)
+        floor = row.threshold if row is not None else cal.threshold
+        if cfg.threshold < floor * (1 - 1e-12):
+            notes.append(f"calibration threshold {floor} at MV {mv:g} > the rake's {cfg.threshold}")
     return notes
 
 

@@ -257,21 +257,27 @@ def test_an_upload_with_a_broken_sizing_is_rejected(cal):
             validate_calibration({**good, "sizing": bad}, "sand")
 
 
-def test_a_longer_rake_gets_the_threshold_of_its_length_and_a_short_one_the_files():
-    cal = Calibration.load("deploy/calibration/sand.json")
+def test_a_rake_gets_its_mv_rows_threshold_for_its_length():
+    cal = Calibration.load("deploy/calibration/soybean.json")
+    row = next(r for r in cal.rows if r.mv == 0.3)
+    assert row.score_window != next(r for r in cal.rows if r.mv == cal.mv_star).score_window
     blind = cal.blind_samples(0.02, 0.01, 0.3)
     assert cal.scored_span("spiral", 0.05, 0.02, 0.01, 0.3) == 0          # ends blind
     short = cal.scored_span("spiral", 0.10, 0.02, 0.01, 0.3)
     long_ = cal.scored_span("spiral", 0.30, 0.02, 0.01, 0.3)
     assert short < cal.rake_span < long_
     assert long_ == int(0.30 / 0.01 * period_prior_samples(0.02, 0.01, 0.3, cal.fs)) - blind
-    assert cal.detector_config(0.02, 0.01, 0.3, scored_span=short).threshold == cal.threshold
-    assert cal.detector_config(0.02, 0.01, 0.3).threshold == cal.threshold
+    # the row's own threshold (its own score window's), not MV*'s, for a short rake and an unknown length
+    for span in (short, None):
+        cfg = cal.detector_config(0.02, 0.01, 0.3, scored_span=span)
+        assert cfg.threshold == pytest.approx(row.threshold_evt) and cfg.score_window == row.score_window
     t_long = cal.detector_config(0.02, 0.01, 0.3, scored_span=long_).threshold
-    assert t_long == pytest.approx(cal.threshold_for(0.3, rake_span=long_)) and t_long > cal.threshold
-    # an MV without a row of its own uses MV*'s tail
+    assert t_long == pytest.approx(cal.threshold_for(0.3, rake_span=long_)) and t_long > row.threshold_evt
+    # an MV without a row of its own: the file's threshold, raised by MV*'s tail for a long rake
+    assert cal.detector_config(0.02, 0.01, 0.25, scored_span=short).threshold == cal.threshold
     assert cal.detector_config(0.02, 0.01, 0.25, scored_span=long_).threshold == pytest.approx(
         cal.threshold_for(cal.mv_star, rake_span=long_))
+    assert cal.info().rows[1].threshold == pytest.approx(row.threshold_evt)
 
 
 def test_warm_start_scores_from_the_fourth_revolution_with_the_calibrated_kernel(tmp_path):
