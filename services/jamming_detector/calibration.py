@@ -598,13 +598,23 @@ def _gpd_fit(exc: np.ndarray) -> tuple[float, float]:
     return float(sigma), float(min(xi, 0.9))
 
 
+def _gpd_scale(exc: np.ndarray, xi: float) -> float:
+    """MLE of a generalised Pareto scale with the shape xi (>= 0) given."""
+    if xi < 1e-9:
+        return float(np.mean(exc))
+    from scipy.stats import genpareto
+
+    _, _, sigma = genpareto.fit(exc, f0=xi, floc=0.0)
+    return float(sigma)
+
+
 def fit_tail(series: list[np.ndarray], tail_fraction: float = DEFAULT_TAIL_FRACTION,
              run: int = 1) -> dict | None:
     """Peaks-over-threshold model of the pooled series (each array one run, in time order).
 
     The threshold comes from its excursions: `rate` = excursions above u per sample (runs
     declustering: exceedances closer than `run` samples are one excursion), their peaks generalised
-    Pareto (`peak_sigma`, `peak_xi`). Also kept: zeta = P(s > u), the GPD (sigma, xi) of every
+    Pareto (`peak_sigma`, `peak_xi` = xi). Also kept: zeta = P(s > u), the GPD (sigma, xi) of every
     exceedance (the heavy-tail rule reads this xi) and the intervals extremal index theta, which
     files written before the excursion model used. None when there are too few exceedances (< 10)."""
     pooled = np.concatenate([np.asarray(x, dtype=float) for x in series]) if series else np.array([])
@@ -618,7 +628,10 @@ def fit_tail(series: list[np.ndarray], tail_fraction: float = DEFAULT_TAIL_FRACT
     sigma, xi = _gpd_fit(exc)
     theta = extremal_index([np.flatnonzero(np.asarray(x) > u) for x in series])
     peaks = cluster_peaks([np.where(np.isfinite(x), x, -np.inf) for x in series], u, run)
-    peak_sigma, peak_xi = _gpd_fit(peaks - u)
+    # The peaks share the exceedances' shape (cluster maxima have the marginal tail index): only
+    # their scale is fitted, since a shape from a few dozen peaks swings (cat litter MV 0.2, one
+    # fill: 20 peaks, xi 0.39, threshold 6.40 against 5.03 with the shape of its 243 exceedances)
+    peak_sigma, peak_xi = _gpd_scale(peaks - u, xi), xi
     return {"u": u, "zeta": len(exc) / len(pooled), "sigma": sigma, "xi": xi, "theta": theta,
             "n_exceed": int(len(exc)), "n": int(len(pooled)), "run": int(run),
             "rate": len(peaks) / len(pooled), "peak_sigma": peak_sigma, "peak_xi": peak_xi,
