@@ -241,7 +241,7 @@ class DetectorServiceCore:
             note = f"no rake command seen for rake {st.rake_id}: assuming CR {cr:g} AV {av:g} MV* {mv:g}"
         if abs(mv - cal.mv_star) > 1e-9:
             note = (f"rake MV {mv:g} differs from the calibrated MV* {cal.mv_star:g}: prior T for MV {mv:g}, "
-                    f"threshold of MV*, raised for the rake length by the {mv:g} row's tail if calibrated")
+                    f"threshold of the {mv:g} row for the rake's length if calibrated, else of MV*")
         config = cal.detector_config(cr, av, mv, scored_span=span)
         if self.rake is not None:
             self._publish_rake_end(self.rake)     # a new rake without an end state for the previous one
