@@ -18,7 +18,7 @@ warm-started refits. Segments are `refit_every` samples long (default = the dete
 stored in the file and reused by detection). Several runs at the same MV are pooled.
 
 MV* (`mv_rule`): "paper" argmin RMSE_i; "tied_slowest" (default) the slowest MV within one
-bootstrap standard error of the minimum. Threshold (`threshold_rule`) on the detection statistic:
+bootstrap standard error of the minimum, or RMSE_TIE_REL of it where that is wider. Threshold (`threshold_rule`) on the detection statistic:
 "paper" its max at MV* over the calibration data (+ margin); "evt" (default) the (1 - alpha)
 quantile of its maximum over an online rake of `rake_span` scored samples, from a
 peaks-over-threshold model of the calibration tail. Why, and the formulas: docs/detector.md.
@@ -55,6 +55,10 @@ from shared import messages
 CALIBRATION_VERSION = 1
 THRESHOLD_RULES = ("evt", "paper")
 MV_RULES = ("tied_slowest", "paper")
+# An RMSE of z this close to the best predicts as well (the threshold absorbs the difference),
+# whatever its standard error, and a slower rake warns earlier: sand at MV 0.4 1.14 against 1.10
+# at 0.7, median warning gap 2.6 against 1.5 cm (docs/detector.md, seventeenth session)
+RMSE_TIE_REL = 0.05
 DEFAULT_ALPHA = 0.05          # per-rake false-alarm rate on object-free rakes
 DEFAULT_RAKE_SPAN = 2000      # scored samples of an online rake (~32 s at 62.5 Hz)
 DEFAULT_TAIL_FRACTION = 0.02  # exceedances of the top 2 % of s (>= ~40 clusters on 12 000 samples)
@@ -557,7 +561,8 @@ def choose_mv_star(rows: list[CalibrationRow], rule: str = "tied_slowest") -> Ca
     best = min(rows, key=lambda r: (r.rmse, r.mv))
     if rule == "paper" or best.rmse_se is None:
         return best
-    return min((r for r in rows if r.rmse <= best.rmse + best.rmse_se), key=lambda r: r.mv)
+    tie = max(best.rmse_se, RMSE_TIE_REL * best.rmse)
+    return min((r for r in rows if r.rmse <= best.rmse + tie), key=lambda r: r.mv)
 
 
 def extremal_index(exceed_positions: list[np.ndarray]) -> float:

@@ -98,6 +98,8 @@ def test_one_standard_error_rule_prefers_the_slowest_tied_mv():
     assert choose_mv_star(rows, "paper").mv == 0.5
     assert choose_mv_star(rows).mv == 0.3                  # 1.13 <= 1.10 + 0.04; 0.2 is worse
     assert choose_mv_star([row(0.2, 1.30, 0.01), row(0.5, 1.10, 0.01)]).mv == 0.5
+    # a tiny standard error (many samples) still ties an RMSE within 5 % of the best
+    assert choose_mv_star([row(0.4, 1.14, 0.01), row(0.7, 1.10, 0.01)]).mv == 0.4
 
 
 def test_evt_threshold_controls_the_per_rake_false_alarm_rate():
