@@ -83,10 +83,20 @@ def validate_calibration(data: dict, material: str) -> Calibration:
         # the detector publishes it (CalibrationInfo): a non-integer here was saved, then failed the
         # detector at every start (found by the long fuzz run)
         _integer(f"rows[{i}].n_segments", row.n_segments, 0)
+        if row.threshold_evt is not None:              # published per row (CalibrationInfo)
+            _number(f"rows[{i}].threshold_evt", row.threshold_evt, positive=True)
+    # a rake at any calibrated MV is scored with its row's tail (and a long one at MV*'s): every row
+    # must give a detector, the tail model included, before the file replaces the one in force
+    for mv in sorted({cal.mv_star, *(r.mv for r in cal.rows)}):
+        try:
+            cfg = cal.detector_config(cal.cr, cal.av, mv, scored_span=4 * cal.rake_span)
+        except (ValueError, TypeError, KeyError, AttributeError, ZeroDivisionError, OverflowError) as exc:
+            raise CalibrationRejected(f"unusable detector settings at MV {mv:g}: {_one_line(exc)}") from None
+        _number(f"threshold at MV {mv:g}", cfg.threshold, positive=True)
     try:
-        cal.detector_config(cal.cr, cal.av, cal.mv_star)
-    except (ValueError, TypeError) as exc:
-        raise CalibrationRejected(f"unusable detector settings: {_one_line(exc)}") from None
+        cal.info()
+    except (ValueError, TypeError) as exc:            # pydantic's ValidationError is a ValueError
+        raise CalibrationRejected(f"unpublishable: {_one_line(exc)}") from None
     try:
         cap = cal.skip_cap_periods                     # published too; derived from `sizing`
     except (ValueError, TypeError, KeyError, AttributeError) as exc:
