@@ -18,8 +18,8 @@ warm-started refits. Segments are `refit_every` samples long (default = the dete
 stored in the file and reused by detection). Several runs at the same MV are pooled.
 
 MV* (`mv_rule`): "paper" argmin RMSE_i; "tied_slowest" (default) the slowest MV within one
-bootstrap standard error of the minimum, or RMSE_TIE_REL of it where that is wider. Threshold (`threshold_rule`) on the detection statistic:
-"paper" its max at MV* over the calibration data (+ margin); "evt" (default) the (1 - alpha)
+bootstrap standard error of the minimum, or RMSE_TIE_REL of it where that is wider. Threshold
+(`threshold_rule`) on the detection statistic: "paper" its max at MV* over the calibration data (+ margin); "evt" (default) the (1 - alpha)
 quantile of its maximum over an online rake of `rake_span` scored samples, from a
 peaks-over-threshold model of the calibration tail. Why, and the formulas: docs/detector.md.
 

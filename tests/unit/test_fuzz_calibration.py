@@ -67,6 +67,14 @@ def test_found_by_the_long_run_rows_must_be_what_the_detector_publishes():
     doc["engine"] = []                                  # unhashable: a TypeError escaped the validation
     with pytest.raises(CalibrationRejected, match="engine"):
         validate_calibration(doc, "sand")
+    doc = json.loads(json.dumps(SHIPPED["sand"]))
+    doc["rows"][0]["threshold_evt"] = []                # passed, then failed the detector's publish
+    with pytest.raises(CalibrationRejected, match="threshold_evt"):
+        validate_calibration(doc, "sand")
+    doc = json.loads(json.dumps(SHIPPED["sand"]))
+    doc["rows"][1]["tail"]["rate"] = "x"                # a row other than MV*'s scores rakes too
+    with pytest.raises(CalibrationRejected, match="MV 0.3"):
+        validate_calibration(doc, "sand")
 
 
 class _Detector:
