@@ -84,7 +84,8 @@ def test_one_rake_through_the_real_graph(tmp_path, procs):
             beater.join(5.0)        # its last put must not race the bus closing under it
         bus.close()
     kids = children_of(up.pid)
-    assert len(kids) == 4          # router + three services
+    # router + three services; if one is gone, the supervisor's log says which and why
+    assert len(kids) == 4, f"{len(kids)} children\n--- supervisor ---\n{up_log.read_text(errors='replace')[-3000:]}"
     up.send_signal(signal.SIGINT)
     assert up.wait(30) == 0
     wait_until(lambda: not any(pid_alive(k) for k in kids), 10.0, what="every child to exit")
