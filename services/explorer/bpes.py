@@ -290,19 +290,25 @@ class Explorer(_Planner):
                 action = self._restart(f"the re-check of the rake {action.start} -> {action.goal} denied it")
         return Done("no rake passes the safety re-check")
 
-    def _settled_goal(self, action: Rake) -> XY | None:
-        c = self.config
-        blind = not (self.slides_done == 0 and action.start == c.x_init)    # as runner.check_safe
+    def blind_rule(self, action: Rake) -> bool:
+        """Whether the blind-stretch rule applies to this rake: not to the first one from x_init,
+        whose ground (and blind stretch) is assumed free."""
+        return not (self.slides_done == 0 and action.start == self.config.x_init)
+
+    def _settled_goal(self, action: Rake, passes: int = 5) -> XY | None:
         goal = action.goal
-        for _ in range(4):          # bounded: each pass can only shorten the rake
-            again = self.safety.clip_rake(action.start, goal, action.kind, c.cr, blind_rule=blind)
+        for k in range(passes):          # bounded: each pass can only shorten the rake
+            again = self.safety.clip_rake(action.start, goal, action.kind, self.config.cr,
+                                          blind_rule=self.blind_rule(action))
             if again is None:
                 return None
-            if _dist(again, goal) <= 1e-9:
+            gap = _dist(again, goal)
+            if gap <= 1e-9:
                 return goal
+            if k == passes - 1:          # the last pass accepts a goal its clip keeps within tolerance
+                return goal if gap <= SETTLE_TOLERANCE_M else None
             goal = _xy(again)
-        again = self.safety.clip_rake(action.start, goal, action.kind, c.cr, blind_rule=blind)
-        return goal if again is not None and _dist(again, goal) <= SETTLE_TOLERANCE_M else None
+        return None
 
     def _clip(self, start, goal, kind: str, cr: float, blind_rule: bool = True) -> XY | None:
         """The safety clip of start->goal, the goal first brought within max_rake_m of start."""

@@ -125,13 +125,12 @@ def build_explorer(cmd: ExploreCommand, s: Settings, cal: CalibrationInfo | None
 
 def check_safe(ex: Explorer, action: Rake) -> str:
     """'' if the explorer's safety rule admits the action now, else why not."""
-    c = ex.config
-    first = ex.slides_done == 0 and action.start == c.x_init   # x_init and its blind stretch: assumed free
-    if action.penetrate_at is not None and not first:
+    blind = ex.blind_rule(action)
+    if action.penetrate_at is not None and blind:
         v = ex.safety.check_penetration(action.penetrate_at)
         if not v.ok:
             return f"penetration at {action.penetrate_at}: {v.reason}"
-    safe_goal = ex.safety.clip_rake(action.start, action.goal, action.kind, c.cr, blind_rule=not first)
+    safe_goal = ex.safety.clip_rake(action.start, action.goal, action.kind, ex.config.cr, blind_rule=blind)
     if safe_goal is None or math.dist(safe_goal, action.goal) > GOAL_TOLERANCE_M:
         return f"rake {action.start} -> {action.goal} leaves the safe clip ({safe_goal})"
     return ""

@@ -80,12 +80,13 @@ def test_rows_are_the_same_rake_only_with_the_same_score_window_and_blind_stretc
 
 def test_open_loop_object_free_rows_and_the_evt_prediction():
     from services.jamming_detector.calibration import evt_threshold
-    from services.tools.bench.proximity_sweep import evt_rake_alarm_probability, free_alarmed
+    from services.jamming_detector.calibration import rake_alarm_probability
+    from services.tools.bench.proximity_sweep import free_alarmed
 
     row = dict(_row(False, False, held=4.0), threshold=math.inf)
     assert free_alarmed(row, 3.9) and not free_alarmed(row, 4.0)
     cal = Calibration.load(REPO / "deploy" / "calibration" / "sand.json")
     tail = next(r.tail for r in cal.rows if r.mv == cal.mv_star)
     thr = evt_threshold(tail, 2000, 0.05)
-    assert evt_rake_alarm_probability(tail, thr, 2000) == pytest.approx(0.05, rel=1e-6)
-    assert evt_rake_alarm_probability(tail, thr, 4000) > 0.05
+    assert rake_alarm_probability(tail, thr, 2000) == pytest.approx(0.05, rel=1e-6)
+    assert rake_alarm_probability(tail, thr, 4000) > 0.05

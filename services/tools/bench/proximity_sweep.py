@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.jamming_detector.calibration import rake_alarm_probability
 from services.tools.bench.proximity import DEPTH_M, MATERIALS, ONLINE_AV, ONLINE_CR, Task, _cr, _log, run_task
 
 PAPER_RANGE_CM = {"sand": 4.2, "cat_litter": 4.5, "cassia_seed": 2.7, "soybean": 1.3}   # Fig. 4G medians
@@ -125,13 +126,6 @@ def free_alarmed(row: dict, threshold: float) -> bool:
     return row["max_held_score"] is not None and row["max_held_score"] > threshold
 
 
-def evt_rake_alarm_probability(tail: dict, threshold: float, scored: int) -> float:
-    """P(max of the held statistic over `scored` samples > threshold) under the row's tail model."""
-    from services.jamming_detector.calibration import rake_alarm_probability
-
-    return rake_alarm_probability(tail, threshold, scored)
-
-
 def summarise_cell(rows: list[dict], material: str, threshold: float | None = None, tail: dict | None = None) -> dict:
     obj = [r for r in rows if r["with_object"]]
     free = [r for r in rows if not r["with_object"]]
@@ -159,7 +153,7 @@ def summarise_cell(rows: list[dict], material: str, threshold: float | None = No
         "false_alarm_ci95": wilson(fa, len(free)),
         "free_scored_samples_median": float(np.median([r["scored_samples"] for r in free])) if free else None,
         "free_max_score_quantiles": ([float(np.percentile(held, q)) for q in (50, 90, 95)] if held else None),
-        "false_alarm_rate_evt": (float(np.mean([evt_rake_alarm_probability(tail, threshold, r["scored_samples"])
+        "false_alarm_rate_evt": (float(np.mean([rake_alarm_probability(tail, threshold, r["scored_samples"])
                                                 for r in free])) if tail and free else None),
         "blind_cm_median": float(np.median([r["blind_cm"] for r in rows if "blind_cm" in r]))
         if any("blind_cm" in r for r in rows) else None,

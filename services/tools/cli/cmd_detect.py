@@ -135,7 +135,7 @@ def run_calibrate(args) -> int:
         if not args.material:
             raise CliError("give --csv PATH:MV ... (recorded rakes) or --material NAME (simulator)")
         try:
-            from services.tools.worlds.sim_calibration import calibrate_in_sim
+            from services.tools.worlds.sim_calibration import CALIBRATION_FILLS, calibrate_in_sim
         except ImportError:
             raise CliError("sim calibration not available (services.tools.worlds.sim_calibration missing); "
                            "use --csv PATH:MV") from None
@@ -146,8 +146,8 @@ def run_calibrate(args) -> int:
                                    horizon=args.horizon, refit_every=args.refit_every,
                                    min_consecutive=args.min_consecutive or 2, two_sided=args.two_sided,
                                    threshold_margin=args.margin, trend=args.trend, engine=args.engine,
-                                   fs=args.fs, progress=_progress, **_rule_kwargs(args),
-                                   **({"fills": args.fills} if args.fills else {}))
+                                   fs=args.fs, progress=_progress,
+                                   fills=CALIBRATION_FILLS if args.fills is None else args.fills, **_rule_kwargs(args))
         except ValueError as exc:
             raise CliError(str(exc)) from None
         args.out = args.out or f"deploy/calibration/{args.material}.json"

@@ -69,6 +69,11 @@ def plan_passes(mv: float, needed_per_mv: int, overhead: int, fs: float = FS_FT_
     return passes, round(length, 3)
 
 
+def fill_count(passes: int, fills: int) -> int:
+    """Fills the passes go round: `fills`, more when a fill would need over MAX_LANES lanes."""
+    return max(1, fills, math.ceil(passes / MAX_LANES))
+
+
 def rake_container(material: str, mv: float, *, passes: int, length_m: float, planet: str | float = "earth",
                    seed: int = 0, fs: float = FS_FT_HZ, fills: int = 1) -> list[CalibrationRun]:
     """Object-free spiral passes at one MV in freshly prepared containers of `material`: the passes
@@ -79,7 +84,7 @@ def rake_container(material: str, mv: float, *, passes: int, length_m: float, pl
     from services.sim.scene import load_scene
 
     scene = load_scene(SCENE).with_material(material)
-    fills = max(1, fills, math.ceil(passes / MAX_LANES))
+    fills = fill_count(passes, fills)
     beds: dict[int, tuple[int, object]] = {}
     runs = []
     for k in range(passes):
@@ -139,7 +144,7 @@ def calibrate_in_sim(material: str, planet: str | float = "earth", seed: int = 0
         passes, length = plan_passes(mv, needed, overhead, fs, min_passes=fills)
         if progress:
             progress(f"{material} MV {mv:g}: raking {passes} pass(es) of {length:g} m "
-                     f"(~{rake_samples(length, mv, fs=fs)} samples each) in {max(1, min(fills, passes))} fill(s)")
+                     f"(~{rake_samples(length, mv, fs=fs)} samples each) in {min(fill_count(passes, fills), passes)} fill(s)")
         runs += rake_container(material, mv, passes=passes, length_m=length, planet=planet, seed=seed, fs=fs,
                                fills=fills)
     return calibrate(runs, CAL_CR_M, CAL_AV_M, fs=fs, train_window=train_window, horizon=horizon,
