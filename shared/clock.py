@@ -14,6 +14,7 @@ from typing import Protocol
 
 class Clock(Protocol):
     def now_ns(self) -> int: ...
+    def estimate_ns(self) -> int: ...
     def wall_ns(self) -> int: ...
     def sleep_until(self, t_ns: int, stop: threading.Event | None = None) -> bool: ...
     def sleep(self, dt_s: float, stop: threading.Event | None = None) -> bool: ...
@@ -26,6 +27,9 @@ class WallClock:
     is_sim = False
 
     def now_ns(self) -> int:
+        return time.monotonic_ns()
+
+    def estimate_ns(self) -> int:
         return time.monotonic_ns()
 
     def wall_ns(self) -> int:
@@ -47,6 +51,10 @@ class WallClock:
 # Consecutive ticks are 50 ms of sim time apart (a few hundred ms when the sim races at --speed 0):
 # a tick further ahead than this did not come from the running sim.
 MAX_TICK_JUMP_NS = 10_000_000_000
+# Ticks are 50 ms of sim time apart while the arm moves and 200 ms at rest (services/sim/core.py): a
+# reader that dates another clock's samples by the last tick dates them up to a tick early, and its
+# least-delay offset keeps that error (120 ms early stamps halted a rake on stale force in CI).
+MAX_EXTRAPOLATION_NS = 200_000_000
 _NEVER = 1 << 62
 
 
@@ -58,9 +66,10 @@ class SimClock:
     """
     is_sim = True
 
-    def __init__(self, max_wait_s: float = 0.2):
+    def __init__(self, max_wait_s: float = 0.2, monotonic=time.monotonic):
+        self._mono = monotonic
         self._t_ns = 0
-        self._last_tick_wall = time.monotonic()
+        self._last_tick_wall = monotonic()
         self._cond = threading.Condition()
         self._max_wait_s = max_wait_s
         # The earliest sim time a sleeper waits for: a tick before it wakes nobody (the sim advances
@@ -87,7 +96,7 @@ class SimClock:
             if t_ns > self._t_ns:
                 self._t_ns = t_ns
             self.speed = speed
-            self._last_tick_wall = time.monotonic()
+            self._last_tick_wall = self._mono()
             if self._t_ns >= self._wake_at_ns:
                 self._wake_at_ns = _NEVER       # the sleepers still waiting register again
                 self._cond.notify_all()
@@ -95,11 +104,21 @@ class SimClock:
     def now_ns(self) -> int:
         return self._t_ns
 
+    def estimate_ns(self) -> int:
+        """Sim time now, run on from the last tick at its speed for at most MAX_EXTRAPOLATION_NS (none at
+        speed 0, racing: its pace is unknown). For mapping another clock onto this one (the F/T
+        sensor's), never for deadlines or stamps: it can run ahead of the next tick."""
+        with self._cond:
+            t, speed, since_s = self._t_ns, self.speed, self._mono() - self._last_tick_wall
+        if not t or speed <= 0:
+            return t
+        return t + min(int(since_s * speed * 1e9), MAX_EXTRAPOLATION_NS)
+
     def wall_ns(self) -> int:
         return time.time_ns()
 
     def stalled_for_s(self) -> float:
-        return time.monotonic() - self._last_tick_wall
+        return self._mono() - self._last_tick_wall
 
     def sleep_until(self, t_ns: int, stop: threading.Event | None = None,
                     wall_timeout_s: float | None = None) -> bool:
@@ -128,6 +147,9 @@ class ManualClock(SimClock):
 
     def tick(self, dt_s: float) -> None:
         self.advance_to(self._t_ns + int(dt_s * 1e9))
+
+    def estimate_ns(self) -> int:
+        return self._t_ns          # time moves by hand only
 
 
 class Rate:

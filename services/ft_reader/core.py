@@ -39,8 +39,12 @@ class SensorTimeMap:
     resyncs: int = 0
     last_bus_ns: int | None = None
 
-    def to_bus_ns(self, sensor_ns: int, bus_now_ns: int) -> int:
-        observed = bus_now_ns - sensor_ns           # true offset + this sample's transport latency
+    def to_bus_ns(self, sensor_ns: int, bus_now_ns: int, bus_estimate_ns: int | None = None) -> int:
+        """`bus_estimate_ns`: a better guess at the bus time now than `bus_now_ns` (a sim clock's
+        Clock.estimate_ns: its last tick run on at its speed). `bus_now_ns` stays the judge of whether
+        our clock stood still."""
+        estimate = bus_now_ns if bus_estimate_ns is None else max(bus_now_ns, bus_estimate_ns)
+        observed = estimate - sensor_ns             # true offset + this sample's transport latency
         # Our clock stood still while the sensor's ran: a sim clock whose ClockTicks are late (they can
         # come in a burst after the samples). Lowering the offset then would stamp every sample "now"
         # (a fresh-clone suite under a CPU hog: 26 samples with one stamp, 1.26 s behind, and the arm

@@ -112,7 +112,7 @@ class FtReader(Service):
 
     def _publish(self, raw) -> None:
         now = self.clock.now_ns()
-        sample_ns = self.timemap.to_bus_ns(raw.sensor_ns, now)
+        sample_ns = self.timemap.to_bus_ns(raw.sensor_ns, now, self.clock.estimate_ns())
         self.stale.sample(now)
         with self._rate_lock:       # the threshold follows in _rate_tick, right after this sample
             self.rate.on_sample(raw.sensor_ns)

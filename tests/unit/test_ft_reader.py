@@ -112,6 +112,25 @@ def test_time_map_keeps_samples_apart_while_the_service_clock_stands_still():
         == 76_300_500_000 + 81 * period
 
 
+def test_time_map_does_not_date_samples_a_clock_tick_early():
+    # A sim clock ticks every 200 ms of sim time at rest; the F/T samples come every 160 ms, 1 ms after
+    # they are taken. Dated by the last tick, the least-delay offset settles on the sample that came
+    # just before a tick: 120 ms early, and the error stays for the rake that follows. With the clock's
+    # estimate (its last tick run on at its speed) the stamps are the samples' own time + 1 ms.
+    tick, period, latency = 200_000_000, 160_000_000, 1_000_000
+    t0 = 1_000 * tick
+    for use_estimate, worst_ms in ((False, 120.0), (True, 1.0)):
+        tm = SensorTimeMap(resync_s=0.5)
+        errors = []
+        for k in range(100):
+            taken = t0 + k * period
+            now = taken + latency
+            last_tick = now // tick * tick
+            stamp = tm.to_bus_ns(taken, last_tick, now if use_estimate else None)
+            errors.append((taken - stamp) / 1e6)
+        assert max(abs(e) for e in errors[10:]) == pytest.approx(worst_ms)
+
+
 @pytest.fixture
 def reader():
     net = FakeNetwork()

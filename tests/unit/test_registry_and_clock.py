@@ -3,6 +3,7 @@ import threading
 
 from shared import topics as T
 from shared.clock import ManualClock, Rate, SimClock, WallClock
+from shared.messages import ClockTick
 from shared.process_registry import load_registry
 
 
@@ -141,3 +142,19 @@ def test_heartbeats_keep_their_rate_when_clock_ticks_are_coarser_than_the_period
     assert len(stamps) == 21, [t / 1e9 for t in stamps]      # 1.0, 1.6, 2.0, 2.6, ... 11.0 s
     gaps = [(b - a) / 1e9 for a, b in zip(stamps, stamps[1:])]
     assert max(gaps) <= 0.6 + 1e-9 and min(gaps) >= 0.4 - 1e-9
+
+
+def test_sim_clock_estimate_runs_on_from_the_last_tick_at_its_speed_for_at_most_one_rest_tick():
+    from shared.clock import MAX_EXTRAPOLATION_NS
+    wall = [100.0]
+    clock = SimClock(max_wait_s=0.01, monotonic=lambda: wall[0])
+    assert clock.estimate_ns() == 0                 # no tick yet: no time to run on from
+    clock.on_tick(ClockTick(sim_time_ns=10_000_000_000, speed=2.0))
+    wall[0] += 0.030
+    assert clock.now_ns() == 10_000_000_000         # deadlines keep the ticks' time
+    assert clock.estimate_ns() == 10_060_000_000
+    wall[0] += 10.0
+    assert clock.estimate_ns() == 10_000_000_000 + MAX_EXTRAPOLATION_NS
+    clock.on_tick(ClockTick(sim_time_ns=10_050_000_000, speed=0.0))   # racing: pace unknown
+    wall[0] += 0.030
+    assert clock.estimate_ns() == 10_050_000_000
