@@ -5,7 +5,8 @@
   2. calibrate in the object-free sample container through the graph: the harness switches the sim's
      world to `sample_container` (filled with the material), commands calibration rakes at
      MV 0.2 .. 0.7 (the arm accepts them without an armed detector inside its calibration area),
-     collects the force samples each rake produced and runs the offline calibration (paper Fig. 3A,
+     collects the force samples each rake produced (the explorer's MV on EXPLORER_MV_FILLS fills,
+     the others on one) and runs the offline calibration (paper Fig. 3A,
      the same code as `grains calibrate`); the result is uploaded to the detector, which arms
      (`--quick`: the deployed calibration, deploy/calibration/<material>.json, is uploaded instead);
   3. one online proximity-sensing rake toward the four buried cylinders (paper Fig. 4) at MV*: the
@@ -46,6 +47,15 @@ WALL_CLEARANCE_M = 0.05    # the failure wedge feels the container walls too
 # stays the default mission and `grains bench explore` judges the planner on it.
 QUICK_PATCH = (0.17, 0.37, 0.15, 0.35)
 PLANET_DELAY = {"earth": "0.05", "moon": "moon", "mars": "mars-min"}   # one-way light delay of the link
+EXPLORER_MV_FILLS = 4       # fills (of 4 000 scored samples each) the full demo calibrates the explorer's MV on
+
+
+def registry_explorer_mv() -> float | None:
+    """The MV the explorer rakes at (its --mv in deploy/processes.toml), None if it sets none."""
+    from shared.process_registry import load_registry
+
+    args = list(load_registry().process("explorer").args)
+    return float(args[args.index("--mv") + 1]) if "--mv" in args else None
 
 
 def deployed_calibration(material: str) -> Path:
@@ -160,16 +170,23 @@ class Mission:
                               horizon=DEFAULT_HORIZON).skip
         overhead = skip + DEFAULT_TRAIN_WINDOW
         needed = 4 * DEFAULT_HORIZON
+        explorer_mv = registry_explorer_mv()
         runs = []
         for i, mv in enumerate(mvs):
-            passes, length = sc.plan_passes(mv, needed, overhead)
-            # a freshly filled container per MV, as the in-process calibration does
-            s.switch_world(sc.SCENE, material=o.material, seed=o.seed * 100 + i)
-            for k in range(passes):
-                y = sc.LANE_Y0_M + k * sc.LANE_PITCH_M
+            # The explorer's MV row sets every exploration threshold: EXPLORER_MV_FILLS fills of
+            # `needed` each (one fill of 4 000 scored samples put sand's MV 0.2 row anywhere in
+            # 3.5-6.9 over six seeds; four of 4 000: 4.8-5.5; the deployed 48 000: 5.15).
+            fills = EXPLORER_MV_FILLS if explorer_mv is not None and abs(mv - explorer_mv) < 1e-9 else 1
+            passes, length = sc.plan_passes(mv, needed * fills, overhead, min_passes=fills)
+            fills = min(sc.fill_count(passes, fills), passes)
+            lanes = [(fill, lane) for fill in range(fills) for lane in range(len(range(fill, passes, fills)))]
+            for k, (fill, lane) in enumerate(lanes):
+                if lane == 0:       # a freshly filled container per MV (and per fill), as in process
+                    s.switch_world(sc.SCENE, material=o.material, seed=o.seed * 100 + i + 1000 * fill)
+                y = sc.LANE_Y0_M + lane * sc.LANE_PITCH_M
                 start, goal = (sc.LANE_X0_M, y), (sc.LANE_X0_M + length, y)
-                _say(f"calibration MV {mv:g}: pass {k + 1}/{passes}, {length:g} m spiral "
-                     f"(~{sc.rake_samples(length, mv)} samples)")
+                _say(f"calibration MV {mv:g}: pass {k + 1}/{passes}{f' (fill {fill + 1}/{fills})' if fills > 1 else ''}, "
+                     f"{length:g} m spiral (~{sc.rake_samples(length, mv)} samples)")
                 rec = s.rake(start=start, goal=goal, mv=mv, cr=sc.CAL_CR_M, av=sc.CAL_AV_M, depth=sc.CAL_DEPTH_M,
                              purpose="calibration")
                 if rec.result.outcome != RakeOutcome.REACHED_GOAL:
