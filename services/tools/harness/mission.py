@@ -50,6 +50,35 @@ PLANET_DELAY = {"earth": "0.05", "moon": "moon", "mars": "mars-min"}   # one-way
 EXPLORER_MV_FILLS = 4       # fills (of 4 000 scored samples each) the full demo calibrates the explorer's MV on
 
 
+@dataclass(frozen=True)
+class CalibrationPass:
+    mv: float
+    mv_index: int
+    fill: int           # the container fill (world switch) it rakes
+    fills: int          # fills at this MV
+    lane: int           # lane within the fill (0: the world is switched first)
+    pass_no: int        # 1-based, at this MV
+    passes: int         # passes at this MV
+    length_m: float
+
+
+def calibration_plan(mvs, explorer_mv: float | None, needed: int, overhead: int) -> list[CalibrationPass]:
+    """The full demo's calibration passes, fill by fill. The explorer's MV row sets every exploration
+    threshold, so it gets EXPLORER_MV_FILLS fills of `needed` scored samples each (one fill of 4 000
+    put sand's MV 0.2 row anywhere in 3.5-6.9 over six seeds in process; four: 4.8-5.5; the deployed
+    48 000 over 8 fills: 5.15); the other MVs one fill of `needed`."""
+    from services.tools.worlds import sim_calibration as sc
+
+    plan = []
+    for i, mv in enumerate(mvs):
+        fills = EXPLORER_MV_FILLS if explorer_mv is not None and abs(mv - explorer_mv) < 1e-9 else 1
+        passes, length = sc.plan_passes(mv, needed * fills, overhead, min_passes=fills)
+        fills = min(sc.fill_count(passes, fills), passes)
+        lanes = [(fill, lane) for fill in range(fills) for lane in range(len(range(fill, passes, fills)))]
+        plan += [CalibrationPass(mv, i, fill, fills, lane, k + 1, passes, length) for k, (fill, lane) in enumerate(lanes)]
+    return plan
+
+
 def registry_explorer_mv() -> float | None:
     """The MV the explorer rakes at (its --mv in deploy/processes.toml), None if it sets none."""
     from shared.process_registry import load_registry
@@ -170,31 +199,24 @@ class Mission:
                               horizon=DEFAULT_HORIZON).skip
         overhead = skip + DEFAULT_TRAIN_WINDOW
         needed = 4 * DEFAULT_HORIZON
-        explorer_mv = registry_explorer_mv()
         runs = []
-        for i, mv in enumerate(mvs):
-            # The explorer's MV row sets every exploration threshold: EXPLORER_MV_FILLS fills of
-            # `needed` each (one fill of 4 000 scored samples put sand's MV 0.2 row anywhere in
-            # 3.5-6.9 over six seeds; four of 4 000: 4.8-5.5; the deployed 48 000: 5.15).
-            fills = EXPLORER_MV_FILLS if explorer_mv is not None and abs(mv - explorer_mv) < 1e-9 else 1
-            passes, length = sc.plan_passes(mv, needed * fills, overhead, min_passes=fills)
-            fills = min(sc.fill_count(passes, fills), passes)
-            lanes = [(fill, lane) for fill in range(fills) for lane in range(len(range(fill, passes, fills)))]
-            for k, (fill, lane) in enumerate(lanes):
-                if lane == 0:       # a freshly filled container per MV (and per fill), as in process
-                    s.switch_world(sc.SCENE, material=o.material, seed=o.seed * 100 + i + 1000 * fill)
-                y = sc.LANE_Y0_M + lane * sc.LANE_PITCH_M
-                start, goal = (sc.LANE_X0_M, y), (sc.LANE_X0_M + length, y)
-                _say(f"calibration MV {mv:g}: pass {k + 1}/{passes}{f' (fill {fill + 1}/{fills})' if fills > 1 else ''}, "
-                     f"{length:g} m spiral (~{sc.rake_samples(length, mv)} samples)")
-                rec = s.rake(start=start, goal=goal, mv=mv, cr=sc.CAL_CR_M, av=sc.CAL_AV_M, depth=sc.CAL_DEPTH_M,
-                             purpose="calibration")
-                if rec.result.outcome != RakeOutcome.REACHED_GOAL:
-                    raise MissionError(f"calibration rake at MV {mv:g} ended {rec.result.outcome.value}: "
-                                       f"{rec.result.reason}")
-                t, f = rec.trace()
-                runs.append(CalibrationRun(mv=mv, t_s=t, f_xy=f, source=f"graph:{sc.SCENE}[{o.material}] "
-                                                                        f"mv{mv:g} rake {rec.cmd.rake_id}"))
+        for p in calibration_plan(mvs, registry_explorer_mv(), needed, overhead):
+            if p.lane == 0:         # a freshly filled container per MV (and per fill), as in process
+                s.switch_world(sc.SCENE, material=o.material, seed=o.seed * 100 + p.mv_index + 1000 * p.fill)
+            mv, length = p.mv, p.length_m
+            y = sc.LANE_Y0_M + p.lane * sc.LANE_PITCH_M
+            start, goal = (sc.LANE_X0_M, y), (sc.LANE_X0_M + length, y)
+            _say(f"calibration MV {mv:g}: pass {p.pass_no}/{p.passes}"
+                 f"{f' (fill {p.fill + 1}/{p.fills})' if p.fills > 1 else ''}, "
+                 f"{length:g} m spiral (~{sc.rake_samples(length, mv)} samples)")
+            rec = s.rake(start=start, goal=goal, mv=mv, cr=sc.CAL_CR_M, av=sc.CAL_AV_M, depth=sc.CAL_DEPTH_M,
+                         purpose="calibration")
+            if rec.result.outcome != RakeOutcome.REACHED_GOAL:
+                raise MissionError(f"calibration rake at MV {mv:g} ended {rec.result.outcome.value}: "
+                                   f"{rec.result.reason}")
+            t, f = rec.trace()
+            runs.append(CalibrationRun(mv=mv, t_s=t, f_xy=f, source=f"graph:{sc.SCENE}[{o.material}] "
+                                                                    f"mv{mv:g} rake {rec.cmd.rake_id}"))
         _say(f"calibrating on {sum(len(r.t_s) for r in runs)} samples from {len(runs)} rakes ...")
         from services.jamming_detector.calibration import DEFAULT_WARM_START
         cal = calibrate(runs, sc.CAL_CR_M, sc.CAL_AV_M, material=o.material,
