@@ -38,7 +38,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from services.sim.ft_model import FTSensorModel
-from services.sim.materials import EARTH_G, REFERENCE_DEPTH_M, gravity
+from services.sim.materials import EARTH_G, REFERENCE_DEPTH_M, Material, gravity
 from services.sim.noise import GrainNoise
 from services.sim.scene import BuriedObject, Scene, load_scene
 from shared.trajectory import CONTROL_RATE_HZ, TrajectorySpec, period_prior_samples, waypoints
@@ -80,6 +80,24 @@ class ProbeTruth:
     wall_gap_m: float = math.inf     # rod surface to the container wall
     x_m: float = 0.0                 # where the rod actually is (it stops at obstacles)
     y_m: float = 0.0
+
+
+def jam_scales(material: Material, g: float, depth_m: float, packing: float) -> tuple[float, float]:
+    """(precursor length scale, wedge reach) of a rake at depth_m under gravity g in a bed of this packing."""
+    lam = material.jam_length_m * math.sqrt(g * depth_m / (EARTH_G * REFERENCE_DEPTH_M))
+    lam *= math.exp(PACKING_JAM_GAIN * (packing - material.packing))
+    reach = min(max(3.0 * lam, 1.7 * depth_m), 4.0 * depth_m)
+    return lam, reach
+
+
+def decay_profile(g: float, length: float, reach: float) -> float:
+    """1 at contact (gap g <= 0), exactly 0 from `reach` on, exponential of `length` in between."""
+    if g >= reach:
+        return 0.0
+    if g <= 0.0:
+        return 1.0
+    e_r = math.exp(-reach / length)
+    return (math.exp(-g / length) - e_r) / (1.0 - e_r)
 
 
 def _unit(x: float, y: float) -> tuple[float, float, float]:
@@ -249,32 +267,15 @@ class GranularBed:
         self._rod = None
 
     def _jam_scales(self) -> tuple[float, float]:
-        m = self.material
-        lam = m.jam_length_m * math.sqrt(self.g * self._depth / (EARTH_G * REFERENCE_DEPTH_M))
-        lam *= math.exp(PACKING_JAM_GAIN * (self.packing - m.packing))
-        reach = min(max(3.0 * lam, 1.7 * self._depth), 4.0 * self._depth)
-        return lam, reach
+        return jam_scales(self.material, self.g, self._depth, self.packing)
 
     def _profile(self, g: float, lam: float) -> float:
         """Precursor profile: 1 at contact, 0 at the wedge's reach, exponential in between."""
-        reach = self._jam_reach
-        if g >= reach:
-            return 0.0
-        if g <= 0.0:
-            return 1.0
-        e_r = math.exp(-reach / lam)
-        return (math.exp(-g / lam) - e_r) / (1.0 - e_r)
+        return decay_profile(g, lam, self._jam_reach)
 
     def _chain(self, g: float) -> float:
         """Near-field force-chain profile: 1 at contact, exactly 0 from the chain reach on."""
-        reach = self._chain_reach
-        if g >= reach:
-            return 0.0
-        if g <= 0.0:
-            return 1.0
-        lc = self._chain_length
-        e_r = math.exp(-reach / lc)
-        return (math.exp(-g / lc) - e_r) / (1.0 - e_r)
+        return decay_profile(g, self._chain_length, self._chain_reach)
 
     def _jamming(self, px: float, py: float, mx: float, my: float):
         """Load of the failure wedge ahead (heading mx, my): (intensity, direction to obstacle, lever,

@@ -18,24 +18,21 @@ import numpy as np
 GRID = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0, 1.3, 1.6, 2.0, 3.0)
 PAPER_MEDIAN_CM = {"sand": 4.2, "cat_litter": 4.5, "cassia_seed": 2.7, "soybean": 1.3}   # physics notes, Fig. 4G
 BEDS = (11, 12, 13)
+LENGTH_M = 0.30
 
 
 def head_on_excess(material: str, gap_m: float) -> float:
-    """(jam_ratio - 1) P(g) + chain term, on Earth at 4 cm depth and default packing (services/sim/physics.py)."""
-    from services.sim.materials import MATERIALS
-    from services.sim.physics import CHAIN_REACH_LENGTHS
+    """(jam_ratio - 1) P(g) + the chain term, on Earth at the calibration depth and default packing
+    (services/sim/physics.py: the profiles the bed casts along its rays, lateral weight 1)."""
+    from services.sim.materials import EARTH_G, MATERIALS
+    from services.sim.physics import CHAIN_REACH_LENGTHS, decay_profile, jam_scales
+    from services.tools.worlds.sim_calibration import CAL_DEPTH_M
 
     m = MATERIALS[material]
-    lam = m.jam_length_m
-    reach = min(max(3.0 * lam, 1.7 * 0.04), 4.0 * 0.04)
-
-    def expo(g: float, length: float, r: float) -> float:
-        if g >= r:
-            return 0.0
-        e = math.exp(-r / length)
-        return (math.exp(-max(g, 0.0) / length) - e) / (1.0 - e)
-    chain = m.chain_ratio * expo(gap_m, m.chain_length_m, CHAIN_REACH_LENGTHS * m.chain_length_m) if m.chain_ratio else 0.0
-    return (m.jam_ratio - 1.0) * expo(gap_m, lam, reach) + chain
+    lam, reach = jam_scales(m, EARTH_G, CAL_DEPTH_M, m.packing)
+    chain = (m.chain_ratio * decay_profile(gap_m, m.chain_length_m, CHAIN_REACH_LENGTHS * m.chain_length_m)
+             if m.chain_ratio else 0.0)
+    return (m.jam_ratio - 1.0) * decay_profile(gap_m, lam, reach) + chain
 
 
 def needed_step(material: str) -> dict:
@@ -44,20 +41,22 @@ def needed_step(material: str) -> dict:
     from services.sim.ft_model import FTSensorModel
     from services.sim.physics import simulate_trace
     from services.sim.scene import load_scene
+    from services.tools.worlds import sim_calibration as sc
     from shared.process_registry import REPO_ROOT
-    from shared.trajectory import revolution_length_m, speed_m_s
+    from shared.trajectory import FS_FT_HZ, revolution_length_m, speed_m_s
 
     cal = Calibration.load(REPO_ROOT / "deploy" / "calibration" / f"{material}.json")
     mv = cal.mv_star
-    scene = load_scene("sample_container").with_material(material)
-    cfg = cal.detector_config(0.02, 0.01, mv)
-    rev = int(revolution_length_m(0.02, 0.01) / speed_m_s(mv) * 62.5)
+    scene = load_scene(sc.SCENE).with_material(material)
+    cfg = cal.detector_config(sc.CAL_CR_M, sc.CAL_AV_M, mv)
+    rev = int(revolution_length_m(sc.CAL_CR_M, sc.CAL_AV_M) / speed_m_s(mv) * FS_FT_HZ)
     found: list[float | None] = []
     for seed in BEDS:
-        sensor = FTSensorModel(rate_hz=62.5, seed=seed + 7919)
+        sensor = FTSensorModel(rate_hz=FS_FT_HZ, seed=seed + 7919)
         tare = sensor.offset.copy()
-        tr = simulate_trace(scene, "spiral", (0.12, 0.10), (0.42, 0.10), mv, cr=0.02, av=0.01, depth_m=0.04,
-                            seed=seed, sensor=sensor)
+        start = (sc.LANE_X0_M, sc.LANE_Y0_M)
+        tr = simulate_trace(scene, "spiral", start, (start[0] + LENGTH_M, start[1]), mv, cr=sc.CAL_CR_M,
+                            av=sc.CAL_AV_M, depth_m=sc.CAL_DEPTH_M, seed=seed, fs=FS_FT_HZ, sensor=sensor)
         f = np.hypot(tr.fx_N - tare[0], tr.fy_N - tare[1])
         k0 = cfg.blind_samples + 3 * rev
         base = run_trace(tr.t_s[:k0 + rev], f[:k0 + rev], cfg)
