@@ -1,21 +1,13 @@
 """The full demo's calibration plan (services/tools/harness/mission.py): CI runs the quick demo, which
 uploads the deployed file, so this is the only check of the plan the README's main command rakes."""
-from services.jamming_detector.core import DEFAULT_HORIZON, DEFAULT_TRAIN_WINDOW, DetectorConfig
-from services.tools.harness.mission import EXPLORER_MV_FILLS, calibration_plan, registry_explorer_mv
+from services.tools.harness.mission import EXPLORER_MV_FILLS, calibration_plan, calibration_sizes, registry_explorer_mv
 from services.tools.worlds import sim_calibration as sc
 
 
-def _plan():
-    skip = DetectorConfig(threshold=1.0, period_prior_s=1.0, train_window=DEFAULT_TRAIN_WINDOW,
-                          horizon=DEFAULT_HORIZON).skip
-    overhead = skip + DEFAULT_TRAIN_WINDOW
-    needed = 4 * DEFAULT_HORIZON
-    return calibration_plan(sc.CALIBRATION_MVS, registry_explorer_mv(), needed, overhead), needed, overhead
-
-
 def test_the_explorers_mv_is_calibrated_on_several_fills_and_every_mv_gets_its_samples():
-    plan, needed, overhead = _plan()
+    needed, overhead = calibration_sizes()
     explorer_mv = registry_explorer_mv()
+    plan = calibration_plan(explorer_mv)
     assert explorer_mv in sc.CALIBRATION_MVS
     for mv in sc.CALIBRATION_MVS:
         passes = [p for p in plan if p.mv == mv]
@@ -35,7 +27,4 @@ def test_the_explorers_mv_is_calibrated_on_several_fills_and_every_mv_gets_its_s
 
 
 def test_without_an_explorer_mv_every_mv_has_one_fill():
-    skip = DetectorConfig(threshold=1.0, period_prior_s=1.0, train_window=DEFAULT_TRAIN_WINDOW,
-                          horizon=DEFAULT_HORIZON).skip
-    plan = calibration_plan(sc.CALIBRATION_MVS, None, 4 * DEFAULT_HORIZON, skip + DEFAULT_TRAIN_WINDOW)
-    assert {p.fill for p in plan} == {0}
+    assert {p.fill for p in calibration_plan(None)} == {0}

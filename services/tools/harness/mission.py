@@ -62,29 +62,41 @@ class CalibrationPass:
     length_m: float
 
 
-def calibration_plan(mvs, explorer_mv: float | None, needed: int, overhead: int) -> list[CalibrationPass]:
+def calibration_sizes() -> tuple[int, int]:
+    """(scored samples per fill, unscored samples at the start of a pass) of the full demo's calibration."""
+    from services.jamming_detector.core import DEFAULT_HORIZON, DEFAULT_TRAIN_WINDOW, DetectorConfig
+
+    skip = DetectorConfig(threshold=1.0, period_prior_s=1.0, train_window=DEFAULT_TRAIN_WINDOW,
+                          horizon=DEFAULT_HORIZON).skip
+    return 4 * DEFAULT_HORIZON, skip + DEFAULT_TRAIN_WINDOW
+
+
+def calibration_plan(explorer_mv: float | None, mvs=None) -> list[CalibrationPass]:
     """The full demo's calibration passes, fill by fill. The explorer's MV row sets every exploration
     threshold, so it gets EXPLORER_MV_FILLS fills of `needed` scored samples each (one fill of 4 000
     put sand's MV 0.2 row anywhere in 3.5-6.9 over six seeds in process; four: 4.8-5.5; the deployed
     48 000 over 8 fills: 5.15); the other MVs one fill of `needed`."""
     from services.tools.worlds import sim_calibration as sc
 
+    needed, overhead = calibration_sizes()
     plan = []
-    for i, mv in enumerate(mvs):
+    for i, mv in enumerate(sc.CALIBRATION_MVS if mvs is None else mvs):
         fills = EXPLORER_MV_FILLS if explorer_mv is not None and abs(mv - explorer_mv) < 1e-9 else 1
         passes, length = sc.plan_passes(mv, needed * fills, overhead, min_passes=fills)
         fills = min(sc.fill_count(passes, fills), passes)
-        lanes = [(fill, lane) for fill in range(fills) for lane in range(len(range(fill, passes, fills)))]
+        # pass k on lane k // fills of fill k % fills, as rake_container lays them; raked fill by fill
+        lanes = sorted((k % fills, k // fills) for k in range(passes))
         plan += [CalibrationPass(mv, i, fill, fills, lane, k + 1, passes, length) for k, (fill, lane) in enumerate(lanes)]
     return plan
 
 
-def registry_explorer_mv() -> float | None:
-    """The MV the explorer rakes at (its --mv in deploy/processes.toml), None if it sets none."""
+def registry_explorer_mv(profile: str = "sim") -> float | None:
+    """The MV the explorer rakes at in `profile` (its --mv in deploy/processes.toml), None if unset."""
     from shared.process_registry import load_registry
 
-    args = list(load_registry().process("explorer").args)
-    return float(args[args.index("--mv") + 1]) if "--mv" in args else None
+    args = load_registry().process("explorer").args_for(profile)
+    at = [i for i, a in enumerate(args[:-1]) if a == "--mv"]
+    return float(args[at[-1] + 1]) if at else None      # the last one wins, as in argparse
 
 
 def deployed_calibration(material: str) -> Path:
@@ -191,16 +203,10 @@ class Mission:
         """Calibration rakes in the sample container, through the graph, then Table 2."""
         from services.tools.worlds import sim_calibration as sc
         from services.jamming_detector.calibration import CalibrationRun, calibrate
-        from services.jamming_detector.core import DEFAULT_HORIZON, DEFAULT_TRAIN_WINDOW, DetectorConfig
 
         s, o = self.session, self.opts
-        mvs = sc.CALIBRATION_MVS
-        skip = DetectorConfig(threshold=1.0, period_prior_s=1.0, train_window=DEFAULT_TRAIN_WINDOW,
-                              horizon=DEFAULT_HORIZON).skip
-        overhead = skip + DEFAULT_TRAIN_WINDOW
-        needed = 4 * DEFAULT_HORIZON
         runs = []
-        for p in calibration_plan(mvs, registry_explorer_mv(), needed, overhead):
+        for p in calibration_plan(registry_explorer_mv()):
             if p.lane == 0:         # a freshly filled container per MV (and per fill), as in process
                 s.switch_world(sc.SCENE, material=o.material, seed=o.seed * 100 + p.mv_index + 1000 * p.fill)
             mv, length = p.mv, p.length_m
