@@ -4,9 +4,11 @@ Pure data (dataclasses only). Every number has a source or a stated reason:
 - drag coefficient A of F = A g d H^2: sand 10 728 kg/m^3 is the GRAINS authors' own simulator
   value (1.7 N at 4 cm); the others scale with bulk density and friction, with an excess for
   grains that are large against the 1 cm rod (Albert et al. PRL 1999: drag grows as d_grain/d_rod -> 1).
-- jamming length (precursor length scale at 4 cm depth on Earth): ordered and sized so that the
-  precursor reaches about 20 % of the drag at the paper's median stop distances
-  (sand ~4.2 cm, cat litter ~4.5, cassia seed ~2.7, soybean ~1.3; Fig. 4G).
+- jamming length (precursor length scale at 4 cm depth on Earth): sized so that the GRAINS detector,
+  closed loop at MV* (`grains bench proximity`, CR 1 cm), stops at the paper's median distances
+  (sand ~4.2 cm, cat litter ~4.5, cassia seed ~2.7; Fig. 4G): the paper's detector saw the
+  precursor there in real grains. Soybean keeps 1.1 cm: its gap is set by its noise, not its length.
+  How it was sized, and the 20 %-of-the-drag guess it replaced: docs/sim_vs_dem.md.
 - noise amplitudes: smooth in sand, spiky in soybean (paper text S4, fig. S3).
 - near-field force-chain jam (chain_*): the steep last centimetre of the DEM precursor at 5.5-7 mm
   glass spheres (docs/sim_vs_dem.md), on soybean, the one preset of that grain size.
@@ -48,15 +50,15 @@ class Material:
 MATERIALS: dict[str, Material] = {
     "sand": Material(
         name="sand", grain_d_m=1.0e-3, roughness=1.0, grain_density_kg_m3=2650.0, packing=0.60,
-        drag_coeff_kg_m3=10728.0, jam_length_m=0.026, jam_ratio=2.5,
+        drag_coeff_kg_m3=10728.0, jam_length_m=0.100, jam_ratio=2.5,
         stick_slip_rel=0.08, collision_rel=0.03, heterogeneity_phi=0.008),
     "cat_litter": Material(
         name="cat_litter", grain_d_m=3.5e-3, roughness=0.75, grain_density_kg_m3=2100.0, packing=0.56,
-        drag_coeff_kg_m3=8200.0, jam_length_m=0.028, jam_ratio=2.4,
+        drag_coeff_kg_m3=8200.0, jam_length_m=0.100, jam_ratio=2.4,
         stick_slip_rel=0.09, collision_rel=0.10, heterogeneity_phi=0.008),
     "cassia_seed": Material(
         name="cassia_seed", grain_d_m=3.0e-3, roughness=0.45, grain_density_kg_m3=1300.0, packing=0.62,
-        drag_coeff_kg_m3=6800.0, jam_length_m=0.017, jam_ratio=2.25,
+        drag_coeff_kg_m3=6800.0, jam_length_m=0.030, jam_ratio=2.25,
         stick_slip_rel=0.09, collision_rel=0.12, heterogeneity_phi=0.008),
     "soybean": Material(
         name="soybean", grain_d_m=6.5e-3, roughness=0.2, grain_density_kg_m3=1200.0, packing=0.62,

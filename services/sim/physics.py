@@ -59,6 +59,9 @@ PILE_FEEDBACK_M = 0.0008       # pile height at which its capture rate has doubl
 PILE_MAX_M = 0.022             # the mound spills sideways beyond this height
 PILE_TURN_RAD = 0.6            # turning by this angle sheds ~63 % of the pile
 LATERAL_WEDGE_M = 0.006        # off-axis decay of the failure wedge (Fig. 2G: ~0.5 cm lateral reach)
+# The wedge's reach (McKyes: 1.7-4 x depth for friction angles 30-40 deg) is capped at 2.3 x depth:
+# a long jam length must not load the wedge from the calibration container's walls (>= 9.5 cm away).
+WEDGE_REACH_MAX_DEPTHS = 2.3
 CHAIN_REACH_LENGTHS = 5.0     # the near-field chain term is exactly 0 beyond this many chain lengths
 JAM_RAY_OFFSETS = (-0.018, -0.012, -0.007, -0.0035, 0.0, 0.0035, 0.007, 0.012, 0.018)
 SENSOR_FORCE_CAP_N = 300.0
@@ -86,7 +89,7 @@ def jam_scales(material: Material, g: float, depth_m: float, packing: float) -> 
     """(precursor length scale, wedge reach) of a rake at depth_m under gravity g in a bed of this packing."""
     lam = material.jam_length_m * math.sqrt(g * depth_m / (EARTH_G * REFERENCE_DEPTH_M))
     lam *= math.exp(PACKING_JAM_GAIN * (packing - material.packing))
-    reach = min(max(3.0 * lam, 1.7 * depth_m), 4.0 * depth_m)
+    reach = min(max(3.0 * lam, 1.7 * depth_m), WEDGE_REACH_MAX_DEPTHS * depth_m)
     return lam, reach
 
 

@@ -297,3 +297,20 @@ def test_the_noise_filter_is_scipys_lfilter_bit_for_bit():
             got, got_z = _first_order(b0, pole, x, zi)
             assert np.array_equal(got, want) and np.array_equal(got_z, want_z)
     assert _first_order(1.0, 0.5, np.zeros(0), np.array([0.25]))[1][0] == 0.25
+
+
+@pytest.mark.parametrize("material", ["sand", "cat_litter", "cassia_seed", "soybean"])
+def test_calibration_lanes_never_feel_the_container_walls(material):
+    """Calibration rakes are object-free: the wedge must not reach the sample container's walls from
+    any lane (the lane nearest a wall, full length), or a long jam length would put a wall precursor
+    into every calibration and its thresholds."""
+    from services.sim.physics import simulate_trace
+    from services.sim.scene import load_scene
+    from services.tools.worlds import sim_calibration as sc
+
+    scene = load_scene(sc.SCENE).with_material(material)
+    start = (sc.LANE_X0_M, sc.LANE_Y0_M)
+    tr = simulate_trace(scene, "spiral", start, (start[0] + sc.MAX_LANE_M, start[1]), 0.7, cr=sc.CAL_CR_M,
+                        av=sc.CAL_AV_M, depth_m=sc.CAL_DEPTH_M, seed=3)
+    assert not tr.contact.any()
+    assert float(np.max(tr.jam_intensity)) == 0.0
