@@ -9,9 +9,10 @@ from .presence_map import MapConfig
 from .actions import XY
 
 
-# Expected sensing range per material, m: rod centre to object surface at a GRAINS alarm (MV 0.3,
-# CR 2 cm, AV 1 cm, 4 cm deep; how it was measured: docs/explorer.md). ExplorerConfig.presence_offset_m.
-PRESENCE_OFFSET_M = {"sand": 0.03, "cat_litter": 0.032, "cassia_seed": 0.02, "soybean": 0.013}
+# Expected sensing range per material, m: rod centre to object surface at a GRAINS alarm (the
+# explorer's MV 0.2, CR 2 cm, AV 1 cm, 4 cm deep; how it was measured: docs/explorer.md).
+# ExplorerConfig.presence_offset_m.
+PRESENCE_OFFSET_M = {"sand": 0.053, "cat_litter": 0.049, "cassia_seed": 0.024, "soybean": 0.013}
 
 
 @dataclass(frozen=True)
@@ -58,9 +59,9 @@ class ExplorerConfig:
     confirm_radius_m: float = 0.08      # another alarm this close (m, one object's size) confirms ...
     confirm_angle_deg: float = 20.0     # ... if it approached at least this far from this one's heading
     container: tuple[tuple[float, float], tuple[float, float]] | None = None   # inner walls, m; None = unknown
-    # alarms with the rod this close to a wall may be the wall's (~2 depths): confidence falls from 1
-    # at wall_influence_m to wake_confidence at half of it and below
-    wall_influence_m: float = 0.08
+    # alarms with the rod this close to a wall may be the wall's (the wedge's reach, ~2.3 depths, + the
+    # rod radius): confidence falls from 1 at wall_influence_m to wake_confidence at half of it and below
+    wall_influence_m: float = 0.10
     # Free margin (safety.py): with `container` known, the ground between the search area and the
     # walls moved in by wall_clearance_m (rod centre, m) is assumed object-free. docs/explorer.md.
     free_margin: bool = True

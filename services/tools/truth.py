@@ -16,7 +16,9 @@ import math
 
 import numpy as np
 
-NEAR_OBJECT_M = 0.06     # an alarm within this gap of an object is "near" it (> the longest precursor reach ~4.7 cm)
+# An alarm within this gap of an object is "near" it: just beyond the widest precursor reach, the wedge's
+# 2.3 x depth at 4 cm deep = 9.2 cm (services/sim/physics.py WEDGE_REACH_MAX_DEPTHS; was 6 cm).
+NEAR_OBJECT_M = 0.095
 
 
 def _rod_radius() -> float:
