@@ -110,7 +110,7 @@ def test_fake_rake_sequence_updates_the_map_with_zeros_every_cm_and_a_seven_at_t
     assert not [o for o in obs if o.slide == 1 and o.value == 7.0]
     stop = np.asarray(arm.results[1])
     # the 7 sits past the stop by the sand sensing range, along the heading
-    assert math.dist((sevens[0].x, sevens[0].y), stop) == pytest.approx(0.03, abs=1e-6)
+    assert math.dist((sevens[0].x, sevens[0].y), stop) == pytest.approx(runner.PRESENCE_OFFSET_M["sand"], abs=1e-6)
     assert all(c.mv == 0.3 and c.cr == 0.02 and c.requester == "explorer" for c in arm.commands)
     assert len(arm.commands) >= 3
     # what the arm waited on the explorer, one figure per rake command (the demo reports them)
