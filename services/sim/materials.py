@@ -7,7 +7,8 @@ Pure data (dataclasses only). Every number has a source or a stated reason:
 - jamming length (precursor length scale at 4 cm depth on Earth): sized so that the GRAINS detector,
   closed loop at MV* (`grains bench proximity`, CR 1 cm), stops at the paper's median distances
   (sand ~4.2 cm, cat litter ~4.5, cassia seed ~2.7; Fig. 4G): the paper's detector saw the
-  precursor there in real grains. Soybean keeps 1.1 cm: its gap is set by its noise, not its length.
+  precursor there in real grains (sand and cat litter: 10 cm, longer than the capped 9.2 cm reach,
+  so a near-linear ramp). Soybean keeps 1.1 cm: its gap is set by its noise, not its length.
   How it was sized, and the 20 %-of-the-drag guess it replaced: docs/sim_vs_dem.md.
 - noise amplitudes: smooth in sand, spiky in soybean (paper text S4, fig. S3).
 - near-field force-chain jam (chain_*): the steep last centimetre of the DEM precursor at 5.5-7 mm
