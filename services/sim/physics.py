@@ -17,7 +17,8 @@ Pure library (numpy, scipy; never zenoh). What it models, and why:
   (jam_ratio - 1) * F * P(g) * lateral_weight, P rising exponentially as g closes (Stone et al.
   Nature 2004) with a length scale ~ sqrt(g * depth), longer for denser beds, over a reach of
   3 lengths within McKyes' (1.7-4) x depth, capped at 2.3 x depth (WEDGE_REACH_MAX_DEPTHS). The
-  wedge is narrow: off-axis rays weigh exp(-(offset/0.6 cm)^2), so a straight rake barely senses an object beside it while a spiral turns its wedge through 360 deg.
+  wedge is narrow: off-axis rays weigh exp(-(offset/0.6 cm)^2), so a straight rake barely senses an
+  object beside it while a spiral turns its wedge through 360 deg.
   Materials with `chain_ratio` > 0 add the abrupt near-field jam of force chains that the LIGGGHTS
   set shows for 5.5-7 mm grains (4-7 x the drag in the last 0.5 cm, onset 1-1.5 cm: docs/sim_vs_dem.md):
   chain_ratio * F * C(g), C exponential in g with length chain_length_m, exactly 0 beyond
