@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 # An alarm within this gap of an object is "near" it: just beyond the widest precursor reach, the wedge's
-# 2.3 x depth at 4 cm deep = 9.2 cm (services/sim/physics.py WEDGE_REACH_MAX_DEPTHS; was 6 cm).
+# 2.3 x depth at 4 cm deep = 9.2 cm (services/sim/physics.py WEDGE_REACH_MAX_DEPTHS).
 NEAR_OBJECT_M = 0.095
 
 

@@ -15,8 +15,9 @@ import math
 
 import numpy as np
 
+from services.tools.bench.proximity_sweep import PAPER_RANGE_CM as PAPER_MEDIAN_CM   # Fig. 4G medians
+
 GRID = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0, 1.3, 1.6, 2.0, 3.0)
-PAPER_MEDIAN_CM = {"sand": 4.2, "cat_litter": 4.5, "cassia_seed": 2.7, "soybean": 1.3}   # physics notes, Fig. 4G
 BEDS = (11, 12, 13)
 LENGTH_M = 0.30
 
