@@ -37,7 +37,6 @@ import math
 from typing import Literal
 
 import numpy as np
-from scipy.stats import norm
 
 from .safety import SafetyPolicy
 from .actions import Action, Done, Rake, RakeOutcome, XY
@@ -63,6 +62,7 @@ class Explorer(_Planner):
     # -- goals --------------------------------------------------------------------------------
     def ei_grid(self) -> np.ndarray:
         """Eq. S10 on the cached grids (same formula bayes_opt maximises), for fallback goals."""
+        from scipy.stats import norm   # loaded by the map's first update already (bayes_opt)
         std = np.sqrt(np.maximum(self.map.var, 1e-12))
         a = self.map.mean - self.map.y_max - self.config.map.xi
         z = a / std

@@ -16,9 +16,7 @@ Pure library (numpy, scipy.ndimage, contourpy, matplotlib.path).
 """
 from __future__ import annotations
 
-import contourpy
 import numpy as np
-from matplotlib.path import Path
 from scipy import ndimage
 
 from .presence_map import PRESENCE, GridSpec
@@ -41,6 +39,7 @@ def components(mask: np.ndarray) -> list[np.ndarray]:
 
 def mask_polygon(mask: np.ndarray, grid: GridSpec) -> np.ndarray:
     """Outer boundary of a single-component mask as a closed (N, 2) polygon in metres."""
+    import contourpy   # with matplotlib: half a second of imports, paid by the first outline
     padded = np.pad(np.asarray(mask, dtype=float), 1)
     xs = grid.x0 + grid.dx * np.arange(-1, grid.nx + 1)
     ys = grid.y0 + grid.dx * np.arange(-1, grid.ny + 1)
@@ -57,6 +56,7 @@ def outlines(mean: np.ndarray, grid: GridSpec, fraction: float = OUTLINE_FRACTIO
 
 def rasterize(shapes, grid: GridSpec) -> np.ndarray:
     """Truth mask on the grid: cells whose centre lies in any shape (polygon array or Circle)."""
+    from matplotlib.path import Path
     pts = grid.points()
     inside = np.zeros(len(pts), dtype=bool)
     for shape in shapes:

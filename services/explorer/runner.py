@@ -250,6 +250,9 @@ class ExplorerRunner:
     def explore(self, cmd: ExploreCommand) -> None:
         self.counters["explorations"] += 1
         self.explorer = self.last_map = self.world = None
+        # the GP's libraries load with the first exploration, not at start (a graph that never
+        # explores never pays their 3 s), and before the first slide's planning clock starts
+        from services.explorer import gp_backend  # noqa: F401
         try:
             self._wait_armed()
             self.explorer = ex = build_explorer(cmd, self.settings, self.calibration)

@@ -171,10 +171,10 @@ def test_the_bench_empty_sandbox_is_the_sandbox_without_its_brick():
 
 
 def test_bulk_registration_fills_bayes_opt_as_one_register_per_point():
-    """PresenceMap.update registers its observations in one go (presence_map._register_all): the
+    """PresenceMap.update registers its observations in one go (gp_backend.register_all): the
     optimiser must end up as bayes_opt's own register() leaves it (points outside the bounds and
     a duplicate included), with the same suggestion and predictions."""
-    from services.explorer.presence_map import _register_all
+    from services.explorer.gp_backend import register_all
 
     m = PresenceMap(BOUNDS, MapConfig())
     rng = np.random.default_rng(1)
@@ -186,7 +186,7 @@ def test_bulk_registration_fills_bayes_opt_as_one_register_per_point():
         warnings.simplefilter("ignore")
         for (px, py), t in zip(pts, y):
             one.register(params={"x": px, "y": py}, target=float(t))
-        _register_all(bulk, pts, y)
+        register_all(bulk, pts, y)
         s1, s2 = one.suggest(), bulk.suggest()
     assert np.array_equal(one._space.params, bulk._space.params)
     assert np.array_equal(one._space.target, bulk._space.target)
@@ -200,12 +200,12 @@ def test_bulk_registration_fills_bayes_opt_as_one_register_per_point():
 
 
 def test_the_lean_gp_predicts_the_floats_sklearn_does():
-    """presence_map._LeanGPR skips sklearn's input validation for plain float arrays: its mean and
+    """gp_backend.LeanGPR skips sklearn's input validation for plain float arrays: its mean and
     std must be sklearn's own, bit for bit, for one point (bayes_opt's L-BFGS-B), many and the grid;
     anything else (lists, return_cov) is sklearn's path."""
     from sklearn.gaussian_process import GaussianProcessRegressor
 
-    from services.explorer.presence_map import _LeanGPR, _register_all
+    from services.explorer.gp_backend import LeanGPR, register_all
 
     m = PresenceMap(BOUNDS, MapConfig())
     rng = np.random.default_rng(2)
@@ -215,10 +215,10 @@ def test_the_lean_gp_predicts_the_floats_sklearn_does():
     import warnings
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        _register_all(bo, pts, y)
+        register_all(bo, pts, y)
         bo.suggest()
     gp = bo._gp
-    assert isinstance(gp, _LeanGPR)
+    assert isinstance(gp, LeanGPR)
     for q in (rng.uniform(0, 0.3, (1, 2)), rng.uniform(-0.1, 0.4, (7, 2)), m.grid.points()):
         lean, sk = gp.predict(q, return_std=True), GaussianProcessRegressor.predict(gp, q, return_std=True)
         assert np.array_equal(lean[0], sk[0]) and np.array_equal(lean[1], sk[1])
