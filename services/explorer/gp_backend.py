@@ -11,6 +11,7 @@ from bayes_opt import BayesianOptimization, acquisition
 from bayes_opt.parameter import FloatParameter
 from scipy.linalg import solve_triangular
 from scipy.spatial.distance import cdist
+from scipy.special import ndtr
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Product, Sum, WhiteKernel
 
@@ -20,7 +21,7 @@ def optimizer(c, bounds, random_state: int) -> BayesianOptimization:
     (xmin, xmax), (ymin, ymax) = bounds
     bo = BayesianOptimization(
         f=None, pbounds={"x": (xmin, xmax), "y": (ymin, ymax)},
-        acquisition_function=acquisition.ExpectedImprovement(xi=c.xi),
+        acquisition_function=LeanExpectedImprovement(xi=c.xi),
         allow_duplicate_points=True, random_state=random_state, verbose=0)
     kernel = (ConstantKernel(c.signal_var, constant_value_bounds="fixed")
               * RBF(c.length_scale_m, length_scale_bounds="fixed")
@@ -33,6 +34,23 @@ def optimizer(c, bounds, random_state: int) -> BayesianOptimization:
         configs = getattr(getattr(bo, "_space", None), "_params_config", None) or {}
         bo._gp.identity_transform = bool(configs) and all(type(p) is FloatParameter for p in configs.values())
     return bo
+
+
+_NORM_PDF_C = np.sqrt(2 * np.pi)       # as scipy.stats' _norm_pdf
+
+
+class LeanExpectedImprovement(acquisition.ExpectedImprovement):
+    """bayes_opt's expected improvement, with the standard normal's cdf and pdf as scipy.stats
+    computes them (ndtr; exp(-z^2 / 2) / sqrt(2 pi)) but without its distribution machinery. The
+    L-BFGS-B search calls it one point at a time; norm.cdf + norm.pdf cost ~100-280 us per call
+    there, against ~6 us. Same floats (test_explorer_map compares the two)."""
+
+    def base_acq(self, mean, std):
+        if self.y_max is None:
+            return super().base_acq(mean, std)     # bayes_opt's own error
+        a = mean - self.y_max - self.xi
+        z = a / std
+        return a * ndtr(z) + std * (np.exp(-z ** 2 / 2.0) / _NORM_PDF_C)
 
 
 class LeanGPR(GaussianProcessRegressor):

@@ -232,3 +232,24 @@ def test_the_lean_gp_predicts_the_floats_sklearn_does():
     q = rng.uniform(0, 0.3, (5, 2))
     lean, sk = gp.predict(q, return_std=True), GaussianProcessRegressor.predict(gp, q, return_std=True)
     assert np.array_equal(lean[0], sk[0]) and np.array_equal(lean[1], sk[1])
+
+
+def test_the_lean_expected_improvement_is_bayes_opts_to_the_bit():
+    """gp_backend.LeanExpectedImprovement computes EI without scipy.stats' norm objects (the L-BFGS-B
+    search calls it one point at a time); its floats must be bayes_opt's own, zero and infinite
+    z included (a zero std at a training point)."""
+    from bayes_opt import acquisition
+
+    from services.explorer.gp_backend import LeanExpectedImprovement
+
+    rng = np.random.default_rng(5)
+    mean = np.concatenate([rng.normal(0, 4, 500), [0.0, 7.1, -3.0, 7.1]])
+    std = np.concatenate([rng.uniform(0, 4, 500), [0.0, 0.0, 0.0, 1e-300]])
+    lean, ref = LeanExpectedImprovement(xi=0.1), acquisition.ExpectedImprovement(xi=0.1)
+    lean.y_max = ref.y_max = 7.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a, b = lean.base_acq(mean, std), ref.base_acq(mean, std)
+        one_a, one_b = lean.base_acq(mean[:1], std[:1]), ref.base_acq(mean[:1], std[:1])
+    assert np.array_equal(a, b, equal_nan=True) and np.array_equal(one_a, one_b)
+    with pytest.raises(ValueError):
+        LeanExpectedImprovement(xi=0.1).base_acq(mean, std)    # y_max unset: bayes_opt's own error
