@@ -247,7 +247,7 @@ def test_the_lean_expected_improvement_is_bayes_opts_to_the_bit():
     std = np.concatenate([rng.uniform(0, 4, 500), [0.0, 0.0, 0.0, 1e-300]])
     lean, ref = LeanExpectedImprovement(xi=0.1), acquisition.ExpectedImprovement(xi=0.1)
     lean.y_max = ref.y_max = 7.0
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         a, b = lean.base_acq(mean, std), ref.base_acq(mean, std)
         one_a, one_b = lean.base_acq(mean[:1], std[:1]), ref.base_acq(mean[:1], std[:1])
     assert np.array_equal(a, b, equal_nan=True) and np.array_equal(one_a, one_b)
