@@ -9,7 +9,7 @@ as its flow-controlled consumers keep up: the sim/wall ratio while raking is the
 sustainable speed with zero lost samples, and the loss counters the services keep say whether
 anything was lost. Each window also counts the messages per key per sim second on the rover router,
 and each run reports the load average at its start and end (CPU seconds and the max speed move
-with the load of a shared machine).
+with the load of a shared machine), and the wall and CPU seconds the graph took to arm (start-up).
 """
 from __future__ import annotations
 
@@ -102,6 +102,10 @@ def _run_graph(speed: float, idle_s: float, rake_s: float, goal=RAKE_GOAL) -> di
                           name="bench_graph") as s:
             s.wait_graph_armed(graph)
             out["startup_wall_s"] = round(time.monotonic() - t_start, 1)
+            # what each process spent getting there (imports, sessions, the detector's calibration)
+            spent = _snapshot(graph)
+            out["startup_cpu_s"] = {k: round(v, 2) for k, v in sorted(spent.items(), key=lambda kv: -kv[1])}
+            out["startup_cpu_total_s"] = round(sum(spent.values()), 2)
             out["idle"] = _measure(graph, s, idle_s, wall_limit_s=idle_s * 3 + 30)
             before = _losses(s)
             s._rake_seq += 1
@@ -149,4 +153,6 @@ def bench_graph(args) -> dict:
         res[f"rake_sim_per_wall_{tag}"] = r["rake"]["sim_per_wall"]
         res[f"load_avg_1m_{tag}"] = [r["load_avg_1m_at_start"], r.get("load_avg_1m_at_end")]
         res[f"lost_during_rake_{tag}"] = sum(r["lost_during_rake"].values())
+        res[f"startup_wall_s_{tag}"] = r["startup_wall_s"]
+        res[f"startup_cpu_total_s_{tag}"] = r["startup_cpu_total_s"]
     return res
