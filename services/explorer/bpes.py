@@ -61,12 +61,10 @@ class Explorer(_Planner):
 
     # -- goals --------------------------------------------------------------------------------
     def ei_grid(self) -> np.ndarray:
-        """Eq. S10 on the cached grids (same formula bayes_opt maximises), for fallback goals."""
-        from scipy.stats import norm   # loaded by the map's first update already (bayes_opt)
+        """Eq. S10 on the cached grids (the formula bayes_opt maximises), for fallback goals."""
+        from .gp_backend import expected_improvement   # loaded by the map's first update already
         std = np.sqrt(np.maximum(self.map.var, 1e-12))
-        a = self.map.mean - self.map.y_max - self.config.map.xi
-        z = a / std
-        return a * norm.cdf(z) + std * norm.pdf(z)
+        return expected_improvement(self.map.mean, std, self.map.y_max, self.config.map.xi)
 
     def _goal_from(self, start: XY, blind_rule: bool = True) -> tuple[XY | None, float]:
         """(goal, score) for a rake from start: the BO suggestion if the safety clip keeps at least

@@ -1,8 +1,8 @@
 """The presence map's GP and EI search: bayes_opt 3.x over scikit-learn (presence_map.PresenceMap).
 
 A module of its own because bayes_opt, sklearn and scipy.stats take about 3 s of CPU to import: the
-explorer service imports it with its first map update, not at start (every graph that never explores
-pays nothing).
+explorer's runner imports it when an exploration starts, not at start-up (a graph that never explores
+pays nothing), and PresenceMap when it first updates.
 """
 from __future__ import annotations
 
@@ -39,6 +39,15 @@ def optimizer(c, bounds, random_state: int) -> BayesianOptimization:
 _NORM_PDF_C = np.sqrt(2 * np.pi)       # as scipy.stats' _norm_pdf
 
 
+def expected_improvement(mean, std, y_max: float, xi: float):
+    """Eq. S10, as bayes_opt's ExpectedImprovement computes it: a * Phi(z) + std * phi(z), a = mean -
+    y_max - xi, z = a / std, with Phi and phi the floats scipy.stats' norm gives (ndtr, and
+    exp(-z^2 / 2) / sqrt(2 pi)) without its distribution machinery."""
+    a = mean - y_max - xi
+    z = a / std
+    return a * ndtr(z) + std * (np.exp(-z ** 2 / 2.0) / _NORM_PDF_C)
+
+
 class LeanExpectedImprovement(acquisition.ExpectedImprovement):
     """bayes_opt's expected improvement, with the standard normal's cdf and pdf as scipy.stats
     computes them (ndtr; exp(-z^2 / 2) / sqrt(2 pi)) but without its distribution machinery. The
@@ -48,9 +57,7 @@ class LeanExpectedImprovement(acquisition.ExpectedImprovement):
     def base_acq(self, mean, std):
         if self.y_max is None:
             return super().base_acq(mean, std)     # bayes_opt's own error
-        a = mean - self.y_max - self.xi
-        z = a / std
-        return a * ndtr(z) + std * (np.exp(-z ** 2 / 2.0) / _NORM_PDF_C)
+        return expected_improvement(mean, std, self.y_max, self.xi)
 
 
 class LeanGPR(GaussianProcessRegressor):
