@@ -16,7 +16,11 @@ import json
 import os
 import time
 
-import numpy as np
+# One BLAS thread, as the grains CLI and every service run: the GP's sums round differently with two,
+# and a recording made so (`python -m` here) replayed 1.6e-9 m apart under the CLI and the suite.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402 (after the BLAS setting)
 
 TOL = 1e-9
 GOLDEN_DIR = os.path.normpath(os.path.join(os.path.dirname(__file__), "..", "..", "..", "tests", "data", "explorer_golden"))
