@@ -12,7 +12,7 @@ from .actions import XY
 # Expected sensing range per material, m: rod centre to object surface at a GRAINS alarm (the
 # explorer's MV 0.2, CR 2 cm, AV 1 cm, 4 cm deep; how it was measured: docs/explorer.md).
 # ExplorerConfig.presence_offset_m.
-PRESENCE_OFFSET_M = {"sand": 0.053, "cat_litter": 0.049, "cassia_seed": 0.024, "soybean": 0.013}
+PRESENCE_OFFSET_M = {"sand": 0.053, "cat_litter": 0.049, "cassia_seed": 0.024, "soybean": 0.028}
 
 
 @dataclass(frozen=True)

@@ -6,9 +6,10 @@ Pure data (dataclasses only). Every number has a source or a stated reason:
   grains that are large against the 1 cm rod (Albert et al. PRL 1999: drag grows as d_grain/d_rod -> 1).
 - jamming length (precursor length scale at 4 cm depth on Earth): sized so that the GRAINS detector,
   closed loop at MV* (`grains bench proximity`, CR 1 cm), stops at the paper's median distances
-  (sand ~4.2 cm, cat litter ~4.5, cassia seed ~2.7; Fig. 4G): the paper's detector saw the
-  precursor there in real grains (sand and cat litter: 10 cm, longer than the capped 9.2 cm reach,
-  so a near-linear ramp). Soybean keeps 1.1 cm: its gap is set by its noise, not its length.
+  (sand ~4.2 cm, cat litter ~4.5, cassia seed ~2.7, soybean ~1.3; Fig. 4G): the paper's detector
+  saw the precursor there in real grains (sand and cat litter: 10 cm, longer than the capped 9.2 cm
+  reach, so a near-linear ramp). Soybean's spiky noise also needs a higher jam ratio (4.0): at 2.0,
+  an excess of 1 x the drag at contact, no length reached the paper's distance.
   How it was sized, and the 20 %-of-the-drag guess it replaced: docs/sim_vs_dem.md.
 - noise amplitudes: smooth in sand, spiky in soybean (paper text S4, fig. S3).
 - near-field force-chain jam (chain_*): the steep last centimetre of the DEM precursor at 5.5-7 mm
@@ -63,7 +64,7 @@ MATERIALS: dict[str, Material] = {
         stick_slip_rel=0.09, collision_rel=0.12, heterogeneity_phi=0.008),
     "soybean": Material(
         name="soybean", grain_d_m=6.5e-3, roughness=0.2, grain_density_kg_m3=1200.0, packing=0.62,
-        drag_coeff_kg_m3=6200.0, jam_length_m=0.011, jam_ratio=2.0,
+        drag_coeff_kg_m3=6200.0, jam_length_m=0.025, jam_ratio=4.0,
         stick_slip_rel=0.14, collision_rel=0.40, heterogeneity_phi=0.008,
         chain_ratio=12.0, chain_length_m=0.0015),
 }
