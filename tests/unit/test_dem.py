@@ -188,3 +188,30 @@ def test_every_free_rake_of_a_group_pours_its_own_bed():
         if "_free" in name:
             beds.setdefault(group, set()).add(tuple(_seeds(scene.seed)))
     assert all(len(b) == 15 for b in beds.values())
+
+
+def test_bearing_table_bins_by_where_the_object_lies_against_the_motion():
+    from services.tools.dem.bearing import bearing_table
+
+    n = 40
+    x = np.linspace(0.0, 0.039, n)            # moving +x at 1 mm per sample
+    y = np.zeros(n)
+    gap = np.full(n, 0.007)                   # always in the 0.5-1 cm bin
+    ref = np.ones(4)
+    ahead = (x, y, np.full(n, 2.0), gap, 1.0, 0.0)       # object dead ahead: bearing 0
+    beside = (x, y, np.full(n, 3.0), gap, 0.02, 1.0)     # to the left: bearing ~90 and up
+    out = bearing_table([ahead, beside], ref, first=0, period=4.0)
+    mid = out["ratio"][1]
+    assert mid[0] == 2.0 and out["samples"][1][0] == n - 4
+    assert mid[1] is None and out["ratio"][0] == [None] * 4   # no sample there
+    assert out["samples"][1][2] + out["samples"][1][3] == n - 4
+
+
+def test_bearing_table_stops_at_contact():
+    from services.tools.dem.bearing import bearing_table
+
+    n = 20
+    x, y = np.linspace(0.0, 0.019, n), np.zeros(n)
+    gap = np.r_[np.full(10, 0.007), np.full(10, -0.001)]
+    out = bearing_table([(x, y, np.ones(n), gap, 1.0, 0.0)], np.ones(4), first=0, period=4.0)
+    assert out["samples"][1][0] == 8          # samples 2..9: before the contact at 10, after the first 2
