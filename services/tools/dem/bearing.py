@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.tools.dem.sim_compare import FS, _sim_scene, phase_reference
+from services.tools.dem.sim_compare import FS, _sim_scene, manifest_groups, phase_reference
 from shared.trajectory import period_prior_samples
 
 BEARING_BINS_DEG = ((0, 30), (30, 60), (60, 90), (90, 181))
@@ -24,7 +24,7 @@ GAP_BINS_M = ((0.0, 0.005), (0.005, 0.01), (0.01, 0.02))
 
 def bearing_table(traces, ref: np.ndarray, first: int, period: float) -> dict:
     """traces: (x, y, f_xy, gap, object_x, object_y) arrays of object rakes. Ratio and sample count per
-    [gap bin][bearing bin] (NaN where no sample)."""
+    [gap bin][bearing bin] (ratio None where no sample)."""
     shape = (len(GAP_BINS_M), len(BEARING_BINS_DEG))
     num, den, cnt = np.zeros(shape), np.zeros(shape), np.zeros(shape, dtype=int)
     for x, y, f, gap, ox, oy in traces:
@@ -54,11 +54,7 @@ def compare_bearing(directory, materials=("soybean",), progress=None) -> dict:
     from services.tools.dem.run import read_dem_csv
 
     d = Path(directory)
-    man = json.loads((d / "manifest.json").read_text())
-    groups: dict[str, list[str]] = {}
-    for name, info in man["traces"].items():
-        info["name"] = name
-        groups.setdefault(info["group"], []).append(name)
+    man, groups = manifest_groups(d)
 
     def sim(n: str, mat: str, seed: int):
         scene, start, length = _sim_scene(man["traces"][n], mat)

@@ -144,15 +144,21 @@ def _figures(free: list[np.ndarray], objs: list[tuple[np.ndarray, np.ndarray]], 
     return {**drag_and_noise([(f, first, period) for f in free]), **onset(objs, ref, first, period)}
 
 
-def compare(directory, materials=MATERIALS, progress=None) -> dict:
-    from services.tools.dem.run import read_dem_csv
-
-    d = Path(directory)
-    man = json.loads((d / "manifest.json").read_text())
+def manifest_groups(directory) -> tuple[dict, dict[str, list[str]]]:
+    """(the set's manifest, each trace's info given its "name"; group -> trace names)."""
+    man = json.loads((Path(directory) / "manifest.json").read_text())
     groups: dict[str, list[str]] = {}
     for name, info in man["traces"].items():
         info["name"] = name
         groups.setdefault(info["group"], []).append(name)
+    return man, groups
+
+
+def compare(directory, materials=MATERIALS, progress=None) -> dict:
+    from services.tools.dem.run import read_dem_csv
+
+    d = Path(directory)
+    man, groups = manifest_groups(d)
     out = {}
     for g, names in sorted(groups.items()):
         free = [n for n in names if man["traces"][n]["role"] != "object"]
