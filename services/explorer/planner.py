@@ -103,7 +103,9 @@ class _Planner:
         self.map.add_raked_path(samples)
         if outcome.alarm:
             self.wake_alarm.append(bool(wake))
-            self.map.add_presence(self.presence_point(action, outcome), self.alarm_confidence(outcome, bool(wake)))
+            presence = self.presence_point(action, outcome)
+            self.map.add_presence(presence, self.alarm_confidence(outcome, bool(wake)))
+            self.safety.add_capsule(outcome.stop_xy, presence)
             u = outcome.heading if outcome.heading is not None else np.subtract(action.goal, action.start)
             n = max(float(np.hypot(*u)), 1e-12)
             self.alarm_headings.append((float(u[0] / n), float(u[1] / n)))

@@ -16,7 +16,9 @@ Rule (onboard autonomy must never hit what it looks for):
   CR beside the axis, or the line itself) is still below the likely threshold and inside the
   search area. The search area is kept away from the container walls on purpose (text S8: the
   walls load the failure wedge like an object), so a band leaving it counts as a likely region:
-  the rod stays where an alarm means an object. A rake starting in
+  the rod stays where an alarm means an object. Every alarm's segment from its stop to its
+  presence point (the sensed surface) counts as likely for rakes within `alarm_capsule_m`, whatever
+  the mean there (docs/explorer.md, "Alarm capsules"). A rake starting in
   a likely region (right after an alarm) is allowed only if it leaves it within sensing_radius of
   travel. Rakes shorter than `min_rake_m` after clipping are denied.
 - Blind stretch: the GRAINS detector scores nothing before its first training window is full
@@ -93,6 +95,12 @@ class SafetyPolicy:
     av: float = 0.01                 # spiral advance per turn (the blind rod path)
     free_frame: tuple[tuple[float, float], tuple[float, float]] | None = None
     shadows: list[Shadow] = field(default_factory=list)
+    # Where an alarm put the object (the stop -> its presence point, along the heading at the stop)
+    # stays likely for rakes within this radius (m), whatever the map's mean says there: the rake's
+    # own zeros behind the stop pull the mean down, and a later band from another side passed the
+    # stop a few mm off and hit (cassia bench). 0 turns it off.
+    alarm_capsule_m: float = 0.01
+    capsules: list[tuple[tuple[float, float], tuple[float, float]]] = field(default_factory=list)
 
     # -- per-update precomputation --------------------------------------------------------------
     def refresh(self, pmap: PresenceMap, rake_mean: np.ndarray | None = None) -> None:
@@ -103,7 +111,7 @@ class SafetyPolicy:
         self._near_likely = ndimage.binary_dilation(likely, structure=_disc(self.sensing_radius, pmap.grid.dx))
         if rake_mean is not None:
             likely = ndimage.binary_fill_holes(np.asarray(rake_mean) > self.likely_fraction * PRESENCE)
-        self._likely = likely
+        self._likely = likely | self._capsule_mask(pmap.grid)
         raked = pmap.raked_points
         self._raked_tree = cKDTree(raked) if len(raked) else None
         self._update_raked_raster(pmap)
@@ -172,6 +180,23 @@ class SafetyPolicy:
     @property
     def likely_mask(self) -> np.ndarray:
         return self._likely
+
+    def add_capsule(self, stop, presence) -> None:
+        """Keep the segment stop -> presence point (and alarm_capsule_m around it) likely for rakes."""
+        self.capsules.append(((float(stop[0]), float(stop[1])), (float(presence[0]), float(presence[1]))))
+
+    def _capsule_mask(self, grid) -> np.ndarray:
+        mask = np.zeros((grid.ny, grid.nx), dtype=bool)
+        if self.alarm_capsule_m <= 0 or not self.capsules:
+            return mask
+        pts = grid.points()
+        for a, b in self.capsules:
+            a, b = np.asarray(a), np.asarray(b)
+            d = b - a
+            t = np.clip(((pts - a) @ d) / max(float(d @ d), 1e-18), 0.0, 1.0)
+            near = np.hypot(*(pts - (a + t[:, None] * d)).T) <= self.alarm_capsule_m
+            mask |= near.reshape(grid.ny, grid.nx)
+        return mask
 
     def add_shadow(self, xp, u) -> None:
         u = np.asarray(u, dtype=float)

@@ -247,3 +247,28 @@ def test_explorer_restarts_from_the_free_margin_towards_unexplored_ground():
 def _towards(a, b, d):
     u = np.subtract(b, a) / math.dist(a, b)
     return (float(a[0] + d * u[0]), float(a[1] + d * u[1]))
+
+
+def test_an_alarm_keeps_its_stop_to_presence_segment_likely_for_rakes_whatever_the_mean():
+    # a map whose mean is low at the stop (here: zeros only, as the rake's own zeros and others' can
+    # make it); the capsule alone must keep the stop -> presence segment out of every rake's band
+    m = PresenceMap(BOUNDS, MapConfig(max_zero_obs=300))
+    g = np.stack(np.meshgrid(np.arange(0.0, 0.41, 0.02), np.arange(0.0, 0.41, 0.02)), -1).reshape(-1, 2)
+    m.add_absence(g)
+    m.update()
+    s = policy(m)
+    j, i = m.grid.index_of((0.2, 0.2))
+    assert not s.likely_mask[j[0], i[0]]                 # the mean alone: the stop looks free
+    crossing = s.clip_rake((0.2, 0.02), (0.2, 0.38), "linear")
+    assert crossing == (0.2, 0.38)                        # a rake straight across the stop passes
+    s.add_capsule((0.2, 0.2), (0.224, 0.2))
+    s.refresh(m)
+    assert s.likely_mask[j[0], i[0]]
+    assert s.likely_mask[m.grid.index_of((0.212, 0.208))][0]   # within 1 cm of the segment
+    assert not s.likely_mask[m.grid.index_of((0.212, 0.215))][0]
+    clipped = s.clip_rake((0.2, 0.02), (0.2, 0.38), "linear")
+    assert clipped is not None and clipped[1] < 0.2 - s.alarm_capsule_m + 1e-9
+    off = policy(m, alarm_capsule_m=0.0)
+    off.capsules.append(((0.2, 0.2), (0.224, 0.2)))
+    off.refresh(m)
+    assert off.clip_rake((0.2, 0.02), (0.2, 0.38), "linear") == (0.2, 0.38)

@@ -124,13 +124,21 @@ def test_no_unsafe_command_is_ever_published():
     svc = service(net)
     checker = net.bus("checker")
 
+    arm = None
+
     def check(cmd, _key):   # at the moment it is published, the map the explorer holds must admit it
         ex = svc.core.explorer
         from services.explorer.workflow import Rake
-        seen.append(runner.check_safe(ex, Rake(tuple(cmd.start), tuple(cmd.goal), cmd.kind,
-                                             penetrate_at=tuple(cmd.start))) == "")
+        action = ex._pending
+        same = isinstance(action, Rake) and tuple(cmd.start) == action.start and tuple(cmd.goal) == action.goal
+        # a fresh penetration is checked where it goes in; a continuation starts where the rod already
+        # is (the last rake's reported stop), known free, as the runner's own re-check assumes
+        pen = action.penetrate_at if same else tuple(cmd.start)
+        where = pen is not None or bool(arm.results and tuple(cmd.start) == arm.results[-1])
+        seen.append(same and where and runner.check_safe(ex, Rake(tuple(cmd.start), tuple(cmd.goal), cmd.kind,
+                                                                  penetrate_at=pen)) == "")
     checker.subscribe("rake_cmd", check)
-    FakeArm(net, alarm_on={0, 2})
+    arm = FakeArm(net, alarm_on={0, 2})
     explore(net, svc, slides=5)
     assert seen and all(seen)
 
