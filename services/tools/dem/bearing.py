@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.tools.dem.sim_compare import FS, _sim_scene, manifest_groups, phase_reference
+from services.tools.dem.sim_compare import FS, dem_object_xy, manifest_groups, phase_reference, simulate_twin
 from shared.trajectory import period_prior_samples
 
 BEARING_BINS_DEG = ((0, 30), (30, 60), (60, 90), (90, 181))
@@ -50,39 +50,28 @@ def bearing_table(traces, ref: np.ndarray, first: int, period: float) -> dict:
 
 
 def compare_bearing(directory, materials=("soybean",), progress=None) -> dict:
-    from services.sim import simulate_trace
     from services.tools.dem.run import read_dem_csv
 
     d = Path(directory)
     man, groups = manifest_groups(d)
-
-    def sim(n: str, mat: str, seed: int):
-        scene, start, length = _sim_scene(man["traces"][n], mat)
-        s = man["traces"][n]["scene"]
-        tr = simulate_trace(scene, "spiral", start, (start[0] + length, start[1]), s["mv"], cr=s["cr"], av=s["av"],
-                            depth_m=s["depth_m"], seed=seed, fs=FS)
-        return tr, scene
+    info = man["traces"]
 
     out = {}
     for g, names in sorted(groups.items()):
-        free = [n for n in names if man["traces"][n]["role"] != "object"]
-        objs = [n for n in names if man["traces"][n]["role"] == "object"]
-        sc = man["traces"][names[0]]["scene"]
+        free = [n for n in names if info[n]["role"] != "object"]
+        objs = [n for n in names if info[n]["role"] == "object"]
+        sc = info[names[0]]["scene"]
         period = period_prior_samples(sc["cr"], sc["av"], sc["mv"], FS)
         first = int(round(period))
-        dem = {n: read_dem_csv(d / man["traces"][n]["file"]) for n in names}
-        rows = []
-        for n in objs:
-            s = man["traces"][n]["scene"]
-            x0, y0 = s["start_xy_m"]
-            t = dem[n]
-            rows.append((t.x_m, t.y_m, t.f_xy_N, t.dist_m, x0 + s["obj"]["along_m"], y0 + s["cr"] + s["obj"]["offset_m"]))
+        dem = {n: read_dem_csv(d / info[n]["file"]) for n in names}
+        rows = [(dem[n].x_m, dem[n].y_m, dem[n].f_xy_N, dem[n].dist_m, *dem_object_xy(info[n])) for n in objs]
         out[g] = {"dem": bearing_table(rows, phase_reference([dem[n].f_xy_N for n in free], first, period), first, period)}
         for mat in materials:   # the seeds of sim_compare: the same twins
-            ref = phase_reference([sim(n, mat, 500 + k)[0].f_xy_N for k, n in enumerate(free)], first, period)
+            ref = phase_reference([simulate_twin(info[n], mat, 500 + k)[0].f_xy_N for k, n in enumerate(free)],
+                                  first, period)
             rows = []
             for k, n in enumerate(objs):
-                tr, scene = sim(n, mat, 700 + k)
+                tr, scene = simulate_twin(info[n], mat, 700 + k)
                 rows.append((tr.x_m, tr.y_m, tr.f_xy_N, tr.gap_m, scene.objects[0].x, scene.objects[0].y))
             out[g][mat] = bearing_table(rows, ref, first, period)
             if progress:

@@ -37,6 +37,13 @@ SHIFT_M = 0.15
 FS = 62.5
 
 
+def dem_object_xy(info: dict) -> tuple[float, float]:
+    """The axis of the DEM rake's cylinder, in the DEM's frame (its x_m / y_m columns)."""
+    sc = info["scene"]
+    x0, y0 = sc["start_xy_m"]
+    return x0 + sc["obj"]["along_m"], y0 + sc["cr"] + sc["obj"]["offset_m"]
+
+
 def _sim_scene(info: dict, material: str):
     from services.sim.scene import scene_from_dict
 
@@ -45,9 +52,9 @@ def _sim_scene(info: dict, material: str):
     objs = []
     if sc.get("obj"):
         o = sc["obj"]
-        objs.append({"type": "cylinder", "name": "dem_cylinder", "x": x0 + SHIFT_M + o["along_m"],
-                     "y": y0 + SHIFT_M + sc["cr"] + o["offset_m"], "radius": o["diameter_m"] / 2,
-                     "top_depth_m": o["top_below_surface_m"]})
+        ox, oy = dem_object_xy(info)
+        objs.append({"type": "cylinder", "name": "dem_cylinder", "x": ox + SHIFT_M, "y": oy + SHIFT_M,
+                     "radius": o["diameter_m"] / 2, "top_depth_m": o["top_below_surface_m"]})
     length = sc["revolutions"] * sc["av"]
     return scene_from_dict({"name": f"dem_{info['name']}", "material": material, "packing": None,
                             "bed": {"x_min": 0.0, "x_max": x0 + 2 * SHIFT_M + length + 0.1,
@@ -55,14 +62,20 @@ def _sim_scene(info: dict, material: str):
                             "objects": objs, "rakes": []}), (x0 + SHIFT_M, y0 + SHIFT_M), length
 
 
-def simulate_like(info: dict, material: str, seed: int):
-    """(t, f_xy, gap) of the simulator on the DEM rake's geometry."""
+def simulate_twin(info: dict, material: str, seed: int):
+    """(the simulator's Trace, its scene) of the DEM rake's geometry."""
     from services.sim import simulate_trace
 
     scene, start, length = _sim_scene(info, material)
     sc = info["scene"]
     tr = simulate_trace(scene, "spiral", start, (start[0] + length, start[1]), sc["mv"], cr=sc["cr"], av=sc["av"],
                         depth_m=sc["depth_m"], seed=seed, fs=FS)
+    return tr, scene
+
+
+def simulate_like(info: dict, material: str, seed: int):
+    """(t, f_xy, gap) of the simulator on the DEM rake's geometry."""
+    tr, _ = simulate_twin(info, material, seed)
     return tr.t_s, tr.f_xy_N, tr.gap_m
 
 
