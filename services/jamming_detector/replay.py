@@ -44,6 +44,14 @@ Z_TOLERANCE = 1e-9
 HYPER_RTOL = 1e-6
 
 
+def preload_fit_libraries() -> None:
+    """Import what a refit needs (scipy's BLAS and optimiser, threadpoolctl) ahead of the first one:
+    loaded at the first rake's first fit, they cost ~0.45 s while the sim waits on the held acks."""
+    import scipy.linalg  # noqa: F401
+    import scipy.optimize  # noqa: F401
+    import threadpoolctl  # noqa: F401
+
+
 def deterministic_refit(det: Detector, window: TrainingWindow) -> Prediction | None:
     """`det.refit(window)` with one BLAS / OpenMP thread, whatever the process set (thread-safe
     enough for one refit thread: the limit is process-wide, and the hot path does no BLAS)."""

@@ -39,7 +39,7 @@ from typing import Callable
 from services.jamming_detector.calibration import Calibration
 from services.jamming_detector.calibration_store import CalibrationRejected, save_atomically, validate_calibration
 from services.jamming_detector.core import Detector, DetectorConfig, Prediction
-from services.jamming_detector.replay import config_to_dict, decision_score, deterministic_refit
+from services.jamming_detector.replay import config_to_dict, decision_score, deterministic_refit, preload_fit_libraries
 from shared.clock import Clock
 from shared.messages import STOP_REASON_ALARM
 from shared.messages import (CalibrationInfo, CalibrationUpload, DetectorRake, DetectorRefit, DetectorStatus, FlowAck,
@@ -393,6 +393,7 @@ class DetectorServiceCore:
 
     # --- refit worker ------------------------------------------------------------------------------------------
     def run_refits(self, stop: threading.Event) -> None:
+        preload_fit_libraries()         # here, before any rake, not inside its first fit
         while not stop.is_set():
             try:
                 det, window = self._jobs.get(timeout=0.2)
