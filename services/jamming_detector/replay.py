@@ -55,8 +55,7 @@ def preload_fit_libraries() -> None:
 def deterministic_refit(det: Detector, window: TrainingWindow) -> Prediction | None:
     """`det.refit(window)` with one BLAS / OpenMP thread, whatever the process set (thread-safe
     enough for one refit thread: the limit is process-wide, and the hot path does no BLAS)."""
-    import scipy.linalg  # noqa: F401  (load scipy's own BLAS before limiting every loaded one)
-    import scipy.optimize  # noqa: F401
+    preload_fit_libraries()     # scipy's own BLAS must be loaded before every loaded one is limited
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(limits=1):
