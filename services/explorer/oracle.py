@@ -18,6 +18,7 @@ from matplotlib.path import Path
 
 from shared.trajectory import TrajectorySpec, speed_m_s, waypoints
 
+from .presence_map import segment_distance
 from .workflow import RakeOutcome
 
 
@@ -33,12 +34,6 @@ def square(center, side: float) -> np.ndarray:
     return np.array([[cx - h, cy - h], [cx + h, cy - h], [cx + h, cy + h], [cx - h, cy + h]])
 
 
-def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ab = b - a
-    t = np.clip(((p - a) @ ab) / max(float(ab @ ab), 1e-18), 0.0, 1.0)
-    return np.hypot(*(p - (a + t[:, None] * ab)).T)
-
-
 def signed_gap(points, shapes) -> np.ndarray:
     """Distance from each point to the nearest shape boundary, negative inside a shape."""
     p = np.atleast_2d(np.asarray(points, dtype=float))
@@ -48,7 +43,7 @@ def signed_gap(points, shapes) -> np.ndarray:
             g = np.hypot(p[:, 0] - shape.center[0], p[:, 1] - shape.center[1]) - shape.radius
         else:
             poly = np.asarray(shape, dtype=float)
-            d = np.min([_segment_distance(p, poly[k], poly[(k + 1) % len(poly)]) for k in range(len(poly))], axis=0)
+            d = np.min([segment_distance(p, poly[k], poly[(k + 1) % len(poly)]) for k in range(len(poly))], axis=0)
             g = np.where(Path(poly).contains_points(p), -d, d)
         best = np.minimum(best, g)
     return best

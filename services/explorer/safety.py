@@ -49,7 +49,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from .presence_map import PRESENCE, PresenceMap
+from .presence_map import PRESENCE, PresenceMap, segment_distance
 
 LIKELY_FRACTION = 0.3
 ROD_RIM_M = 0.0035        # the rod's radius (5 mm) less 1.5 mm: 1 cm path chords cut 0.6 mm into a CR 2 cm loop
@@ -191,10 +191,7 @@ class SafetyPolicy:
             return mask
         pts = grid.points()
         for a, b in self.capsules:
-            a, b = np.asarray(a), np.asarray(b)
-            d = b - a
-            t = np.clip(((pts - a) @ d) / max(float(d @ d), 1e-18), 0.0, 1.0)
-            near = np.hypot(*(pts - (a + t[:, None] * d)).T) <= self.alarm_capsule_m
+            near = segment_distance(pts, np.asarray(a), np.asarray(b)) <= self.alarm_capsule_m
             mask |= near.reshape(grid.ny, grid.nx)
         return mask
 
