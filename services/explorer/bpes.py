@@ -218,8 +218,9 @@ class Explorer(_Planner):
 
     def margin_points(self) -> list[XY]:
         """Restart candidates in the free margin: every `margin_spacing_m` along two rings, the
-        free frame's edge moved in by CR (the spiral sweeps CR around its start) and half-way
-        between it and the search area (a longer run-up is not always admissible)."""
+        free frame's edge moved in by CR and half-way between it and the search area (a longer
+        run-up is not always admissible). Only candidates: a spiral from a start sweeps 2 CR to the
+        left of its heading and about 0.6 CR behind it, and the safety checks judge that swept band."""
         frame = self.safety.free_frame
         if frame is None:
             return []
