@@ -90,3 +90,30 @@ def test_open_loop_object_free_rows_and_the_evt_prediction():
     thr = evt_threshold(tail, 2000, 0.05)
     assert rake_alarm_probability(tail, thr, 2000) == pytest.approx(0.05, rel=1e-6)
     assert rake_alarm_probability(tail, thr, 4000) > 0.05
+
+
+def test_each_object_free_rake_is_judged_at_its_own_commands_threshold():
+    rows = [dict(_row(False, False, trial=k, held=4.8), threshold=math.inf) for k in range(4)]
+    c = summarise_cell(rows, "sand", 4.5)
+    assert c["false_alarms"] == 4
+    c = summarise_cell(rows, "sand", 4.5, free_thresholds={0: 5.0, 1: 5.0})      # two longer commands
+    assert c["false_alarms"] == 2 and c["rake_threshold_range"] == [4.5, 5.0]
+
+
+def test_a_rake_runs_at_the_threshold_the_detector_service_sets_for_its_command():
+    from services.tools.bench.proximity import ONLINE_CR, Task, service_threshold
+    from services.tools.bench.proximity_sweep import cell_seed
+
+    path = REPO / "deploy" / "calibration" / "sand.json"
+    cal = Calibration.load(path)
+
+    def thr(mv, with_object):
+        t = Task("sand", "grains", 0, with_object, cell_seed(1000, "sand", mv, 0, with_object), mv, "spiral",
+                 math.inf, str(path), cr=ONLINE_CR)
+        return service_threshold(cal, t)
+    # at MV 0.2 the commanded rake scores more than the file's rake_span: the per-rake rate needs more
+    assert thr(0.2, True) > cal.threshold_for(0.2)
+    # the object rake's command runs past the cylinder, longer than the object-free one's
+    assert thr(0.2, True) >= thr(0.2, False) >= cal.threshold_for(0.2)
+    # at MV 0.7 the rakes score fewer than rake_span samples: the row's own threshold
+    assert thr(0.7, True) == pytest.approx(cal.threshold_for(0.7))

@@ -83,6 +83,10 @@ def bench_proximity_arguments(parser) -> None:
                              "(a long run survives an interruption; the figures come from all rows)")
     parser.add_argument("--report-only", action="store_true",
                         help="with --rows: no new rakes, the figures of the rows already there (up to --trials)")
+    parser.add_argument("--row-threshold", action="store_true",
+                        help="sweep: every rake at its MV row's threshold for the file's rake_span scored samples "
+                             "(before the twenty-third session), instead of the threshold the detector service sets "
+                             "for the rake's commanded length")
 
 
 def _log(msg: str) -> None:
@@ -202,6 +206,17 @@ def _scene(task: Task, overhead: int, rng):
     # the spiral sweeps [start_y, start_y + 2 CR]: centre it on the axis
     start_y = y_axis - (task.cr if task.kind == "spiral" else 0.0)
     return scene, (START_X_M, start_y), (goal_x, start_y), cyl
+
+
+def service_threshold(cal, task: Task) -> float:
+    """The threshold the detector service sets for this rake's command (jamming_detector/service_core.py):
+    its MV row's, for the samples the commanded length scores when that is more than the file's rake_span
+    (`Calibration.scored_span`, `detector_config(scored_span=...)`). The geometry is run_task's own: the
+    same seed, the same first draws."""
+    config = cal.detector_config(task.cr, ONLINE_AV, task.mv)
+    _scene_, start, goal, _cyl = _scene(task, config.blind_samples, np.random.default_rng(task.seed))
+    span = cal.scored_span(task.kind, math.dist(start, goal), task.cr, ONLINE_AV, task.mv)
+    return cal.detector_config(task.cr, ONLINE_AV, task.mv, scored_span=span).threshold
 
 
 def run_task(task: Task) -> dict:

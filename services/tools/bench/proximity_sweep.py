@@ -1,8 +1,10 @@
 """`grains bench proximity` (default mode): GRAINS at every calibrated MV of every material, closed loop.
 
-Per material and per MV row of its calibration file (deploy/calibration/<material>.json), with that
-row's threshold under the file's threshold rule (`Calibration.threshold_for(mv)`) and that MV's
-period prior: N object rakes and N object-free rakes of the proximity bench's geometry
+Per material and per MV row of its calibration file (deploy/calibration/<material>.json), each rake at
+the threshold the detector service sets for its command (`proximity.service_threshold`: that row's
+threshold under the file's rule, raised for a commanded length that scores more than the file's
+rake_span, so the per-rake false-alarm rate stays the file's alpha; `--row-threshold`: the row's
+threshold for every rake, as before the twenty-third session) and that MV's period prior: N object rakes and N object-free rakes of the proximity bench's geometry
 (services/tools/bench/proximity.py: CR 1 cm, AV 1 cm, 4 cm deep, a 2.5 cm cylinder +-1.5 cm off the
 centre line, 8-16 cm of scored approach), fresh seeds per cell. An object-free rake ends where its
 axis reaches the (absent) cylinder's near surface, so it is scored at least as long as any object
@@ -36,7 +38,8 @@ from pathlib import Path
 import numpy as np
 
 from services.jamming_detector.calibration import rake_alarm_probability
-from services.tools.bench.proximity import DEPTH_M, MATERIALS, ONLINE_AV, ONLINE_CR, Task, _cr, _log, run_task
+from services.tools.bench.proximity import (DEPTH_M, MATERIALS, ONLINE_AV, ONLINE_CR, Task, _cr, _log, run_task,
+                                            service_threshold)
 
 PAPER_RANGE_CM = {"sand": 4.2, "cat_litter": 4.5, "cassia_seed": 2.7, "soybean": 1.3}   # Fig. 4G medians
 TARGET_STOP = 0.97
@@ -126,20 +129,26 @@ def free_alarmed(row: dict, threshold: float) -> bool:
     return row["max_held_score"] is not None and row["max_held_score"] > threshold
 
 
-def summarise_cell(rows: list[dict], material: str, threshold: float | None = None, tail: dict | None = None) -> dict:
+def summarise_cell(rows: list[dict], material: str, threshold: float | None = None, tail: dict | None = None,
+                   free_thresholds: dict[int, float] | None = None) -> dict:
+    """`threshold`: the MV row's (reported); `free_thresholds`: trial -> the threshold each object-free
+    rake is judged at (its own command's), `threshold` for a trial not in it."""
     obj = [r for r in rows if r["with_object"]]
     free = [r for r in rows if not r["with_object"]]
     if threshold is None:
         threshold = obj[0]["threshold"] if obj else free[0]["threshold"]
+    free_thr = [(free_thresholds or {}).get(r["trial"], threshold) for r in free]
     before = [r for r in obj if r["stopped"] and not r["contact"]]
     gaps = np.array([r["gap_at_end_m"] for r in before if r["jam_at_end"] > 0.0]) * 100
-    fa = sum(free_alarmed(r, threshold) for r in free)
+    fa = sum(free_alarmed(r, t) for r, t in zip(free, free_thr))
+    rake_thr = [r["threshold"] for r in obj] + free_thr
     paper = PAPER_RANGE_CM.get(material)
     med = float(np.median(gaps)) if len(gaps) else None
     held = [r["max_held_score"] for r in free if r.get("max_held_score") is not None]
     out = {
         "mv": obj[0]["mv"] if obj else (free[0]["mv"] if free else None),
         "threshold": threshold,
+        "rake_threshold_range": [float(min(rake_thr)), float(max(rake_thr))] if rake_thr else None,
         "object_rakes": len(obj), "stopped_before_contact": len(before),
         "stop_before_contact": len(before) / len(obj) if obj else None,
         "stop_before_contact_ci95": wilson(len(before), len(obj)),
@@ -153,8 +162,8 @@ def summarise_cell(rows: list[dict], material: str, threshold: float | None = No
         "false_alarm_ci95": wilson(fa, len(free)),
         "free_scored_samples_median": float(np.median([r["scored_samples"] for r in free])) if free else None,
         "free_max_score_quantiles": ([float(np.percentile(held, q)) for q in (50, 90, 95)] if held else None),
-        "false_alarm_rate_evt": (float(np.mean([rake_alarm_probability(tail, threshold, r["scored_samples"])
-                                                for r in free])) if tail and free else None),
+        "false_alarm_rate_evt": (float(np.mean([rake_alarm_probability(tail, t, r["scored_samples"])
+                                                for r, t in zip(free, free_thr)])) if tail and free else None),
         "blind_cm_median": float(np.median([r["blind_cm"] for r in rows if "blind_cm" in r]))
         if any("blind_cm" in r for r in rows) else None,
         "cpu_s_per_rake": float(np.mean([r["cpu_s"] for r in rows])) if rows and "cpu_s" in rows[0] else None,
@@ -179,7 +188,7 @@ def _evt(c: dict) -> str:
 
 
 def format_table(per_material: dict) -> list[str]:
-    lines = [f"{'material':12} {'MV':>4} {'thr':>6} {'stop before contact %':>22} {'n':>4} {'coll':>4} "
+    lines = [f"{'material':12} {'MV':>4} {'thr':>6} {'rakes thr':>11} {'stop before contact %':>22} {'n':>4} {'coll':>4} "
              f"{'false alarms %':>20} {'n':>4} {'EVT %':>5} {'gap med (IQR) cm':>18} {'paper':>5} {'scored':>6} "
              f"{'targets':>8}"]
     for m, cells in per_material.items():
@@ -189,12 +198,14 @@ def format_table(per_material: dict) -> list[str]:
             t = c["targets"]
             marks = "".join("-" if v is None else ("Y" if v else "n") for v in
                             (t["stop_before_contact_ge_97pct"], t["false_alarms_le_5pct"], t["median_gap_ge_paper"]))
-            lines.append(f"{m:12} {c['mv']:4.1f} {c['threshold']:6.2f} "
+            lo, hi = c.get("rake_threshold_range") or (c["threshold"], c["threshold"])
+            lines.append(f"{m:12} {c['mv']:4.1f} {c['threshold']:6.2f} {f'{lo:.2f}-{hi:.2f}':>11} "
                          f"{_pct(c['stop_before_contact'], c['stop_before_contact_ci95']):>22} {c['object_rakes']:4d} "
                          f"{c['collisions']:4d} {_pct(c['false_alarm_rate'], c['false_alarm_ci95']):>20} "
                          f"{c['object_free_rakes']:4d} {_evt(c):>5} {gap:>18} {c['paper_gap_cm_median'] or 0:5.1f} "
                          f"{c['free_scored_samples_median'] or 0:6.0f} {marks:>8}")
     lines.append("targets: stop >= 97 % / false alarms <= 5 % / median gap >= paper's (Y met, n missed); "
+                 "thr = the MV row's (file's rake_span), rakes thr = the range the rakes ran at; "
                  "[95 % Wilson interval]; EVT = the rate the calibration's tail model predicts for these rakes; "
                  "scored = median scored samples of an object-free rake")
     return lines
@@ -210,26 +221,32 @@ def bench_sweep(args) -> dict:
     cr = _cr(args)
     cells = []          # (material, mv, threshold, calibration path)
     cal_info = {}
+    cals = {}
+    per_rake = not getattr(args, "row_threshold", False)
     for m in materials:
         path = Path(args.calibration_dir) / f"{m}.json"
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no calibration (run `grains calibrate --material {m}`)")
-        cal = Calibration.load(path)
+        cal = cals[m] = Calibration.load(path)
         mvs = _mvs_of(cal, wanted) if wanted or not args.quick else sorted({cal.mv_star, min(r.mv for r in cal.rows)})
         cal_info[m] = {"mv_star": cal.mv_star, "threshold_rule": cal.threshold_rule, "alpha": cal.alpha,
-                       "rake_span": cal.rake_span, "file": str(path)}
+                       "rake_span": cal.rake_span, "file": str(path),
+                       "rake_threshold": "per rake (service)" if per_rake else "row"}
         for mv in mvs:
             cfg = cal.detector_config(cr, ONLINE_AV, mv)
             cells.append((m, mv, cal.threshold_for(mv), str(path), cfg.score_window, cfg.blind_samples))
     rows_path = Path(args.rows) if getattr(args, "rows", None) else None
     done = _read_rows(rows_path)
     tasks = []
+    rake_thr: dict[tuple, float] = {}       # (material, mv, trial, with_object) -> the rake's own threshold
     for trial in range(trials):
         for m, mv, thr, path, window, blind in cells:
             for with_object in (True, False):
-                run_thr = thr if with_object else math.inf        # object-free rakes: open loop
                 t = Task(m, "grains", trial, with_object, cell_seed(args.seed, m, mv, trial, with_object), mv,
-                         "spiral", run_thr, path, cr=cr)
+                         "spiral", thr, path, cr=cr)
+                own = rake_thr[(m, round(mv, 6), trial, with_object)] = service_threshold(cals[m], t) if per_rake else thr
+                run_thr = own if with_object else math.inf        # object-free rakes: open loop
+                t = Task(t.material, t.method, trial, with_object, t.seed, mv, "spiral", run_thr, path, cr=cr)
                 if _rake_key(m, mv, trial, with_object, run_thr, cr, window, blind) not in done:
                     tasks.append(t)
     if getattr(args, "report_only", False):
@@ -263,19 +280,22 @@ def bench_sweep(args) -> dict:
             if (rm != m or abs(rmv - mv) > 1e-9 or tr >= trials or abs(rcr - cr) > 1e-9
                     or rwin != window or rblind != blind):
                 continue
-            if (w or rthr != math.inf) and abs(rthr - thr) > 1e-6:
+            own = rake_thr.get((m, round(mv, 6), tr, w), thr)
+            if (w or rthr != math.inf) and abs(rthr - own) > 1e-6:
                 continue
             if (tr, w) not in picked or rthr == math.inf:
                 picked[(tr, w)] = r
         cell_rows = list(picked.values())
         tail = next(r.tail for r in Calibration.load(p).rows if abs(r.mv - mv) < 1e-9)
-        per_material.setdefault(m, {})[f"{mv:g}"] = summarise_cell(cell_rows, m, thr, tail)
+        free_thr = {tr: rake_thr[(m, round(mv, 6), tr, False)] for tr in range(trials)
+                    if (m, round(mv, 6), tr, False) in rake_thr}
+        per_material.setdefault(m, {})[f"{mv:g}"] = summarise_cell(cell_rows, m, thr, tail, free_thr)
     table = format_table(per_material)
     print("\n".join(table), file=sys.stderr, flush=True)
     targets = {m: {k: all(c["targets"][k] is not False for c in cells_.values())
                    for k in ("stop_before_contact_ge_97pct", "false_alarms_le_5pct", "median_gap_ge_paper")}
                for m, cells_ in per_material.items()}
-    return {"mode": "sweep", "trials": trials, "materials": materials, "seed": args.seed,
+    return {"mode": "sweep", "rake_threshold": "per rake (service)" if per_rake else "row", "trials": trials, "materials": materials, "seed": args.seed,
             "geometry": {"cr": cr, "av": ONLINE_AV, "depth_m": DEPTH_M}, "calibration": cal_info,
             "per_material": per_material, "targets": targets, "table": table,
             "rakes_run": len(tasks), "wall_s": time.perf_counter() - t_start}
