@@ -4,9 +4,10 @@ Per material and per MV row of its calibration file (deploy/calibration/<materia
 the threshold the detector service sets for its command (`proximity.service_threshold`: that row's
 threshold under the file's rule, raised for a commanded length that scores more than the file's
 rake_span, so the per-rake false-alarm rate stays the file's alpha; `--row-threshold`: the row's
-threshold for every rake, as before the twenty-third session) and that MV's period prior: N object rakes and N object-free rakes of the proximity bench's geometry
-(services/tools/bench/proximity.py: CR 1 cm, AV 1 cm, 4 cm deep, a 2.5 cm cylinder +-1.5 cm off the
-centre line, 8-16 cm of scored approach), fresh seeds per cell. An object-free rake ends where its
+threshold for every rake, as before the twenty-third session) and that MV's period prior: N object
+rakes and N object-free rakes of the proximity bench's geometry (services/tools/bench/proximity.py:
+CR 1 cm, AV 1 cm, 4 cm deep, a 2.5 cm cylinder +-1.5 cm off the centre line, 8-16 cm of scored
+approach), fresh seeds per cell. An object-free rake ends where its
 axis reaches the (absent) cylinder's near surface, so it is scored at least as long as any object
 rake of the same draw (which is scored until its contact at the latest). Object-free rakes run open
 loop (threshold infinite) and record the largest statistic an alarm needs held (min of
@@ -33,6 +34,7 @@ import json
 import math
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -244,9 +246,10 @@ def bench_sweep(args) -> dict:
             for with_object in (True, False):
                 t = Task(m, "grains", trial, with_object, cell_seed(args.seed, m, mv, trial, with_object), mv,
                          "spiral", thr, path, cr=cr)
-                own = rake_thr[(m, round(mv, 6), trial, with_object)] = service_threshold(cals[m], t) if per_rake else thr
+                own = service_threshold(cals[m], t) if per_rake else thr
+                rake_thr[(m, round(mv, 6), trial, with_object)] = own
                 run_thr = own if with_object else math.inf        # object-free rakes: open loop
-                t = Task(t.material, t.method, trial, with_object, t.seed, mv, "spiral", run_thr, path, cr=cr)
+                t = replace(t, threshold=run_thr)
                 if _rake_key(m, mv, trial, with_object, run_thr, cr, window, blind) not in done:
                     tasks.append(t)
     if getattr(args, "report_only", False):
