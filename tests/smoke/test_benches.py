@@ -27,7 +27,7 @@ SHORT = {
                 {"checkpoints", "collisions_total", "runs"}),
     "proximity": (["--quick", "--trials", "1", "--workers", "1"], {"per_material", "targets", "trials"}),
     "graph": (["--quick"], {"runs", "idle_cores_max", "rake_sim_per_wall_max", "lost_during_rake_max",
-                            "startup_cpu_total_s_max"}),
+                            "startup_cpu_total_s_max", "rake_per_startup_cpu_max"}),
     # one round (tests/integration/test_faults.py covers the faults' outcomes)
     "faults": (["--quick", "--faults", "kill:jamming_detector", "--no-link"], {"rounds", "summaries", "figures_vs_targets"}),
     "falsealarm": (["--quick"], {"live", "inprocess", "comparison", "threshold"}),

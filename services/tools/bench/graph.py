@@ -9,7 +9,9 @@ as its flow-controlled consumers keep up: the sim/wall ratio while raking is the
 sustainable speed with zero lost samples, and the loss counters the services keep say whether
 anything was lost. Each window also counts the messages per key per sim second on the rover router,
 and each run reports the load average at its start and end (CPU seconds and the max speed move
-with the load of a shared machine), and the wall and CPU seconds the graph took to arm (start-up).
+with the load of a shared machine), and the wall and CPU seconds the graph took to arm (start-up). `rake_per_startup_cpu_*` divides the
+raking figure by that start-up CPU, the same work in every run: a figure to compare runs by when the
+machine's speed moves between them.
 """
 from __future__ import annotations
 
@@ -155,4 +157,8 @@ def bench_graph(args) -> dict:
         res[f"lost_during_rake_{tag}"] = sum(r["lost_during_rake"].values())
         res[f"startup_wall_s_{tag}"] = r["startup_wall_s"]
         res[f"startup_cpu_total_s_{tag}"] = r["startup_cpu_total_s"]
+        # The start-up is the same work every run, so this ratio moves far less with the machine's state
+        # than the raw figure (docs/graph.md, "The 1x figure follows the machine's speed").
+        startup = r["startup_cpu_total_s"]
+        res[f"rake_per_startup_cpu_{tag}"] = round(r["rake"]["cpu_total_cores"] / startup, 4) if startup else None
     return res
