@@ -264,6 +264,11 @@ class Calibration:
         return self._detector_config(base, cr, av, mv, fs=fs, train_window=train_window, horizon=horizon,
                                      refit_every=refit_every, engine=engine)
 
+    def rake_config(self, kind: str, length_m: float, cr: float, av: float, mv: float) -> DetectorConfig:
+        """The detector service's settings for a rake command of `length_m` (axis, start to goal): this
+        MV's, at the threshold that keeps the per-rake false-alarm rate for the samples it will score."""
+        return self.detector_config(cr, av, mv, scored_span=self.scored_span(kind, length_m, cr, av, mv))
+
     def scored_span(self, kind: str, length_m: float, cr: float, av: float, mv: float) -> int:
         """Samples a rake of `length_m` (axis, start to goal) scores: its duration at fs less the
         blind samples (skip at its cap + window); 0 if it ends blind."""

@@ -230,19 +230,18 @@ class DetectorServiceCore:
         if cal is None:
             return                      # not armed: the arm should not be raking; nothing to score with
         cmd = self._commands.get(st.rake_id) if st.rake_id is not None else None
-        span = None
         if cmd is not None:
             cr, av, mv = cmd.cr, cmd.av, cmd.mv
             note = ""
-            # the threshold keeps the calibrated per-rake false-alarm rate over this rake's length
-            span = cal.scored_span(cmd.kind, math.dist(cmd.start, cmd.goal), cr, av, mv)
         else:
             cr, av, mv = cal.cr, cal.av, cal.mv_star
             note = f"no rake command seen for rake {st.rake_id}: assuming CR {cr:g} AV {av:g} MV* {mv:g}"
         if abs(mv - cal.mv_star) > 1e-9:
             note = (f"rake MV {mv:g} differs from the calibrated MV* {cal.mv_star:g}: prior T for MV {mv:g}, "
                     f"threshold of the {mv:g} row for the rake's length if calibrated, else of MV*")
-        config = cal.detector_config(cr, av, mv, scored_span=span)
+        # the threshold keeps the calibrated per-rake false-alarm rate over this rake's length
+        config = (cal.rake_config(cmd.kind, math.dist(cmd.start, cmd.goal), cr, av, mv) if cmd is not None
+                  else cal.detector_config(cr, av, mv))
         if self.rake is not None:
             self._publish_rake_end(self.rake)     # a new rake without an end state for the previous one
         self.rake = RakeRun(st.rake_id, Detector(config), config, cr, av, mv, cal.material, cal.created, note,

@@ -104,8 +104,7 @@ def run_inprocess(cal, rakes: list[dict], mv: float, material: str) -> list[dict
             bed = GranularBed(scene, seed=r["bed_seed"])     # as the sim's switch_world builds it
         if not bed.penetrate(*r["start"], DEPTH):          # the arm pushes the rod down at the start
             raise RuntimeError(f"cannot penetrate at {r['start']}")
-        span = cal.scored_span("spiral", math.dist(r["start"], r["goal"]), CR, AV, mv)
-        cfg = cal.detector_config(CR, AV, mv, scored_span=span)
+        cfg = cal.rake_config("spiral", math.dist(r["start"], r["goal"]), CR, AV, mv)
         det = Detector(cfg)
         sensor = FTSensorModel(rate_hz=cfg.fs, seed=r["bed_seed"] * 1000 + r["index"] + 7919)
         tare = sensor.offset.copy()

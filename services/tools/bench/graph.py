@@ -9,9 +9,9 @@ as its flow-controlled consumers keep up: the sim/wall ratio while raking is the
 sustainable speed with zero lost samples, and the loss counters the services keep say whether
 anything was lost. Each window also counts the messages per key per sim second on the rover router,
 and each run reports the load average at its start and end (CPU seconds and the max speed move
-with the load of a shared machine), and the wall and CPU seconds the graph took to arm (start-up). `rake_per_startup_cpu_*` divides the
-raking figure by that start-up CPU, the same work in every run: a figure to compare runs by when the
-machine's speed moves between them.
+with the load of a shared machine), and the wall and CPU seconds the graph took to arm (start-up).
+`rake_per_startup_cpu_*` divides the raking figure by that start-up CPU, the same work in every run:
+a figure to compare runs by when the machine's speed moves between them.
 """
 from __future__ import annotations
 

@@ -209,14 +209,11 @@ def _scene(task: Task, overhead: int, rng):
 
 
 def service_threshold(cal, task: Task) -> float:
-    """The threshold the detector service sets for this rake's command (jamming_detector/service_core.py):
-    its MV row's, for the samples the commanded length scores when that is more than the file's rake_span
-    (`Calibration.scored_span`, `detector_config(scored_span=...)`). The geometry is run_task's own: the
-    same seed, the same first draws."""
+    """The threshold the detector service sets for this rake's command (`Calibration.rake_config`). The
+    geometry is run_task's own: the same seed, the same first draws."""
     config = cal.detector_config(task.cr, ONLINE_AV, task.mv)
     _scene_, start, goal, _cyl = _scene(task, config.blind_samples, np.random.default_rng(task.seed))
-    span = cal.scored_span(task.kind, math.dist(start, goal), task.cr, ONLINE_AV, task.mv)
-    return cal.detector_config(task.cr, ONLINE_AV, task.mv, scored_span=span).threshold
+    return cal.rake_config(task.kind, math.dist(start, goal), task.cr, ONLINE_AV, task.mv).threshold
 
 
 def run_task(task: Task) -> dict:

@@ -7,9 +7,9 @@ rake_span, so the per-rake false-alarm rate stays the file's alpha; `--row-thres
 threshold for every rake, as before the twenty-third session) and that MV's period prior: N object
 rakes and N object-free rakes of the proximity bench's geometry (services/tools/bench/proximity.py:
 CR 1 cm, AV 1 cm, 4 cm deep, a 2.5 cm cylinder +-1.5 cm off the centre line, 8-16 cm of scored
-approach), fresh seeds per cell. An object-free rake ends where its
-axis reaches the (absent) cylinder's near surface, so it is scored at least as long as any object
-rake of the same draw (which is scored until its contact at the latest). Object-free rakes run open
+approach), fresh seeds per cell. An object-free rake ends where its axis reaches the (absent)
+cylinder's near surface, so it is scored at least as long as any object rake of the same draw
+(which is scored until its contact at the latest). Object-free rakes run open
 loop (threshold infinite) and record the largest statistic an alarm needs held (min of
 `min_consecutive` scores in a row): the closed-loop rake alarms iff that exceeds the threshold
 (everything up to the first alarm is the same), so one set of object-free rakes serves every
@@ -101,6 +101,10 @@ def _rake_key(material: str, mv: float, trial: int, with_object: bool, threshold
             int(first_scored))
 
 
+def _thr_key(material: str, mv: float, trial: int, with_object: bool) -> tuple:
+    return material, round(mv, 6), trial, with_object
+
+
 def _read_rows(path: Path | None) -> dict[tuple, dict]:
     if path is None or not path.is_file():
         return {}
@@ -190,8 +194,8 @@ def _evt(c: dict) -> str:
 
 
 def format_table(per_material: dict) -> list[str]:
-    lines = [f"{'material':12} {'MV':>4} {'thr':>6} {'rakes thr':>11} {'stop before contact %':>22} {'n':>4} {'coll':>4} "
-             f"{'false alarms %':>20} {'n':>4} {'EVT %':>5} {'gap med (IQR) cm':>18} {'paper':>5} {'scored':>6} "
+    lines = [f"{'material':12} {'MV':>4} {'thr':>6} {'rakes thr':>11} {'stop before contact %':>22} {'n':>4} "
+             f"{'coll':>4} {'false alarms %':>20} {'n':>4} {'EVT %':>5} {'gap med (IQR) cm':>18} {'paper':>5} {'scored':>6} "
              f"{'targets':>8}"]
     for m, cells in per_material.items():
         for mv_key, c in cells.items():
@@ -225,6 +229,7 @@ def bench_sweep(args) -> dict:
     cal_info = {}
     cals = {}
     per_rake = not getattr(args, "row_threshold", False)
+    rule = "per rake (service)" if per_rake else "row"
     for m in materials:
         path = Path(args.calibration_dir) / f"{m}.json"
         if not path.is_file():
@@ -232,22 +237,21 @@ def bench_sweep(args) -> dict:
         cal = cals[m] = Calibration.load(path)
         mvs = _mvs_of(cal, wanted) if wanted or not args.quick else sorted({cal.mv_star, min(r.mv for r in cal.rows)})
         cal_info[m] = {"mv_star": cal.mv_star, "threshold_rule": cal.threshold_rule, "alpha": cal.alpha,
-                       "rake_span": cal.rake_span, "file": str(path),
-                       "rake_threshold": "per rake (service)" if per_rake else "row"}
+                       "rake_span": cal.rake_span, "file": str(path)}
         for mv in mvs:
             cfg = cal.detector_config(cr, ONLINE_AV, mv)
             cells.append((m, mv, cal.threshold_for(mv), str(path), cfg.score_window, cfg.blind_samples))
     rows_path = Path(args.rows) if getattr(args, "rows", None) else None
     done = _read_rows(rows_path)
     tasks = []
-    rake_thr: dict[tuple, float] = {}       # (material, mv, trial, with_object) -> the rake's own threshold
+    rake_thr: dict[tuple, float] = {}       # _thr_key(...) -> the rake's own threshold
     for trial in range(trials):
         for m, mv, thr, path, window, blind in cells:
             for with_object in (True, False):
                 t = Task(m, "grains", trial, with_object, cell_seed(args.seed, m, mv, trial, with_object), mv,
                          "spiral", thr, path, cr=cr)
                 own = service_threshold(cals[m], t) if per_rake else thr
-                rake_thr[(m, round(mv, 6), trial, with_object)] = own
+                rake_thr[_thr_key(m, mv, trial, with_object)] = own
                 run_thr = own if with_object else math.inf        # object-free rakes: open loop
                 t = replace(t, threshold=run_thr)
                 if _rake_key(m, mv, trial, with_object, run_thr, cr, window, blind) not in done:
@@ -283,22 +287,22 @@ def bench_sweep(args) -> dict:
             if (rm != m or abs(rmv - mv) > 1e-9 or tr >= trials or abs(rcr - cr) > 1e-9
                     or rwin != window or rblind != blind):
                 continue
-            own = rake_thr.get((m, round(mv, 6), tr, w), thr)
+            own = rake_thr.get(_thr_key(m, mv, tr, w), thr)
             if (w or rthr != math.inf) and abs(rthr - own) > 1e-6:
                 continue
             if (tr, w) not in picked or rthr == math.inf:
                 picked[(tr, w)] = r
         cell_rows = list(picked.values())
         tail = next(r.tail for r in Calibration.load(p).rows if abs(r.mv - mv) < 1e-9)
-        free_thr = {tr: rake_thr[(m, round(mv, 6), tr, False)] for tr in range(trials)
-                    if (m, round(mv, 6), tr, False) in rake_thr}
+        free_thr = {tr: rake_thr[_thr_key(m, mv, tr, False)] for tr in range(trials)
+                    if _thr_key(m, mv, tr, False) in rake_thr}
         per_material.setdefault(m, {})[f"{mv:g}"] = summarise_cell(cell_rows, m, thr, tail, free_thr)
     table = format_table(per_material)
     print("\n".join(table), file=sys.stderr, flush=True)
     targets = {m: {k: all(c["targets"][k] is not False for c in cells_.values())
                    for k in ("stop_before_contact_ge_97pct", "false_alarms_le_5pct", "median_gap_ge_paper")}
                for m, cells_ in per_material.items()}
-    return {"mode": "sweep", "rake_threshold": "per rake (service)" if per_rake else "row", "trials": trials, "materials": materials, "seed": args.seed,
+    return {"mode": "sweep", "rake_threshold": rule, "trials": trials, "materials": materials, "seed": args.seed,
             "geometry": {"cr": cr, "av": ONLINE_AV, "depth_m": DEPTH_M}, "calibration": cal_info,
             "per_material": per_material, "targets": targets, "table": table,
             "rakes_run": len(tasks), "wall_s": time.perf_counter() - t_start}

@@ -98,9 +98,9 @@ class SimWorld:
             # not in the GM at the start (a continuation after the arm lifted): penetrate there
             if not self.penetrate(start):
                 return RakeOutcome(penetrated=False, alarm=False, stop_xy=start)
-        span = self.calibration.scored_span(kind, math.dist(start, goal), self.cr, self.av, self.mv) \
-            if self.length_scaled_threshold else None
-        det = Detector(self.calibration.detector_config(self.cr, self.av, self.mv, scored_span=span))
+        cal = self.calibration
+        det = Detector(cal.rake_config(kind, math.dist(start, goal), self.cr, self.av, self.mv)
+                       if self.length_scaled_threshold else cal.detector_config(self.cr, self.av, self.mv))
         sensor = FTSensorModel(rate_hz=self.detector_config.fs, seed=self.seed * 100_003 + 7919 + self.rakes)
         tare = sensor.offset.copy()       # the held rod's reading before the rake
         first_scored: list[int] = []
